@@ -1,0 +1,28 @@
+"""Config of where things go and how work is spread: paths, task runner, MLflow."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class PathsConfig:
+    raw_dir: str = "data/raw"  # relative paths are relative to the project root
+    processed_dir: str = "data/processed"
+    runs_dir: str = "runs"  # checkpoints, reports
+
+
+@dataclass
+class RunnerConfig:
+    """How mapped work (episodes, rollouts) is spread. `process`: one machine, several cores;
+    `dask`: a Dask cluster through prefect-dask (address empty = a local cluster); `thread`; `sequential`."""
+
+    kind: str = "process"
+    max_workers: int = 2
+    dask_address: str = ""
+
+
+@dataclass
+class MlflowConfig:
+    tracking_uri: str = ""  # empty: sqlite database under the project root (absolute URI)
+    experiment_prefix: str = "bihil"

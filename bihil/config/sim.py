@@ -1,0 +1,72 @@
+"""Config of the simulator, the bilateral controller, cameras and the scripted operator."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING
+
+
+@dataclass
+class SubtaskConfig:
+    name: str = MISSING  # short id, e.g. "open_top_drawer"
+    instruction: str = MISSING  # natural-language instruction, as an annotator would write it
+
+
+@dataclass
+class TaskConfig:
+    name: str = MISSING
+    sim_module: str = MISSING  # python module under bihil.sim that builds the scene and the operator plan
+    bimanual: bool = False
+    cameras: list[str] = field(default_factory=list)
+    configurations: list[str] = field(default_factory=list)
+    subtasks: list[SubtaskConfig] = field(default_factory=list)
+    time_limit_s: float = 120.0  # an episode (recording or evaluation) that runs past this is cut off
+    scene: dict[str, Any] = field(default_factory=dict)  # task-specific scene parameters, read by sim_module
+
+
+@dataclass
+class ControllerConfig:
+    """4-channel acceleration-based bilateral control (DESIGN.md). Gains act in the normalised space."""
+
+    kp: float = 900.0  # position gain [1/s^2]
+    kd: float = 60.0  # velocity gain [1/s]
+    kf: float = 1.0  # force gain
+    g_dob: float = 200.0  # DOB / RFOB low-pass cutoff [rad/s]
+    g_vel: float = 400.0  # pseudo-differentiation cutoff for velocity [rad/s]
+    # Scale of the friction model the RFOB subtracts, relative to the MJCF friction (1 = identified exactly).
+    friction_model_scale: float = 1.0
+
+
+@dataclass
+class CameraConfig:
+    width: int = 128
+    height: int = 96
+    rate_hz: float = 100.0
+    jpeg_quality: int = 90
+
+
+@dataclass
+class OperatorConfig:
+    """The scripted human: a hand holding the leader with a soft joint impedance along a plan."""
+
+    stiffness: list[float] = field(default_factory=lambda: [6.0, 8.0, 6.0, 3.0, 1.5])  # [N m/rad] per joint
+    damping: list[float] = field(default_factory=lambda: [0.4, 0.5, 0.4, 0.2, 0.08])  # [N m s/rad]
+    speed: float = 1.0  # scales every segment's duration by 1/speed
+    speed_jitter: float = 0.15  # relative spread of segment durations, episode to episode
+    pause_s: list[float] = field(default_factory=lambda: [0.2, 0.8])  # min/max pause between subtasks
+    converge_tol: float = 0.03  # [rad] the hand moves on once the leader is this close to the plan
+    converge_timeout_s: float = 3.0  # ... or after this long waiting at a waypoint
+    grip_torque: float = 0.35  # [N m] torque the hand puts on the leader's gripper to close it
+
+
+@dataclass
+class SimConfig:
+    timestep: float = 0.001  # control and joint-logging period (1 kHz)
+    integrator: str = "implicitfast"
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+    position_jitter_m: float = 0.01  # seeded randomisation of object positions
+    render_backend: str = "egl"  # MUJOCO_GL for offscreen rendering: egl | osmesa

@@ -1,0 +1,44 @@
+"""Shared fixtures: the `test` profile config, an isolated data tree, MLflow and Prefect harnesses."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+
+@pytest.fixture
+def data_dirs(tmp_path: Path) -> dict[str, str]:
+    """Overrides that send every stage's output into a per-test temporary tree."""
+    return {
+        "paths.raw_dir": str(tmp_path / "raw"),
+        "paths.processed_dir": str(tmp_path / "processed"),
+        "paths.runs_dir": str(tmp_path / "runs"),
+        "mlflow.tracking_uri": f"sqlite:///{tmp_path / 'mlflow.db'}",
+    }
+
+
+@pytest.fixture
+def make_cfg(data_dirs):
+    """Compose the `test` profile (plus overrides) into a plain dict, as a flow hands it to tasks."""
+    from bihil.config import compose_config, to_dict
+
+    def _make(*overrides: str) -> dict:
+        base = ["profile=test"] + [f"{k}={v}" for k, v in data_dirs.items()]
+        return to_dict(compose_config(base + list(overrides)))
+
+    return _make
+
+
+@pytest.fixture(scope="session")
+def prefect_harness():
+    """One Prefect test server for the whole session (it takes ~20 s to start)."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=180):
+        yield
