@@ -1,0 +1,116 @@
+"""Where the raw and processed datasets live and what their columns are called (docs/contracts.md).
+
+Every data stage imports its paths and column names from here, so the contract has one spelling."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bihil.paths import resolve
+
+# Bump when the layout or the meaning of a column of the converted tables changes: conversion re-runs
+# every episode whose row in `episodes.parquet` carries another version.
+SCHEMA_VERSION = 1
+
+ARMS_UNIMANUAL = ("leader", "follower")
+JOINT_QUANTITIES = ("position", "velocity", "effort")
+
+# episodes.parquet: the recording's metadata keys (contracts.md) plus these three.
+EPISODE_ID = "episode_id"
+SOURCE_FILE = "source_file"
+SOURCE_SHA256 = "source_sha256"
+SCHEMA_VERSION_COL = "schema_version"
+
+# joints/<episode_id>.parquet and frames/<episode_id>.parquet
+T_NS = "t_ns"  # int64, ns from the episode start
+T = "t"  # float64, s from the episode start
+CAMERA = "camera"
+FRAME_INDEX = "frame_index"
+JPEG = "jpeg"
+FRAME_COLUMNS = (CAMERA, FRAME_INDEX, T_NS, T, JPEG)
+
+# annotations.parquet
+ANNOTATION_COLUMNS = ("episode_id", "segment", "subtask_index", "instruction", "start_s", "end_s")
+
+
+def joint_column(arm: str, quantity: str) -> str:
+    """`<arm>_<quantity>`: a fixed-size list of float32, one per joint of the arm."""
+    if quantity not in JOINT_QUANTITIES:
+        raise ValueError(f"unknown joint quantity {quantity!r}; expected one of {JOINT_QUANTITIES}")
+    return f"{arm}_{quantity}"
+
+
+def mcap_name(episode_id: str) -> str:
+    return f"{episode_id}.mcap"
+
+
+def episode_id_from_mcap(path: Path) -> str:
+    return Path(path).name.removesuffix(".mcap")
+
+
+@dataclass(frozen=True)
+class DatasetLayout:
+    """The raw and processed folders of one task and the files in them."""
+
+    task: str
+    raw_dir: Path  # data/raw/<task>
+    processed_dir: Path  # data/processed/<task>
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> DatasetLayout:
+        """From the full config (a plain dict as tasks get it, or a DictConfig)."""
+        paths, task = _get(cfg, "paths"), _get(_get(cfg, "task"), "name")
+        return cls(
+            task=task,
+            raw_dir=resolve(_get(paths, "raw_dir")) / task,
+            processed_dir=resolve(_get(paths, "processed_dir")) / task,
+        )
+
+    # raw
+    def mcap_path(self, episode_id: str) -> Path:
+        return self.raw_dir / mcap_name(episode_id)
+
+    def annotations_csv_path(self, episode_id: str) -> Path:
+        return self.raw_dir / f"{episode_id}.annotations.csv"
+
+    def mcap_files(self) -> list[Path]:
+        """The recordings of the task, sorted; temporaries (dot-names, see bihil.atomic) excluded."""
+        if not self.raw_dir.is_dir():
+            return []
+        return sorted(p for p in self.raw_dir.glob("*.mcap") if not p.name.startswith("."))
+
+    # processed
+    @property
+    def episodes_path(self) -> Path:
+        return self.processed_dir / "episodes.parquet"
+
+    @property
+    def joints_dir(self) -> Path:
+        return self.processed_dir / "joints"
+
+    @property
+    def frames_dir(self) -> Path:
+        return self.processed_dir / "frames"
+
+    def joints_path(self, episode_id: str) -> Path:
+        return self.joints_dir / f"{episode_id}.parquet"
+
+    def frames_path(self, episode_id: str) -> Path:
+        return self.frames_dir / f"{episode_id}.parquet"
+
+    @property
+    def annotations_path(self) -> Path:
+        return self.processed_dir / "annotations.parquet"
+
+    @property
+    def dabi_dir(self) -> Path:
+        return self.processed_dir / "dabi"
+
+    def embeddings_dir(self, encoder_id: str) -> Path:
+        return self.processed_dir / "embeddings" / encoder_id
+
+
+def _get(obj: Any, key: str) -> Any:
+    return obj[key] if isinstance(obj, dict) else getattr(obj, key)
