@@ -1,0 +1,117 @@
+"""MLflow helpers: one absolute tracking URI, one experiment per task, runs that log the whole config.
+
+MLflow 3 defaults to a *relative* sqlite file in the cwd, so two stages started from different
+directories would write to different databases; everything here resolves the URI from the config."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import mlflow
+from mlflow.exceptions import MlflowException
+
+from bihil.paths import PROJECT_ROOT, resolve
+
+DEFAULT_DB_NAME = "mlflow.db"
+RUN_ID_FILE = "mlflow_run_id"  # written into a run directory so a resumed training continues its run
+MAX_PARAM_CHARS = 6000  # MLflow's limit on a param value
+
+
+def _mlflow_section(cfg: Mapping[str, Any]) -> Mapping[str, Any]:
+    try:
+        return cfg["mlflow"]
+    except (KeyError, TypeError) as err:
+        raise KeyError("config has no `mlflow` section (bihil/config/runtime.py: MlflowConfig)") from err
+
+
+def tracking_uri(cfg: Mapping[str, Any]) -> str:
+    """`mlflow.tracking_uri` as given, or `sqlite:///<project root>/mlflow.db` (absolute) when empty.
+    A relative sqlite path in the config is taken relative to the project root."""
+    uri = str(_mlflow_section(cfg).get("tracking_uri", "") or "")
+    if not uri:
+        return f"sqlite:///{(PROJECT_ROOT / DEFAULT_DB_NAME).resolve()}"
+    prefix = "sqlite:///"
+    if uri.startswith(prefix) and not uri[len(prefix) :].startswith("/"):
+        return f"{prefix}{resolve(uri[len(prefix) :])}"
+    return uri
+
+
+def experiment_name(cfg: Mapping[str, Any], task: str | None = None) -> str:
+    """`<experiment_prefix>-<task>`: every stage and variant of one task lands in one experiment."""
+    task = task or cfg["task"]["name"]
+    return f"{_mlflow_section(cfg)['experiment_prefix']}-{task}"
+
+
+def setup(cfg: Mapping[str, Any], task: str | None = None) -> str:
+    """Point MLflow at the config's store and experiment; returns the experiment id."""
+    mlflow.set_tracking_uri(tracking_uri(cfg))
+    exp = mlflow.set_experiment(experiment_name(cfg, task))
+    return exp.experiment_id
+
+
+def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
+    """Nested config -> {"low.hidden_dim": "512", ...}; lists become JSON (MLflow params are strings)."""
+    out: dict[str, str] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten(value, f"{name}."))
+            continue
+        text = json.dumps(value) if isinstance(value, list | tuple) else str(value)
+        if len(text) > MAX_PARAM_CHARS:
+            text = text[: MAX_PARAM_CHARS - 3] + "..."
+        out[name] = text
+    return out
+
+
+def log_params(params: Mapping[str, Any]) -> None:
+    """Log params; a changed value on a resumed run is an error that names the param."""
+    flat = flatten(params)
+    try:
+        mlflow.log_params(flat)
+    except MlflowException as err:
+        raise MlflowException(
+            f"MLflow refused params for run {mlflow.active_run().info.run_id}: a resumed run was given a "
+            f"config that differs from the one it started with ({err.message}). Start a fresh run "
+            "directory or set train.resume=false."
+        ) from err
+
+
+@contextlib.contextmanager
+def start_run(
+    cfg: Mapping[str, Any],
+    run_name: str,
+    *,
+    task: str | None = None,
+    tags: Mapping[str, Any] | None = None,
+    nested: bool = False,
+    run_dir: str | Path | None = None,
+    log_config: bool = True,
+) -> Iterator[mlflow.ActiveRun]:
+    """A run in the task's experiment with the flattened config as params and `tags` (e.g. the variant).
+
+    It opens under the active run when there is one (a pipeline's parent run), whatever `nested` says;
+    `nested=True` states that intent where no parent is active yet. With `run_dir`, the run id is
+    stored there and a later call with the same directory (a resumed training, `train.resume`) continues
+    that run instead of starting another."""
+    setup(cfg, task)
+    run_id = None
+    id_file = Path(run_dir) / RUN_ID_FILE if run_dir is not None else None
+    resume = bool(cfg.get("train", {}).get("resume", True))
+    if id_file is not None and id_file.exists() and resume:
+        run_id = id_file.read_text().strip() or None
+    with mlflow.start_run(
+        run_id=run_id, run_name=None if run_id else run_name, nested=nested or mlflow.active_run() is not None
+    ) as run:
+        if id_file is not None:
+            id_file.parent.mkdir(parents=True, exist_ok=True)
+            id_file.write_text(run.info.run_id)
+        if tags:
+            mlflow.set_tags({k: str(v) for k, v in tags.items()})
+        if log_config:
+            log_params(dict(cfg))
+        yield run

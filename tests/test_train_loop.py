@@ -1,0 +1,215 @@
+"""The shared training loop: it learns, resumes exactly, tracks to MLflow, runs under 2-process gloo DDP."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+from torch.utils.data import TensorDataset
+
+from bihil.train.loop import (
+    BEST,
+    LAST,
+    StepBatchSampler,
+    checkpoint_dir,
+    fit,
+    load_checkpoint,
+)
+
+SCHED = {"steps": 40, "batch_size": 8, "log_interval": 5, "val_interval": 10, "checkpoint_interval": 10}
+TRAIN = {"device": "cpu", "seed": 3, "progress": False, "log_model": False}
+
+
+def _data(n: int = 64, seed: int = 0) -> TensorDataset:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, 4, generator=g)
+    w = torch.tensor([[1.0], [-2.0], [0.5], [3.0]])
+    return TensorDataset(x, x @ w + 0.01 * torch.randn(n, 1, generator=g))
+
+
+def _model() -> nn.Module:
+    # Dropout makes the result depend on the RNG state, so exact resume tests the RNG restore too.
+    torch.manual_seed(0)
+    return nn.Sequential(nn.Linear(4, 16), nn.Dropout(0.1), nn.ReLU(), nn.Linear(16, 1))
+
+
+def _loss(model, batch):
+    x, y = batch
+    loss = nn.functional.mse_loss(model(x), y)
+    return loss, {"mae": (model(x) - y).abs().mean()}
+
+
+def _val_fn(data):
+    x, y = data.tensors
+
+    def val(model):
+        return {"val/loss": float(nn.functional.mse_loss(model(x), y))}
+
+    return val
+
+
+def _fit(run_dir, steps=40, model=None, **train):
+    model = model or _model()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    res = fit(
+        model,
+        _loss,
+        _data(),
+        opt,
+        {**SCHED, "steps": steps},
+        {**TRAIN, **train},
+        run_dir,
+        val_fn=_val_fn(_data(32, 1)),
+    )
+    return model, res
+
+
+def test_loss_goes_down(tmp_path):
+    _, res = _fit(tmp_path, steps=60)
+    first, last = res.history[0]["train/loss"], res.history[-1]["train/loss"]
+    assert last < 0.2 * first, (first, last)
+    assert res.step == 60 and res.resumed_from == 0
+    assert res.val_metrics["val/loss"] < 0.2 * first
+    assert {"train/loss", "train/mae", "train/steps_per_s"} <= set(res.history[-1])
+
+
+def test_checkpoint_round_trip_and_exact_resume(tmp_path):
+    full, res_full = _fit(tmp_path / "full", steps=40)
+    # The same run, killed after 20 steps, then started again with fresh objects: it must pick up at step
+    # 20 and end bit-identical (data order, dropout masks and Adam moments all restored).
+    _fit(tmp_path / "cut", steps=20)
+    state = load_checkpoint(checkpoint_dir(tmp_path / "cut") / LAST)
+    assert state["step"] == 20
+    resumed, res = _fit(tmp_path / "cut", steps=40)
+    assert res.resumed_from == 20 and res.step == 40
+    for a, b in zip(full.state_dict().values(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    # Round trip: the saved weights load into a fresh model and give the same outputs.
+    state = load_checkpoint(checkpoint_dir(tmp_path / "cut") / LAST)
+    fresh = _model()
+    fresh.load_state_dict(state["model"])
+    x = _data().tensors[0]
+    full.eval(), fresh.eval()
+    assert torch.equal(full(x), fresh(x))
+    assert (checkpoint_dir(tmp_path / "full") / BEST).exists()
+    assert res_full.best_val is not None and res_full.best_val <= res_full.val_metrics["val/loss"] + 1e-12
+    # keep_checkpoints=2: only the newest step files remain.
+    assert sorted(p.name for p in checkpoint_dir(tmp_path / "full").glob("step_*.pt")) == [
+        "step_00000030.pt",
+        "step_00000040.pt",
+    ]
+
+
+def test_resume_off_starts_again(tmp_path):
+    _fit(tmp_path, steps=10)
+    _, res = _fit(tmp_path, steps=10, resume=False)
+    assert res.resumed_from == 0
+
+
+def test_bad_checkpoint_names_the_file(tmp_path):
+    path = checkpoint_dir(tmp_path) / LAST
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(RuntimeError, match="last.pt"):
+        _fit(tmp_path, steps=10)
+
+
+def test_step_sampler_skips_to_the_step():
+    full = list(itertools.islice(StepBatchSampler(20, 4, seed=1, rank=0, world_size=1), 12))
+    late = list(itertools.islice(StepBatchSampler(20, 4, seed=1, rank=0, world_size=1, start_step=7), 5))
+    assert late == full[7:]
+    assert sorted(sum(full[:5], [])) == list(range(20))  # one epoch covers the data once
+    with pytest.raises(ValueError, match="batch_size"):
+        StepBatchSampler(3, 4, seed=0, rank=0, world_size=1)
+
+
+def test_nan_loss_is_an_error(tmp_path):
+    model = _model()
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+
+    def bad(model, batch):
+        return model(batch[0]).sum() * float("nan"), {}
+
+    with pytest.raises(FloatingPointError, match="step 0"):
+        fit(model, bad, _data(), opt, SCHED, TRAIN, tmp_path)
+
+
+def test_mlflow_params_metrics_and_model(tmp_path, make_cfg):
+    import mlflow
+
+    from bihil.tracking import start_run
+
+    cfg = make_cfg()
+    model = _model()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    example = (_data().tensors[0][:2],)
+    with start_run(cfg, "loop-test", tags={"variant": "unit"}, run_dir=tmp_path) as run:
+        res = fit(
+            model, _loss, _data(), opt, SCHED, {**TRAIN, "log_model": True}, tmp_path,
+            val_fn=_val_fn(_data(32, 1)), export=lambda m: (m, example),
+        )  # fmt: skip
+    client = mlflow.tracking.MlflowClient()
+    got = client.get_run(run.info.run_id)
+    assert got.data.params["fit.steps"] == "40" and got.data.params["train.device"] == "auto"
+    assert got.data.params["task.name"] == "balls" and got.data.tags["variant"] == "unit"
+    history = client.get_metric_history(run.info.run_id, "train/loss")
+    assert [m.step for m in history] == list(range(5, 41, 5))
+    assert len(client.get_metric_history(run.info.run_id, "val/loss")) == 4
+    loaded = mlflow.pytorch.load_model(res.model_uri)
+    model.eval()
+    x = _data().tensors[0][:5]
+    assert torch.allclose(loaded(x), model(x), atol=1e-6)
+    # The run directory remembers the run: a resumed training continues it rather than starting another.
+    with start_run(cfg, "loop-test", run_dir=tmp_path) as again:
+        assert again.info.run_id == run.info.run_id
+
+
+def test_tracking_uri_is_absolute(make_cfg):
+    from bihil.paths import PROJECT_ROOT
+    from bihil.tracking import experiment_name, tracking_uri
+
+    cfg = make_cfg()
+    assert tracking_uri({"mlflow": {"tracking_uri": ""}}) == f"sqlite:///{PROJECT_ROOT / 'mlflow.db'}"
+    assert (
+        tracking_uri({"mlflow": {"tracking_uri": "sqlite:///x/m.db"}}) == f"sqlite:///{PROJECT_ROOT}/x/m.db"
+    )
+    assert tracking_uri(cfg) == cfg["mlflow"]["tracking_uri"]
+    assert experiment_name(cfg) == "bihil-balls"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
+    os.environ.update(
+        {"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank), "MASTER_ADDR": "127.0.0.1"}
+    )
+    os.environ["MASTER_PORT"] = str(port)
+    torch.set_num_threads(1)
+    model, res = _fit(Path(out) / "run", steps=30)
+    torch.save(
+        {"state": model.state_dict(), "history": [h["train/loss"] for h in res.history]},
+        Path(out) / f"r{rank}.pt",
+    )
+
+
+def test_ddp_two_process_gloo(tmp_path):
+    import torch.multiprocessing as mp
+
+    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    r0 = torch.load(tmp_path / "r0.pt", weights_only=True)
+    r1 = torch.load(tmp_path / "r1.pt", weights_only=True)
+    # DDP averages gradients, so both replicas end with the same weights; only rank 0 checkpoints.
+    for a, b in zip(r0["state"].values(), r1["state"].values(), strict=True):
+        assert torch.allclose(a, b)
+    assert r0["history"] and not r1["history"]
+    assert r0["history"][-1] < 0.5 * r0["history"][0]
+    assert load_checkpoint(checkpoint_dir(tmp_path / "run") / LAST)["step"] == 30
