@@ -3,5 +3,6 @@
 defaults:
   - base_config
   - task: balls
+  - encoder: offline  # frozen encoders (conf/encoder/): offline | clip
   - profile: quick
   - _self_
