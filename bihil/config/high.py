@@ -1,11 +1,62 @@
-"""Config of the high-level policy (command, SPR, keyframes)."""
+"""Config of the high-level policy (command, SPR, keyframes).
+
+The paper's constants (Bi-HIL, "Training Setting"): window N = 5 frames per camera (history 4 + current)
+at f_h = 1 Hz, at most K_max = 8 memory keyframes, loss weights all 1, Adam with lr 1e-4. The model size,
+the memory's threshold and clustering distance and the training-time memory noise are not given in the
+paper: the values here are this project's choices (see `conf/profile/*.yaml`)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Optional  # noqa: UP035  (OmegaConf's structured configs read Optional, not `X | None`)
+
+from bihil.config.train import ScheduleConfig
+
+
+def _schedule() -> ScheduleConfig:
+    # Validation is an offline rollout over held-out episodes; best.pt keeps the lowest command error.
+    return ScheduleConfig(
+        steps=3000, batch_size=64, val_interval=500, checkpoint_interval=500, grad_clip_norm=1.0,
+        val_metric="val/cmd_err",
+    )  # fmt: skip
 
 
 @dataclass
 class HighLevelConfig:
-    # Placeholder: the stage that owns this section adds its fields here.
-    enabled: bool = True
+    # Inputs (paper): N frames per camera, one every 1 / rate_hz seconds, plus up to k_max keyframes.
+    window: int = 5
+    rate_hz: float = 1.0
+    k_max: int = 8
+    # Ablations (paper's "Model Comparison" table): keyframe memory + keyframe head, SPR head.
+    use_keyframes: bool = True
+    use_spr: bool = True
+    # Transformer encoder (not given in the paper).
+    d_model: int = 256
+    n_layers: int = 4
+    n_heads: int = 8
+    ff_dim: int = 1024
+    dropout: float = 0.1
+    # Loss L = w_cmd CE + w_prog MAE + w_kf weighted BCE (paper: all 1).
+    w_cmd: float = 1.0
+    w_prog: float = 1.0
+    w_kf: float = 1.0
+    # Positive-class weight of the keyframe BCE; None: n_negative / n_positive of the training windows.
+    kf_pos_weight: Optional[float] = None  # noqa: UP045
+    # A window frame is a keyframe target when it lies this close to the end of a subtask.
+    kf_label_radius_s: float = 0.5
+    # Keyframe memory (paper: threshold O_th, 1-D single linkage with a fixed temporal distance, K_max).
+    kf_threshold: float = 0.5
+    cluster_distance_s: float = 1.5
+    memory_keep: str = "latest"  # which keyframes survive the K_max limit: latest | earliest
+    # Training-time memory input: the labelled keyframes with noise like the running memory's.
+    mem_drop_prob: float = 0.1  # a keyframe the running memory missed
+    mem_spurious_prob: float = 0.05  # per sample: one false keyframe at a random earlier frame
+    mem_jitter_ticks: int = 1  # a cluster median off by up to this many ticks
+    mem_max_delay_ticks: int = 1  # a keyframe that enters memory up to this many ticks late
+    # Optimisation (paper: Adam, lr 1e-4); steps, batch and intervals for the shared loop.
+    lr: float = 1.0e-4
+    schedule: ScheduleConfig = field(default_factory=_schedule)
+    # Held-out evaluation: offline rollouts at this many phases of the 1 Hz grid per episode.
+    eval_phases: int = 2
+    kf_tolerance_s: float = 1.0  # a predicted keyframe within this of a subtask end counts as a hit
+    encoder_id: str = ""  # embedding cache to read; empty: the embed section's image encoder

@@ -1,0 +1,338 @@
+"""High-level policy (paper, "High-Level Policy"): a transformer encoder over frozen image embeddings of the
+last N frames of every camera plus up to K_max memory keyframes, with three heads: subtask command
+(cross-entropy), subtask-level progress rate in [0, 1] (MAE) and a keyframe score per window frame
+(weighted BCE). `HighLevelStepper` runs it at 1 Hz with its own `KeyframeMemory` (offline and closed loop).
+
+Tensor conventions (shared with `bihil.data.high_level_dataset`):
+- `window`: (B, N, C, D), window position 0 = oldest, N - 1 = the current frame; C cameras in config order.
+- `memory`: (B, K_max, C, D), slot 0 = the most recent keyframe, padded at the end; `memory_mask` (B, K_max)
+  True where a slot holds a keyframe."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from bihil.policy.keyframe_memory import KeyframeMemory
+
+VARIANTS: dict[str, dict[str, bool]] = {
+    # name -> ablation switches, as in the paper's "Model Comparison" table
+    "bihil": {"use_keyframes": True, "use_spr": True},
+    "wo_spr": {"use_keyframes": True, "use_spr": False},
+    "wo_kf": {"use_keyframes": False, "use_spr": True},
+    "wo_kf_spr": {"use_keyframes": False, "use_spr": False},
+}
+
+
+def variant_overrides(name: str) -> list[str]:
+    """Hydra overrides that select one of the paper's high-level variants."""
+    if name not in VARIANTS:
+        raise ValueError(f"high_level: unknown variant {name!r}; known: {sorted(VARIANTS)}")
+    return [f"high.{k}={str(v).lower()}" for k, v in VARIANTS[name].items()]
+
+
+def variant_name(use_keyframes: bool, use_spr: bool) -> str:
+    for name, sw in VARIANTS.items():
+        if sw == {"use_keyframes": bool(use_keyframes), "use_spr": bool(use_spr)}:
+            return name
+    raise AssertionError("unreachable: VARIANTS covers every switch combination")
+
+
+# The `high` config keys the model is built from (the rest of the section is training and memory).
+_CONFIG_KEYS = (
+    "window",
+    "k_max",
+    "d_model",
+    "n_layers",
+    "n_heads",
+    "ff_dim",
+    "dropout",
+    "use_keyframes",
+    "use_spr",
+)
+
+
+def _get(section: Any, key: str) -> Any:
+    return section[key] if isinstance(section, Mapping) else getattr(section, key)
+
+
+class HighLevelPolicy(nn.Module):
+    def __init__(
+        self,
+        emb_dim: int,
+        n_cameras: int,
+        n_subtasks: int,
+        window: int,
+        k_max: int,
+        d_model: int,
+        n_layers: int,
+        n_heads: int,
+        ff_dim: int,
+        dropout: float,
+        use_keyframes: bool,
+        use_spr: bool,
+    ):
+        super().__init__()
+        if min(emb_dim, n_cameras, n_subtasks, window, d_model, n_layers, n_heads) < 1:
+            raise ValueError("high_level: every size of the policy must be >= 1")
+        if d_model % n_heads:
+            raise ValueError(f"high_level: d_model {d_model} is not divisible by n_heads {n_heads}")
+        self.hparams = dict(
+            emb_dim=emb_dim, n_cameras=n_cameras, n_subtasks=n_subtasks, window=window, k_max=k_max,
+            d_model=d_model, n_layers=n_layers, n_heads=n_heads, ff_dim=ff_dim, dropout=dropout,
+            use_keyframes=use_keyframes, use_spr=use_spr,
+        )  # fmt: skip
+        self.emb_dim, self.n_cameras, self.window = emb_dim, n_cameras, window
+        self.k_max = k_max if use_keyframes else 0
+        self.use_keyframes, self.use_spr = use_keyframes, use_spr
+        # CLIP-like embeddings come at arbitrary scale: normalise before projecting.
+        self.in_norm = nn.LayerNorm(emb_dim)
+        self.in_proj = nn.Linear(emb_dim, d_model)
+        self.cam_emb = nn.Parameter(torch.zeros(n_cameras, d_model))
+        self.pos_emb = nn.Parameter(torch.zeros(window, d_model))
+        # Query tokens whose outputs feed the command and the SPR head.
+        self.n_queries = 2 if use_spr else 1
+        self.queries = nn.Parameter(torch.zeros(self.n_queries, d_model))
+        self.type_emb = nn.Parameter(torch.zeros(2, d_model))  # 0: window frame, 1: memory keyframe
+        if self.use_keyframes:
+            self.slot_emb = nn.Parameter(torch.zeros(max(k_max, 1), d_model))  # recency rank
+        for p in (self.cam_emb, self.pos_emb, self.queries, self.type_emb):
+            nn.init.normal_(p, std=0.02)
+        if self.use_keyframes:
+            nn.init.normal_(self.slot_emb, std=0.02)
+        layer = nn.TransformerEncoderLayer(
+            d_model, n_heads, ff_dim, dropout, batch_first=True, norm_first=True, activation="gelu"
+        )
+        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        self.out_norm = nn.LayerNorm(d_model)
+        self.cmd_head = nn.Linear(d_model, n_subtasks)
+        self.spr_head = nn.Linear(d_model, 1) if use_spr else None
+        self.kf_head = nn.Linear(d_model, 1) if use_keyframes else None
+
+    @classmethod
+    def from_config(cls, high: Any, emb_dim: int, n_cameras: int, n_subtasks: int) -> HighLevelPolicy:
+        sizes = {k: _get(high, k) for k in _CONFIG_KEYS}
+        return cls(emb_dim=emb_dim, n_cameras=n_cameras, n_subtasks=n_subtasks, **sizes)
+
+    def forward(
+        self,
+        window: torch.Tensor,
+        memory: torch.Tensor | None = None,
+        memory_mask: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        B, N, C, D = window.shape
+        if (N, C, D) != (self.window, self.n_cameras, self.emb_dim):
+            raise ValueError(
+                f"high_level: window of shape {tuple(window.shape)}, expected (B, {self.window}, "
+                f"{self.n_cameras}, {self.emb_dim})"
+            )
+        w = self.in_proj(self.in_norm(window))
+        w = w + self.pos_emb[None, :, None] + self.cam_emb[None, None] + self.type_emb[0]
+        tokens = [self.queries.expand(B, -1, -1), w.reshape(B, N * C, -1)]
+        pad = [torch.zeros(B, self.n_queries + N * C, dtype=torch.bool, device=window.device)]
+        if self.use_keyframes and self.k_max > 0:
+            if memory is None or memory_mask is None:
+                memory = window.new_zeros(B, self.k_max, C, D)
+                memory_mask = torch.zeros(B, self.k_max, dtype=torch.bool, device=window.device)
+            if tuple(memory.shape) != (B, self.k_max, C, D) or tuple(memory_mask.shape) != (B, self.k_max):
+                raise ValueError(
+                    f"high_level: memory {tuple(memory.shape)} / mask {tuple(memory_mask.shape)}, expected "
+                    f"({B}, {self.k_max}, {C}, {D}) / ({B}, {self.k_max})"
+                )
+            m = self.in_proj(self.in_norm(memory))
+            m = m + self.slot_emb[None, : self.k_max, None] + self.cam_emb[None, None] + self.type_emb[1]
+            tokens.append(m.reshape(B, self.k_max * C, -1))
+            pad.append(~memory_mask.bool().repeat_interleave(C, dim=1))
+        x = self.out_norm(self.encoder(torch.cat(tokens, 1), src_key_padding_mask=torch.cat(pad, 1)))
+        out = {"cmd_logits": self.cmd_head(x[:, 0])}
+        if self.spr_head is not None:
+            out["spr"] = torch.sigmoid(self.spr_head(x[:, 1]).squeeze(-1))
+        if self.kf_head is not None:
+            # One score per window frame: the mean over its cameras' tokens.
+            frames = x[:, self.n_queries : self.n_queries + N * C].reshape(B, N, C, -1).mean(2)
+            out["kf_logits"] = self.kf_head(frames).squeeze(-1)
+        return out
+
+
+@dataclass
+class LossWeights:
+    cmd: float = 1.0
+    prog: float = 1.0
+    kf: float = 1.0
+    kf_pos_weight: float = 1.0
+
+    @classmethod
+    def from_config(cls, high: Any, kf_pos_weight: float) -> LossWeights:
+        return cls(_get(high, "w_cmd"), _get(high, "w_prog"), _get(high, "w_kf"), float(kf_pos_weight))
+
+
+def weighted_bce(logits: torch.Tensor, target: torch.Tensor, pos_weight: float) -> torch.Tensor:
+    """Keyframe loss: BCE whose positive terms weigh `pos_weight` (few window frames are keyframes)."""
+    pw = torch.as_tensor(pos_weight, dtype=logits.dtype, device=logits.device)
+    return F.binary_cross_entropy_with_logits(logits, target.to(logits.dtype), pos_weight=pw)
+
+
+def high_level_loss(
+    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], w: LossWeights
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """L = w_cmd CE(command) + w_prog MAE(SPR) + w_kf weighted BCE(keyframe); absent heads add nothing."""
+    l_cmd = F.cross_entropy(out["cmd_logits"], batch["subtask"])
+    total = w.cmd * l_cmd
+    parts = {"loss_cmd": float(l_cmd.detach())}
+    if "spr" in out:
+        l_prog = (out["spr"] - batch["spr"]).abs().mean()
+        total = total + w.prog * l_prog
+        parts["loss_prog"] = float(l_prog.detach())
+    if "kf_logits" in out:
+        l_kf = weighted_bce(out["kf_logits"], batch["kf_target"], w.kf_pos_weight)
+        total = total + w.kf * l_kf
+        parts["loss_kf"] = float(l_kf.detach())
+    parts["loss"] = float(total.detach())
+    return total, parts
+
+
+def memory_tensor(
+    frame_embeddings: Mapping[int, np.ndarray] | np.ndarray,
+    keyframes: Sequence[int],
+    k_max: int,
+    frame_shape: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The memory input for ascending `keyframes`: (k_max, C, D) with slot 0 the most recent, and its mask.
+    `frame_embeddings` maps a frame index to its (C, D) = `frame_shape` embedding (a dict or an array)."""
+    if len(keyframes) > k_max:
+        raise ValueError(f"high_level: {len(keyframes)} keyframes exceed k_max {k_max}")
+    mem = np.zeros((k_max, *frame_shape), dtype=np.float32)
+    mask = np.zeros(k_max, dtype=bool)
+    for slot, f in enumerate(reversed(list(keyframes))):
+        mem[slot] = frame_embeddings[int(f)]
+        mask[slot] = True
+    return mem, mask
+
+
+@dataclass
+class TickOutput:
+    tick: int
+    frame_index: int  # the current frame
+    subtask_index: int
+    subtask_probs: np.ndarray
+    spr: float | None
+    window_frames: list[int]  # oldest first
+    keyframe_probs: list[float] | None
+    memory_in: list[int]  # keyframes the policy saw this tick (ascending)
+    memory_out: list[int] = field(default_factory=list)  # after this tick's update
+
+
+class HighLevelStepper:
+    """Runs the policy at its rate along one episode: feed it the current frame's embeddings each tick.
+
+    The window holds the last N ticks' frames (the first frame repeats until N ticks have passed, as in
+    training); the memory is a `KeyframeMemory` over the frames the policy has seen."""
+
+    def __init__(
+        self, model: HighLevelPolicy, high: Any, frame_rate_hz: float, device: str | torch.device = "cpu"
+    ):
+        self.model = model.eval()
+        self.device = torch.device(device)
+        self.window = model.window
+        self.k_max = model.k_max
+        self.memory = KeyframeMemory.from_config(high, frame_rate_hz) if model.use_keyframes else None
+        self.reset()
+
+    def reset(self) -> None:
+        self.tick = 0
+        self._frames: list[int] = []
+        self._seen: dict[int, np.ndarray] = {}
+        if self.memory is not None:
+            self.memory.reset()
+
+    @torch.no_grad()
+    def step(self, frame_index: int, embedding: np.ndarray) -> TickOutput:
+        emb = np.asarray(embedding, dtype=np.float32)
+        if emb.shape != (self.model.n_cameras, self.model.emb_dim):
+            raise ValueError(
+                f"high_level: tick embedding of shape {emb.shape}, expected ({self.model.n_cameras}, "
+                f"{self.model.emb_dim}) (cameras x embedding)"
+            )
+        if not np.all(np.isfinite(emb)):
+            raise ValueError(f"high_level: non-finite embedding at frame {frame_index}")
+        if self._frames and frame_index <= self._frames[-1]:
+            raise ValueError(
+                f"high_level: frame {frame_index} after {self._frames[-1]}; reset() between episodes"
+            )
+        self._frames.append(int(frame_index))
+        self._seen[int(frame_index)] = emb
+        recent = self._frames[-self.window :]
+        frames = [recent[0]] * (self.window - len(recent)) + recent
+        win = torch.from_numpy(np.stack([self._seen[f] for f in frames]))[None].to(self.device)
+        memory_in: list[int] = []
+        mem = mask = None
+        if self.memory is not None:
+            memory_in = self.memory.keyframes()
+            m, k = memory_tensor(self._seen, memory_in, self.k_max, emb.shape)
+            mem, mask = torch.from_numpy(m)[None].to(self.device), torch.from_numpy(k)[None].to(self.device)
+        out = self.model(win, mem, mask)
+        probs = torch.softmax(out["cmd_logits"][0], -1).cpu().numpy()
+        spr = float(out["spr"][0]) if "spr" in out else None
+        kf = torch.sigmoid(out["kf_logits"][0]).cpu().tolist() if "kf_logits" in out else None
+        memory_out = memory_in
+        if self.memory is not None and kf is not None:
+            memory_out = self.memory.update(self.tick, frames, kf)
+        res = TickOutput(
+            tick=self.tick,
+            frame_index=int(frame_index),
+            subtask_index=int(probs.argmax()),
+            subtask_probs=probs,
+            spr=spr,
+            window_frames=frames,
+            keyframe_probs=kf,
+            memory_in=memory_in,
+            memory_out=memory_out,
+        )
+        self.tick += 1
+        return res
+
+
+class HighLevelExport(nn.Module):
+    """The policy with positional tensor inputs and one tensor output, for the MLflow (pt2) model:
+    `forward(window[, memory, memory_mask])` -> (B, n_subtasks [+ 1 SPR] [+ N keyframe logits]), the
+    columns in that order (`output_layout()` names them)."""
+
+    def __init__(self, policy: HighLevelPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def output_layout(self) -> dict[str, tuple[int, int]]:
+        """Column ranges [start, stop) of each head in the output."""
+        n_sub = self.policy.cmd_head.out_features
+        layout, col = {"cmd_logits": (0, n_sub)}, n_sub
+        if self.policy.use_spr:
+            layout["spr"], col = (col, col + 1), col + 1
+        if self.policy.use_keyframes:
+            layout["kf_logits"] = (col, col + self.policy.window)
+        return layout
+
+    def forward(self, window: torch.Tensor, *memory: torch.Tensor) -> torch.Tensor:
+        out = self.policy(window, *memory) if memory else self.policy(window)
+        parts = [out["cmd_logits"]]
+        if "spr" in out:
+            parts.append(out["spr"][:, None])
+        if "kf_logits" in out:
+            parts.append(out["kf_logits"])
+        return torch.cat(parts, dim=1)
+
+    def example_inputs(self, batch: int = 2) -> tuple[torch.Tensor, ...]:
+        p = self.policy
+        device = p.in_proj.weight.device
+        window = torch.zeros(batch, p.window, p.n_cameras, p.emb_dim, device=device)
+        if not p.use_keyframes or p.k_max == 0:
+            return (window,)
+        memory = torch.zeros(batch, p.k_max, p.n_cameras, p.emb_dim, device=device)
+        mask = torch.zeros(batch, p.k_max, dtype=torch.bool, device=device)
+        mask[:, 0] = True
+        return window, memory, mask

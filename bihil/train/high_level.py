@@ -1,0 +1,297 @@
+"""Training of the high-level policy on the shared loop (`bihil.train.loop.fit`).
+
+    train_high_level(cfg, train_episodes, val_episodes)   any `EpisodeSeries` (synthetic or recorded)
+    train_high_level_from_dataset(cfg)                    the processed dataset: labels + embedding cache
+
+Validation is the offline rollout over held-out episodes at 1 Hz with the policy's own memory (what
+inference does), so `val/cmd_acc`, `val/spr_mae`, `val/kf_recall`... are closed-memory figures, not
+teacher-forced ones. The end of a run logs one plot per held-out episode (PNG, into the run directory
+and MLflow) and the final model as an MLflow model (pt2, `HighLevelExport`)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bihil.data.high_level_dataset import EpisodeSeries, HighLevelWindowDataset, load_splits
+from bihil.eval.high_level_rollout import plot_rollout, rollout_episodes, rollout_metrics
+from bihil.paths import resolve
+from bihil.policy.high_level import (
+    HighLevelExport,
+    HighLevelPolicy,
+    LossWeights,
+    high_level_loss,
+    variant_name,
+)
+from bihil.train.loop import FitResult, fit
+
+STAGE = "high"
+
+
+@dataclass
+class HighLevelResult:
+    model: HighLevelPolicy
+    variant: str
+    metrics: dict[str, float]  # held-out rollout metrics of the final model (no `val/` prefix)
+    fit: FitResult
+    kf_pos_weight: float
+    plots: list[Path] = field(default_factory=list)
+    run_id: str | None = None
+
+
+def default_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
+    return resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"] / STAGE / variant
+
+
+def build_model(high: Mapping[str, Any], example: EpisodeSeries, n_subtasks: int) -> HighLevelPolicy:
+    n_cameras, emb_dim = example.embeddings.shape[1:]
+    return HighLevelPolicy.from_config(high, emb_dim=emb_dim, n_cameras=n_cameras, n_subtasks=n_subtasks)
+
+
+def make_loss_fn(weights: LossWeights):
+    def loss_fn(model: torch.nn.Module, batch: dict[str, torch.Tensor]):
+        out = model(batch["window"], batch.get("memory"), batch.get("memory_mask"))
+        total, parts = high_level_loss(out, batch, weights)
+        parts.pop("loss")  # fit logs the total as train/loss
+        return total, parts
+
+    return loss_fn
+
+
+def make_val_fn(high: Mapping[str, Any], episodes: Sequence[EpisodeSeries]):
+    def val_fn(model: HighLevelPolicy) -> dict[str, float]:
+        device = str(next(model.parameters()).device)
+        metrics = rollout_metrics(rollout_episodes(model, high, episodes, device), high["kf_tolerance_s"])
+        return {f"val/{k}": v for k, v in metrics.items() if not math.isnan(v)}
+
+    return val_fn
+
+
+def _check_labels(episodes: Sequence[EpisodeSeries], n_subtasks: int, what: str) -> None:
+    for ep in episodes:
+        if ep.subtask.min() < 0 or ep.subtask.max() >= n_subtasks:
+            raise ValueError(
+                f"high_level: {what} episode {ep.episode_id} has subtask indices outside [0, {n_subtasks})"
+            )
+
+
+def train_high_level(
+    cfg: Mapping[str, Any],
+    train_episodes: Sequence[EpisodeSeries],
+    val_episodes: Sequence[EpisodeSeries],
+    *,
+    subtask_names: Sequence[str] | None = None,
+    run_dir: str | Path | None = None,
+    run_name: str | None = None,
+    track: bool = True,
+    plot: bool = True,
+) -> HighLevelResult:
+    """Train one high-level variant (`cfg["high"]` switches) and evaluate it on `val_episodes`.
+
+    `cfg` is the full plain config (`bihil.config.to_dict`); with `track`, an MLflow run in the task's
+    experiment (nested under an active run) gets the config, the metrics, the plots and the model."""
+    high = cfg["high"]
+    if not val_episodes:
+        raise ValueError("high_level: no held-out episodes to validate on")
+    names = list(subtask_names or [s["name"] for s in cfg["task"]["subtasks"]])
+    _check_labels(train_episodes, len(names), "training")
+    _check_labels(val_episodes, len(names), "held-out")
+    variant = variant_name(high["use_keyframes"], high["use_spr"])
+    run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg, variant)
+
+    torch.manual_seed(int(cfg["seed"]))  # the initial weights; fit seeds the rest
+    data = HighLevelWindowDataset(train_episodes, high, noise=True)
+    model = build_model(high, train_episodes[0], len(names))
+    pos_weight = float(high["kf_pos_weight"]) if high["kf_pos_weight"] is not None else data.kf_pos_weight()
+    weights = LossWeights.from_config(high, pos_weight)
+    optimizer = torch.optim.Adam(model.parameters(), lr=float(high["lr"]))
+    params = {
+        "high.variant": variant,
+        "high.kf_pos_weight_used": pos_weight,
+        "high.n_train_samples": len(data),
+        "high.train_episodes": ",".join(ep.episode_id for ep in train_episodes),
+        "high.val_episodes": ",".join(ep.episode_id for ep in val_episodes),
+    }
+
+    def run(active) -> HighLevelResult:
+        if active is not None:
+            import mlflow
+
+            mlflow.log_params({k: str(v) for k, v in params.items()})
+        res = fit(
+            model,
+            make_loss_fn(weights),
+            data,
+            optimizer,
+            high["schedule"],
+            cfg["train"],
+            run_dir,
+            val_fn=make_val_fn(high, val_episodes),
+            export=lambda m: (HighLevelExport(m), HighLevelExport(m).example_inputs()),
+            model_name=f"high_{variant}",
+            extra_state=lambda: {"kf_pos_weight": pos_weight, "subtask_names": names},
+        )
+        model.eval()
+        device = str(next(model.parameters()).device)
+        rollouts = rollout_episodes(model, high, val_episodes, device)
+        metrics = rollout_metrics(rollouts, high["kf_tolerance_s"])
+        plots = []
+        if plot:
+            seen: set[str] = set()
+            for r in rollouts:  # one figure per episode: its phase-0 rollout
+                if r.episode_id in seen:
+                    continue
+                seen.add(r.episode_id)
+                path = plot_rollout(
+                    r, names, run_dir / "plots" / f"{r.episode_id}.png", f"{r.episode_id} ({variant})"
+                )
+                plots.append(path)
+        if active is not None:
+            import mlflow
+
+            mlflow.log_metrics(
+                {f"final/{k}": v for k, v in metrics.items() if not math.isnan(v)}, step=res.step
+            )
+            for p in plots:
+                mlflow.log_artifact(str(p), artifact_path="rollouts")
+        return HighLevelResult(
+            model=model,
+            variant=variant,
+            metrics=metrics,
+            fit=res,
+            kf_pos_weight=pos_weight,
+            plots=plots,
+            run_id=active.info.run_id if active is not None else None,
+        )
+
+    if not track:
+        return run(None)
+    from bihil.tracking import start_run
+
+    tags = {"stage": STAGE, "variant": variant}
+    with start_run(cfg, run_name or f"high-{variant}", tags=tags, run_dir=run_dir) as active:
+        return run(active)
+
+
+# --- real recordings ---
+
+
+def image_encoder_id(cfg: Mapping[str, Any]) -> str:
+    """`high.encoder_id`, or the embed section's image encoder."""
+    if cfg["high"].get("encoder_id"):
+        return str(cfg["high"]["encoder_id"])
+    embed = cfg.get("embed", {})
+    for key in ("image_encoder_id", "image_encoder", "encoder_id"):
+        if isinstance(embed.get(key), str) and embed[key]:
+            return embed[key]
+    raise ValueError(
+        "high_level: no image encoder to read embeddings of: set high.encoder_id (or the embed section's "
+        "image encoder)"
+    )
+
+
+def load_episode_series(
+    processed_task_dir: str | Path,
+    encoder_id: str,
+    episode_id: str,
+    cameras: Sequence[str],
+    labels: Any,
+    frame_rate_hz: float,
+    configuration: str = "",
+) -> EpisodeSeries:
+    """One recorded episode: cached frame embeddings of `cameras` (config order) aligned with its labels.
+
+    `labels` holds the episode's rows of `labels.parquet` (a pyarrow table with `step`, `subtask_index`,
+    `spr`); a step is a frame index at the camera rate. Frames up to the first one that lacks an embedding
+    of some camera are kept."""
+    from bihil.embed.cache import load_frame_embeddings
+
+    where = f"{processed_task_dir}: episode {episode_id}"
+    emb = load_frame_embeddings(processed_task_dir, encoder_id, episode_id)
+    missing = [c for c in cameras if c not in emb]
+    if missing:
+        raise ValueError(f"{where}: no {encoder_id} embeddings for cameras {missing} (have {sorted(emb)})")
+    step = labels["step"].to_numpy().astype(np.int64)
+    order = np.argsort(step)
+    if len(step) == 0 or step[order][0] != 0 or np.any(np.diff(step[order]) != 1):
+        raise ValueError(f"{where}: label steps must run 0..n-1 without gaps")
+    n = len(step)
+    rows = []  # per camera: the embedding row of each frame 0..n-1 (-1: none)
+    for cam in cameras:
+        idx, e = emb[cam]
+        idx = np.asarray(idx, dtype=np.int64)
+        row = np.full(n, -1, dtype=np.int64)
+        ok = (idx >= 0) & (idx < n)
+        row[idx[ok]] = np.flatnonzero(ok)
+        if np.any(row < 0):
+            n = min(n, int(np.argmax(row < 0)))
+        rows.append((row, e))
+    if n == 0:
+        raise ValueError(f"{where}: frame 0 lacks a {encoder_id} embedding of some camera")
+    embeddings = np.stack([np.asarray(e)[row[:n]] for row, e in rows], axis=1).astype(np.float32)
+    return EpisodeSeries(
+        episode_id=episode_id,
+        embeddings=embeddings,
+        subtask=labels["subtask_index"].to_numpy()[order][:n].astype(np.int64),
+        spr=labels["spr"].to_numpy()[order][:n].astype(np.float32),
+        frame_rate_hz=float(frame_rate_hz),
+        configuration=configuration,
+    )
+
+
+def load_dataset_episodes(
+    cfg: Mapping[str, Any], encoder_id: str | None = None
+) -> tuple[list[EpisodeSeries], list[EpisodeSeries]]:
+    """(train, held-out) parent episodes of the processed dataset, split as `dabi/splits.json` says."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from bihil.data.episodes import read_episodes
+    from bihil.data.labels import labels_path
+    from bihil.data.layout import DatasetLayout
+
+    layout = DatasetLayout.from_config(cfg)
+    encoder_id = encoder_id or image_encoder_id(cfg)
+    splits = load_splits(layout.processed_dir)
+    infos = read_episodes(layout.episodes_path)
+    lpath = labels_path(layout)
+    if not lpath.is_file():
+        raise FileNotFoundError(f"{lpath}: no labels; run the label stage first")
+    table = pq.read_table(lpath, columns=["episode_id", "step", "subtask_index", "spr"])
+    out: dict[str, list[EpisodeSeries]] = {}
+    for split in ("train", "val"):
+        out[split] = []
+        for ep in splits[split]:
+            if ep not in infos:
+                raise ValueError(f"{layout.episodes_path}: split episode {ep} is not in the episode table")
+            rows = table.filter(pc.equal(table["episode_id"].cast("string"), ep))
+            if rows.num_rows == 0:
+                raise ValueError(f"{lpath}: no labels for episode {ep}")
+            info = infos[ep]
+            out[split].append(
+                load_episode_series(
+                    layout.processed_dir,
+                    encoder_id,
+                    ep,
+                    list(cfg["task"]["cameras"]),
+                    rows,
+                    float(info["camera_rate_hz"]),
+                    str(info.get("configuration", "")),
+                )  # fmt: skip
+            )
+    return out["train"], out["val"]
+
+
+def train_high_level_from_dataset(
+    cfg: Mapping[str, Any], encoder_id: str | None = None, run_dir: str | Path | None = None
+) -> HighLevelResult:
+    """The real-data run: the labelled dataset's parent episodes and cached embeddings, split by parent
+    episode, one variant as `cfg["high"]` selects (`bihil.policy.high_level.variant_overrides`)."""
+    train, val = load_dataset_episodes(cfg, encoder_id)
+    return train_high_level(cfg, train, val, run_dir=run_dir)
