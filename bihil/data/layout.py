@@ -18,6 +18,11 @@ ARMS_UNIMANUAL = ("leader", "follower")
 JOINT_QUANTITIES = ("position", "velocity", "effort")
 
 # episodes.parquet: the recording's metadata keys (contracts.md) plus these three.
+EPISODE_METADATA_KEYS = (
+    "episode_id", "task", "configuration", "seed", "joint_rate_hz", "camera_rate_hz", "cameras", "arms",
+    "joint_names", "duration_s", "n_joint_samples", "n_frames", "subtasks_completed", "success", "profile",
+    "software_version", "image_width", "image_height",
+)  # fmt: skip
 EPISODE_ID = "episode_id"
 SOURCE_FILE = "source_file"
 SOURCE_SHA256 = "source_sha256"

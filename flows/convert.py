@@ -1,0 +1,115 @@
+"""The convert stage as a Prefect flow: MCAP recordings of a task -> its Parquet dataset.
+
+    .venv/bin/python flows/convert.py task=balls [hydra overrides...]
+
+Tasks are thin: the work is in `bihil.data.convert`. Episodes are mapped over the task runner the config
+names (`runner.kind`); a bad recording is reported by name and the others still convert."""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+from prefect import flow, task, unmapped
+from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
+
+
+@task(name="plan-conversion")
+def plan_task(cfg: dict[str, Any]) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    from bihil.data.convert import convert_config, plan_conversion
+    from bihil.data.layout import DatasetLayout
+
+    return asdict(plan_conversion(DatasetLayout.from_config(cfg), convert_config(cfg["convert"])))
+
+
+@task(name="convert-episode")
+def convert_episode_task(cfg: dict[str, Any], mcap_path: str) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    from bihil.data.convert import convert_config, try_convert_episode
+    from bihil.data.layout import DatasetLayout
+
+    return asdict(
+        try_convert_episode(mcap_path, DatasetLayout.from_config(cfg), convert_config(cfg["convert"]))
+    )
+
+
+@task(name="write-episode-table")
+def finish_task(cfg: dict[str, Any], plan: dict[str, Any], results: list[dict[str, Any]]) -> dict[str, Any]:
+    from bihil.data.convert import ConvertPlan, EpisodeResult, convert_config, finish_conversion
+    from bihil.data.layout import DatasetLayout
+
+    report = finish_conversion(
+        DatasetLayout.from_config(cfg),
+        convert_config(cfg["convert"]),
+        ConvertPlan(**plan),
+        [EpisodeResult(**r) for r in results],
+    )
+    return report.to_dict()
+
+
+@flow(name="bihil/convert")
+def convert_flow(cfg: dict[str, Any]) -> dict[str, Any]:
+    plan = plan_task(cfg)
+    results = (
+        convert_episode_task.map(cfg=unmapped(cfg), mcap_path=plan["todo"]).result() if plan["todo"] else []
+    )
+    report = finish_task(cfg, plan, results)
+    _summary(report)
+    return report
+
+
+def _summary(report: dict[str, Any]) -> None:
+    from prefect import get_run_logger
+
+    logger = get_run_logger()
+    mb = report["source_bytes"] / 1e6
+    logger.info(
+        "converted %d, unchanged %d, failed %d, pruned %d episodes; %.1f MB, %d frames in %.2f s -> %s",
+        len(report["converted"]),
+        len(report["unchanged"]),
+        len(report["failed"]),
+        len(report["pruned"]),
+        mb,
+        report["frames"],
+        report["seconds"],
+        report["episodes_path"],
+    )
+    for name, error in report["failed"].items():
+        logger.error("%s: %s", name, error)
+
+
+def task_runner(cfg: dict[str, Any]) -> TaskRunner:
+    """The runner `cfg.runner` names (`dask` needs prefect-dask; empty address: a local cluster)."""
+    kind, workers = cfg["runner"]["kind"], int(cfg["runner"]["max_workers"])
+    if kind == "process":
+        return ProcessPoolTaskRunner(max_workers=workers)
+    if kind == "thread":
+        return ThreadPoolTaskRunner(max_workers=workers)
+    if kind == "sequential":
+        return ThreadPoolTaskRunner(max_workers=1)
+    if kind == "dask":
+        from prefect_dask import DaskTaskRunner
+
+        address = cfg["runner"]["dask_address"]
+        return DaskTaskRunner(address=address) if address else DaskTaskRunner()
+    raise ValueError(f"runner.kind {kind!r}: expected process | thread | sequential | dask")
+
+
+def run(cfg: dict[str, Any]) -> dict[str, Any]:
+    return convert_flow.with_options(task_runner=task_runner(cfg))(cfg)
+
+
+if __name__ == "__main__":
+    from bihil.config import compose_config, to_dict
+
+    report = run(to_dict(compose_config(sys.argv[1:])))
+    print(
+        f"converted {len(report['converted'])}, unchanged {len(report['unchanged'])}, "
+        f"failed {len(report['failed'])} -> {report['episodes_path']}"
+    )
+    for name, error in report["failed"].items():
+        print(f"FAILED {name}: {error}", file=sys.stderr)
+    sys.exit(1 if report["failed"] else 0)
