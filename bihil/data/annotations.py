@@ -317,10 +317,14 @@ def validate_episode(
     def bad(seg: RawSegment, msg: str) -> None:
         problems.append(Problem(seg.file, seg.line, f"episode {episode_id}: {msg}"))
 
-    rows: list[tuple[RawSegment, float, float, int]] = []
+    # Checks that follow from an earlier problem (the gap a reversed segment leaves, the subtask a
+    # misspelling hides) are skipped, so each mistake is reported once.
+    rows: list[tuple[RawSegment, float, float, int | None]] = []
+    untimed = unknown = False
     for seg in segs:
         index = vocab.lookup(seg.instruction)
         if index is None:
+            unknown = True
             hint = vocab.suggest(seg.instruction)
             bad(
                 seg,
@@ -338,23 +342,27 @@ def validate_episode(
         if end > duration + range_tol:
             bad(seg, f"out-of-range end {end:.3f} s: past the episode's end at {duration:.3f} s")
             timed = False
-        if index is not None and timed:
+        if timed:
             rows.append((seg, max(start, 0.0), min(end, duration), index))
+        untimed |= not timed
     rows.sort(key=lambda r: r[1])
-    for (a, _, a_end, _), (b, b_start, _, _) in zip(rows, rows[1:], strict=False):
-        if b_start - a_end > tol:
-            bad(b, f"gap of {b_start - a_end:.3f} s after the segment on {_where(a)} (tolerance {tol} s)")
-        elif a_end - b_start > tol:
-            bad(b, f"overlaps the segment on {_where(a)} by {a_end - b_start:.3f} s (tolerance {tol} s)")
-    if rows:
-        edge = float(cfg["max_edge_gap_s"])
-        if rows[0][1] > edge:
-            bad(rows[0][0], f"first segment starts at {rows[0][1]:.3f} s: more than {edge} s unannotated")
-        if duration - rows[-1][2] > edge:
-            bad(rows[-1][0], f"last segment ends {duration - rows[-1][2]:.3f} s before the episode's end")
+    if not untimed:
+        for (a, _, a_end, _), (b, b_start, _, _) in zip(rows, rows[1:], strict=False):
+            if b_start - a_end > tol:
+                bad(b, f"gap of {b_start - a_end:.3f} s after the segment on {_where(a)} (tolerance {tol} s)")
+            elif a_end - b_start > tol:
+                bad(b, f"overlaps the segment on {_where(a)} by {a_end - b_start:.3f} s (tolerance {tol} s)")
+        if rows:
+            edge = float(cfg["max_edge_gap_s"])
+            if rows[0][1] > edge:
+                bad(rows[0][0], f"first segment starts at {rows[0][1]:.3f} s: more than {edge} s unannotated")
+            if duration - rows[-1][2] > edge:
+                bad(rows[-1][0], f"last segment ends {duration - rows[-1][2]:.3f} s before the episode's end")
     # The subtask sequence: the vocabulary in order (or a prefix of it).
     seen: dict[int, RawSegment] = {}
     for seg, _, _, index in rows:
+        if index is None:
+            continue
         if index in seen:
             bad(seg, f"subtask {vocab.instructions[index]!r} annotated twice (also {_where(seen[index])})")
         elif seen and index < max(seen):
@@ -364,22 +372,17 @@ def validate_episode(
                 f"{vocab.instructions[max(seen)]!r} (#{max(seen) + 1}): out of the task's order",
             )
         seen.setdefault(index, seg)
-    if rows:
+    if seen and not unknown and not untimed:
         upto = len(vocab.instructions) if cfg["require_all_subtasks"] else max(seen) + 1
-        first = segs[0]
         for index in range(upto):
             if index not in seen:
-                problems.append(
-                    Problem(
-                        first.file,
-                        None,
-                        f"episode {episode_id}: missing subtask {vocab.instructions[index]!r} (#{index + 1})",
-                    )
-                )
+                msg = f"episode {episode_id}: missing subtask {vocab.instructions[index]!r} (#{index + 1})"
+                problems.append(Problem(segs[0].file, None, msg))
     if problems:
         return [], problems
     out = []
     for i, (seg, start, end, index) in enumerate(rows):
+        assert index is not None
         out.append(
             {
                 "episode_id": episode_id,

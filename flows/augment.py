@@ -1,0 +1,56 @@
+"""The augment stage as a Prefect flow: DABI (each demo x N by phase-offset downsampling), then the
+train/validation split by parent episode. A second flow exports the processed dataset to LeRobot v3.
+
+    .venv/bin/python flows/augment.py task=balls [hydra overrides...]
+    .venv/bin/python flows/augment.py --export-lerobot task=balls
+
+Tasks are thin: the work is in `bihil.data.dabi`, `bihil.data.splits`, `bihil.data.lerobot_export`."""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+from prefect import flow, task
+
+
+@task(name="dabi")
+def dabi_task(cfg: dict[str, Any]) -> str:
+    from bihil.data.dabi import build_dabi
+
+    return str(build_dabi(cfg))
+
+
+@task(name="split")
+def split_task(cfg: dict[str, Any]) -> str:
+    from bihil.data.splits import write_splits
+
+    return str(write_splits(cfg))
+
+
+@task(name="export-lerobot")
+def export_lerobot_task(cfg: dict[str, Any]) -> str:
+    from bihil.data.lerobot_export import export_for_config
+
+    return str(export_for_config(cfg))
+
+
+@flow(name="bihil-augment")
+def augment_flow(cfg: dict[str, Any]) -> dict[str, str]:
+    dabi = dabi_task(cfg)
+    splits = split_task(cfg, wait_for=[dabi])
+    return {"dabi": dabi, "splits": splits}
+
+
+@flow(name="bihil-export-lerobot")
+def export_lerobot_flow(cfg: dict[str, Any]) -> str:
+    return export_lerobot_task(cfg)
+
+
+if __name__ == "__main__":
+    from bihil.config import compose_config, to_dict
+
+    args = sys.argv[1:]
+    export = "--export-lerobot" in args
+    cfg = to_dict(compose_config([a for a in args if a != "--export-lerobot"]))
+    print(export_lerobot_flow(cfg) if export else augment_flow(cfg))
