@@ -50,7 +50,8 @@ def finish_task(cfg: dict[str, Any], plan: dict[str, Any], results: list[dict[st
     return report.to_dict()
 
 
-@flow(name="bihil/convert")
+# no "/" in the name: Prefect refuses it in with_options (and deployments)
+@flow(name="bihil-convert")
 def convert_flow(cfg: dict[str, Any]) -> dict[str, Any]:
     plan = plan_task(cfg)
     results = (
