@@ -51,14 +51,16 @@ class CameraConfig:
 class OperatorConfig:
     """The scripted human: a hand holding the leader with a soft joint impedance along a plan."""
 
-    stiffness: list[float] = field(default_factory=lambda: [6.0, 8.0, 6.0, 3.0, 1.5])  # [N m/rad] per joint
-    damping: list[float] = field(default_factory=lambda: [0.4, 0.5, 0.4, 0.2, 0.08])  # [N m s/rad]
+    # Hand impedance per joint: [N m/rad] and [N m s/rad] for the arm, [N/m] and [N s/m] for the gripper.
+    stiffness: list[float] = field(default_factory=lambda: [6.0, 8.0, 6.0, 3.0, 40.0])
+    damping: list[float] = field(default_factory=lambda: [0.4, 0.5, 0.4, 0.2, 2.0])
     speed: float = 1.0  # scales every segment's duration by 1/speed
     speed_jitter: float = 0.15  # relative spread of segment durations, episode to episode
     pause_s: list[float] = field(default_factory=lambda: [0.2, 0.8])  # min/max pause between subtasks
     converge_tol: float = 0.03  # [rad] the hand moves on once the leader is this close to the plan
     converge_timeout_s: float = 3.0  # ... or after this long waiting at a waypoint
-    grip_torque: float = 0.35  # [N m] torque the hand puts on the leader's gripper to close it
+    grip_force: float = 1.5  # [N] the hand's squeeze on the leader's gripper (the follower grips as hard)
+    settle_s: float = 1.0  # the recording runs on this long after the last subtask
 
 
 @dataclass
