@@ -53,7 +53,7 @@ def log_embed_task(cfg: dict[str, Any], frames: dict[str, Any], instructions: di
         return run.info.run_id
 
 
-@flow(name="bihil/embed")
+@flow(name="bihil-embed")  # Prefect refuses "/" in flow names
 def embed_flow(cfg: dict[str, Any]) -> dict[str, Any]:
     frames = embed_frames_task(cfg)
     instructions = embed_instructions_task(cfg)
