@@ -67,7 +67,6 @@ class ExportConfig:
     """LeRobot dataset v3 export (`bihil/data/lerobot_export.py`)."""
 
     out_dir: str = ""  # empty: data/processed/<task>/lerobot
-    repo_id: str = ""  # empty: bihil/<task>
     robot_type: str = "bihil_sim"
     video_codec: str = (
         "libx264"  # h264 decodes everywhere (LeRobot's torchcodec/pyav); av1 is LeRobot's default
