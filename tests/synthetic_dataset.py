@@ -3,7 +3,8 @@ conversion test without the simulator.
 
 Joint values encode their sample: `<arm>_position[:, 0]` is the sample index (plus ARM_CODE[arm]), so a
 test reads which 1 kHz sample a DABI row took from its values. Frames are flat colours whose brightness
-encodes the frame index, so a decoded video frame says which frame it is."""
+encodes the frame index, so a decoded video frame says which frame it is (`textured` adds noise so the
+JPEGs are about as large as a rendered scene's, for benchmarks)."""
 
 from __future__ import annotations
 
@@ -50,6 +51,7 @@ def write_synthetic_dataset(
     task: str = "balls",
     seed: int = 0,
     write_csv: bool = True,
+    textured: bool = False,
 ) -> Synthetic:
     rng = np.random.default_rng(seed)
     processed_dir.mkdir(parents=True, exist_ok=True)
@@ -62,8 +64,11 @@ def write_synthetic_dataset(
     f_ns = (np.arange(n_frames) * (1e9 / camera_rate_hz)).astype(np.int64)
     w, h = size
     jpegs = {}
+    texture = rng.integers(0, 48, (h, w, 3), dtype=np.uint8) if textured else None
     for i in range(n_frames):
         img = np.full((h, w, 3), frame_brightness(i), np.uint8)
+        if texture is not None:  # a JPEG about as large as a rendered scene's (benchmarks)
+            img = img + np.roll(texture, i, axis=1)
         jpegs[i] = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
     rows, ids = [], []
     out = Synthetic(processed_dir, raw_dir, [], duration_s, joint_rate_hz, camera_rate_hz, list(cameras))
