@@ -165,7 +165,7 @@ def test_interrupted_write_leaves_no_file_under_the_final_name(tmp_path: Path, m
     path = tmp_path / "balls_000.mcap"
     calls = []
 
-    def dying_compress(data: bytes, compression: str) -> bytes:
+    def dying_compress(data: bytes, *args) -> bytes:
         calls.append(1)
         if len(calls) == 2:
             raise KeyboardInterrupt  # a kill mid-file (BaseException, not Exception)

@@ -321,13 +321,15 @@ def read_episode_mcap(path: str | Path, *, data: bytes | None = None) -> Episode
     camera_jpeg: dict[str, list[bytes]] = {}
     for cam in cameras:
         topic = camera_topic(cam)
-        t, ends, joined = _joined(walk.messages[by_topic[topic].id])
-        starts = np.concatenate([[0], ends[:-1]]).tolist()
+        times, bufs, starts, ends = walk.messages[by_topic[topic].id]
+        t = np.asarray(times, dtype=np.int64)
+        order = np.argsort(t, kind="stable").tolist()
         images = []
         msg = CompressedImage()
         try:
-            for i, (s, e) in enumerate(zip(starts, ends.tolist(), strict=True)):
-                msg.ParseFromString(joined[s:e])
+            # parsed straight from the chunk buffers: joining ~40 MB of JPEGs first would double the copying
+            for i, k in enumerate(order):
+                msg.ParseFromString(memoryview(bufs[k])[starts[k] : ends[k]])
                 if msg.format != IMAGE_FORMAT:
                     raise RecordingError(
                         path, f"{topic}: message {i} has format {msg.format!r}, expected {IMAGE_FORMAT!r}"
@@ -335,7 +337,7 @@ def read_episode_mcap(path: str | Path, *, data: bytes | None = None) -> Episode
                 images.append(msg.data)
         except DecodeError as e:
             raise RecordingError(path, f"{topic}: cannot decode foxglove.CompressedImage: {e}") from e
-        camera_t[cam], camera_jpeg[cam] = t, images
+        camera_t[cam], camera_jpeg[cam] = t[order], images
 
     assert joint_t is not None
     return EpisodeRecording(

@@ -56,6 +56,8 @@ PROFILE = ""  # no ROS profile: plain protobuf channels
 LIBRARY = "bihil"
 DEFAULT_CHUNK_SIZE = 4 * 1024 * 1024  # bytes of records per chunk before compression
 COMPRESSIONS = ("zstd", "lz4", "none")
+# zstd level 1: measured ~2.5x faster than the default 3 on recordings (joints + JPEG), same ratio (~2)
+ZSTD_LEVEL = 1
 
 # Message record: opcode u8, length u64, channel u16, sequence u32, log_time u64, publish_time u64.
 _MSG_HEADER = np.dtype(
@@ -168,11 +170,11 @@ def _image_records(channel_id: int, camera: str, t_ns: np.ndarray, jpegs: list[b
     return _ChannelRecords(channel_id, buf, data_sizes + hs, t_ns)
 
 
-def _compress(data: bytes, compression: str) -> bytes:
+def _compress(data: bytes, compression: str, level: int = ZSTD_LEVEL) -> bytes:
     if compression == "zstd":
         import zstandard
 
-        return zstandard.ZstdCompressor().compress(data)
+        return zstandard.ZstdCompressor(level=level).compress(data)
     if compression == "lz4":
         import lz4.frame
 
@@ -209,6 +211,7 @@ def write_episode_mcap(
     *,
     compression: str = "zstd",
     chunk_size: int = DEFAULT_CHUNK_SIZE,
+    zstd_level: int = ZSTD_LEVEL,
 ) -> int:
     """Write `rec` to `path` (atomically: a temporary sibling renamed when complete). Returns its size."""
     if compression not in COMPRESSIONS:
@@ -278,6 +281,7 @@ def write_episode_mcap(
                     ch_sorted[start:end],
                     cum[start:end] - sizes_sorted[start:end] - base,
                     compression,
+                    zstd_level,
                 )
             )
             start = end
@@ -328,11 +332,17 @@ def write_episode_mcap(
 
 
 def _write_chunk(
-    out: _Out, pieces: list[bytes], t_ns: np.ndarray, ch: np.ndarray, offsets: np.ndarray, compression: str
+    out: _Out,
+    pieces: list[bytes],
+    t_ns: np.ndarray,
+    ch: np.ndarray,
+    offsets: np.ndarray,
+    compression: str,
+    zstd_level: int,
 ) -> ChunkIndex:
     """A chunk record and its message index records; returns the chunk's index entry."""
     data = b"".join(pieces)
-    packed = _compress(data, compression)
+    packed = _compress(data, compression, zstd_level)
     comp = b"" if compression == "none" else compression.encode()
     t0, t1 = int(t_ns.min()), int(t_ns.max())
     head = struct.pack("<QQQI", t0, t1, len(data), zlib.crc32(data)) + struct.pack("<I", len(comp)) + comp
