@@ -171,6 +171,11 @@ def test_prefix_of_subtasks_is_accepted_when_not_all_are_required(dataset, tmp_p
     acfg = {**cfg["data"]["annotate"], "require_every_episode": False, "require_all_subtasks": False}
     table = import_annotations([path], cfg["task"]["subtasks"], read_episodes(layout.episodes_path), acfg)
     assert table["subtask_index"].to_pylist() == [0, 1, 2, 3, 4]
+    # an episode the recording marks unsuccessful needs only a prefix, even when all are required
+    episodes = read_episodes(layout.episodes_path)
+    episodes[syn.episodes[0]]["success"] = False
+    acfg = {**cfg["data"]["annotate"], "require_every_episode": False}
+    assert import_annotations([path], cfg["task"]["subtasks"], episodes, acfg).num_rows == 5
 
 
 def test_unknown_episode_gets_a_suggestion_and_headers_must_name_the_unit(dataset, tmp_path):

@@ -129,3 +129,32 @@ def test_export_flow(prefect_harness, make_cfg):
     import_for_config(cfg)
     out = load_flow("augment").export_lerobot_flow(cfg)
     assert check_lerobot_v3(out) == []
+
+
+def test_annotate_augment_export_run_on_the_converters_output(make_cfg):
+    """The stages after conversion on what `bihil.data.convert` writes from recorder MCAPs."""
+    from bihil.data.annotations import write_csv
+    from bihil.data.convert import convert_dataset
+    from bihil.data.dabi import build_dabi, read_dabi
+    from bihil.record.synthetic import synthetic_recording
+    from bihil.record.writer import write_episode_mcap
+
+    cfg = make_cfg()
+    layout = DatasetLayout.from_config(cfg)
+    subtasks = cfg["task"]["subtasks"]
+    duration = 1.2
+    for i in range(2):
+        ep = f"balls_{i:03d}"
+        write_episode_mcap(layout.mcap_path(ep), synthetic_recording(ep, duration_s=duration, seed=i))
+        bounds = np.linspace(0.0, duration, len(subtasks) + 1)
+        write_csv(layout.annotations_csv_path(ep), ep,
+                  [(bounds[k], bounds[k + 1], s["instruction"]) for k, s in enumerate(subtasks)])  # fmt: skip
+    convert_dataset(cfg)
+    import_for_config(cfg)
+    build_dabi(cfg)
+    table = read_dabi(layout)
+    assert len(set(table["copy_id"].to_pylist())) == 20 and table.num_rows == 20 * round(duration * 100)
+    root = export_for_config(cfg)
+    assert check_lerobot_v3(root) == []
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["features"]["observation.state"]["names"][0].startswith("follower.")

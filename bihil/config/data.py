@@ -21,8 +21,8 @@ class AnnotateConfig:
     # Unannotated time allowed before the first and after the last segment (labelled as the first subtask
     # at SPR 0 / the last at SPR 1).
     max_edge_gap_s: float = 2.0
-    # Every episode must carry every subtask of the task's vocabulary, in order; false: a prefix is enough
-    # (an unsuccessful demo).
+    # Every episode must carry every subtask of the task's vocabulary, in order; false: a prefix is enough.
+    # An episode that episodes.parquet marks `success: false` always needs only a prefix (it ended early).
     require_all_subtasks: bool = True
     # Every episode of episodes.parquet must be annotated.
     require_every_episode: bool = True

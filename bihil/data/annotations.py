@@ -373,7 +373,9 @@ def validate_episode(
             )
         seen.setdefault(index, seg)
     if seen and not unknown and not untimed:
-        upto = len(vocab.instructions) if cfg["require_all_subtasks"] else max(seen) + 1
+        # A demo the recording marks unsuccessful ends early: its annotation covers a prefix of the task.
+        complete = cfg["require_all_subtasks"] and episode.get("success", True) is not False
+        upto = len(vocab.instructions) if complete else max(seen) + 1
         for index in range(upto):
             if index not in seen:
                 msg = f"episode {episode_id}: missing subtask {vocab.instructions[index]!r} (#{index + 1})"

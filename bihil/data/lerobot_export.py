@@ -75,8 +75,16 @@ def _arms(info: dict[str, Any], role: str) -> list[str]:
     return arms
 
 
-def _state_names(arms: list[str], joint_names: list[str]) -> list[str]:
-    return [f"{arm}.{j}.{_QUANTITY_SUFFIX[q]}" for arm in arms for q in JOINT_QUANTITIES for j in joint_names]
+def _state_names(arms: list[str], joint_names: Any, joints: pa.Table) -> list[str]:
+    """`<arm>.<joint>.pos|vel|effort`; joint names per arm (a dict, as the recorder writes them) or shared
+    (a list), else `joint<i>` from the column width."""
+    out = []
+    for arm in arms:
+        names = joint_names.get(arm) if isinstance(joint_names, dict) else joint_names
+        width = joints[joint_column(arm, "position")].type.list_size
+        names = list(names) if names and len(names) == width else [f"joint{i}" for i in range(width)]
+        out += [f"{arm}.{j}.{_QUANTITY_SUFFIX[q]}" for q in JOINT_QUANTITIES for j in names]
+    return out
 
 
 def _stack(joints: pa.Table, arms: list[str], idx: np.ndarray) -> np.ndarray:
@@ -162,7 +170,7 @@ def export_lerobot(cfg: dict[str, Any], out_dir: Path) -> Path:
     segments = read_segments(layout.annotations_path)
     first = next(iter(episodes.values()))
     cameras, fps = list(first["cameras"]), float(first["camera_rate_hz"])
-    joint_names = list(first.get("joint_names") or [])
+    joint_names = first.get("joint_names")
     followers, leaders = _arms(first, "follower"), _arms(first, "leader")
     w, h = int(first["image_width"]), int(first["image_height"])
     if w % 2 or h % 2:
@@ -280,8 +288,8 @@ def export_lerobot(cfg: dict[str, Any], out_dir: Path) -> Path:
             return {"dtype": dtype, "shape": shape, "names": names, "fps": fps}
 
         features: dict[str, Any] = {
-            "observation.state": feat("float32", [vlen], _state_names(followers, joint_names)),
-            "action": feat("float32", [action.shape[1]], _state_names(leaders, joint_names)),
+            "observation.state": feat("float32", [vlen], _state_names(followers, joint_names, joints)),
+            "action": feat("float32", [action.shape[1]], _state_names(leaders, joint_names, joints)),
         }
         for cam in cameras:
             vpath = tmp / VIDEO_PATH.format(video_key=video_key(cam), chunk_index=0, file_index=0)
