@@ -195,9 +195,15 @@ def build_seeded_clip(seeded_cfg: dict[str, Any], dest: Path) -> Path:
         torch.manual_seed(seed)
         model = CLIPVisionModelWithProjection(config).eval()
     # Resize the whole frame to the square input: no centre crop, so nothing at the sides is lost.
-    processor = CLIPImageProcessor(
-        size={"height": side, "width": side}, crop_size={"height": side, "width": side}, do_center_crop=False
-    )
+    from transformers.utils import logging as hf_logging
+
+    level = hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()  # its "no torchvision, using the PIL backend" notice: we only save it
+    try:
+        square = {"height": side, "width": side}
+        processor = CLIPImageProcessor(size=square, crop_size=square, do_center_crop=False)
+    finally:
+        hf_logging.set_verbosity(level)
     tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
