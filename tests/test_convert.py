@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
@@ -83,7 +84,7 @@ def test_tables_follow_the_contract(cfg, layout):
     assert pf.metadata.num_rows == 60 and pf.metadata.num_row_groups == math.ceil(60 / 8)  # small row groups
     frames = pf.read()
     for cam in ("top", "gripper"):
-        sub = frames.filter(pa.compute.equal(frames["camera"], cam))
+        sub = frames.filter(pc.equal(frames["camera"], cam))
         assert sub["frame_index"].to_pylist() == list(range(30))
         assert np.array_equal(sub["t_ns"].to_numpy(), rec.camera_t_ns[cam])
         assert sub["jpeg"].to_pylist() == rec.camera_jpeg[cam]

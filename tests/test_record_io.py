@@ -151,6 +151,13 @@ def test_file_opens_with_the_mcap_library(tmp_path: Path):
     with open(path, "rb") as f:
         file_order = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
     assert file_order == sorted(file_order)
+    with open(path, "rb") as f:  # the indexed path (summary, chunk indexes, seeking), time-windowed
+        window = list(
+            make_reader(f).iter_messages(
+                topics=["/camera/top/compressed"], starting_at=100_000_000, ending_before=200_000_000
+            )
+        )
+    assert [m.log_time for _, _, m in window] == [int(t) for t in rec.camera_t_ns["top"][10:20]]
     leader = first["/leader/joint_states"]
     assert [j.name for j in leader.joints] == NAMES
     assert [j.position for j in leader.joints] == rec.joints["leader"]["position"][0].tolist()

@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from bihil.atomic import atomic_path
@@ -420,10 +419,3 @@ def convert_dataset(cfg: dict[str, Any]) -> ConvertReport:
     plan = plan_conversion(layout, ccfg)
     results = [try_convert_episode(f, layout, ccfg) for f in plan.todo]
     return finish_conversion(layout, ccfg, plan, results)
-
-
-def frames_of_camera(path: str | Path, camera: str) -> pa.Table:
-    """All frames of one camera, by frame index (a convenience for the later stages and tests)."""
-    table = pq.read_table(path)
-    sub = table.filter(pc.equal(table[CAMERA], camera))
-    return sub.sort_by(FRAME_INDEX)
