@@ -12,10 +12,8 @@ each completed subtask, once a tick has passed after it, with the running memory
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -116,13 +114,14 @@ def label_memory(
 ) -> list[int]:
     """Keyframes the running memory would hold as input at the tick whose current frame is s.
 
-    A subtask end e is seen as the grid frame g nearest it; the memory takes g in at the tick after g was
-    the current frame (K_t holds frames before t), so g enters when g + stride <= s."""
+    A subtask end e is seen as the grid frame g nearest it (the one `keyframe_targets` marks when the
+    label radius is half a tick); the memory takes g in at the tick after g was the current frame (K_t
+    holds frames before t), so g enters when g + stride <= s."""
     phase = s % stride
     mem: set[int] = set()
     latest = s - stride  # the newest frame the memory can hold
     for e in ends:
-        g = phase + int(round((e - phase) / stride)) * stride
+        g = phase + int(np.floor((e - phase) / stride + 0.5)) * stride  # ties up, as keyframe_targets
         if noise.jitter_ticks:
             g += int(rng.integers(-noise.jitter_ticks, noise.jitter_ticks + 1)) * stride
         delay = int(rng.integers(0, noise.max_delay_ticks + 1)) if noise.max_delay_ticks else 0
@@ -269,21 +268,3 @@ def synthetic_episodes(n_episodes: int, spec: SyntheticSpec | None = None) -> li
             )
         )
     return episodes
-
-
-# --- real recordings: labels + embedding cache of the processed dataset ---
-
-
-def load_splits(processed_task_dir: str | Path) -> dict[str, list[str]]:
-    """Parent episodes per split from `dabi/splits.json` (written by `bihil.data.splits`)."""
-    path = Path(processed_task_dir) / "dabi" / "splits.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no train/val split; run the DABI stage first")
-    try:
-        splits = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
-    for key in ("train", "val"):
-        if key not in splits or not isinstance(splits[key], list):
-            raise ValueError(f"{path}: missing the list of {key!r} parent episodes")
-    return splits

@@ -300,8 +300,9 @@ class HighLevelStepper:
 
 class HighLevelExport(nn.Module):
     """The policy with positional tensor inputs and one tensor output, for the MLflow (pt2) model:
-    `forward(window[, memory, memory_mask])` -> (B, n_subtasks [+ 1 SPR] [+ N keyframe logits]), the
-    columns in that order (`output_layout()` names them)."""
+    `forward(window)` -> (B, n_subtasks [+ 1 SPR]) for variants without keyframes; the memory variants
+    (`export_module` picks) take `forward(window, memory, memory_mask)` and add N keyframe logits. Columns
+    in that order (`output_layout()` names them)."""
 
     def __init__(self, policy: HighLevelPolicy):
         super().__init__()
@@ -317,14 +318,17 @@ class HighLevelExport(nn.Module):
             layout["kf_logits"] = (col, col + self.policy.window)
         return layout
 
-    def forward(self, window: torch.Tensor, *memory: torch.Tensor) -> torch.Tensor:
-        out = self.policy(window, *memory) if memory else self.policy(window)
+    @staticmethod
+    def _flat(out: dict[str, torch.Tensor]) -> torch.Tensor:
         parts = [out["cmd_logits"]]
         if "spr" in out:
             parts.append(out["spr"][:, None])
         if "kf_logits" in out:
             parts.append(out["kf_logits"])
         return torch.cat(parts, dim=1)
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        return self._flat(self.policy(window))
 
     def example_inputs(self, batch: int = 2) -> tuple[torch.Tensor, ...]:
         p = self.policy
@@ -336,3 +340,16 @@ class HighLevelExport(nn.Module):
         mask = torch.zeros(batch, p.k_max, dtype=torch.bool, device=device)
         mask[:, 0] = True
         return window, memory, mask
+
+
+class HighLevelExportWithMemory(HighLevelExport):
+    # torch.export binds inputs by signature, so the memory variant gets its own explicit one.
+    def forward(self, window: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        return self._flat(self.policy(window, memory, memory_mask))
+
+
+def export_module(policy: HighLevelPolicy) -> HighLevelExport:
+    """The export wrapper whose inputs match the variant (window only, or window + memory)."""
+    if policy.use_keyframes and policy.k_max > 0:
+        return HighLevelExportWithMemory(policy)
+    return HighLevelExport(policy)

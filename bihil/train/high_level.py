@@ -19,13 +19,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from bihil.data.high_level_dataset import EpisodeSeries, HighLevelWindowDataset, load_splits
+from bihil.data.high_level_dataset import EpisodeSeries, HighLevelWindowDataset
 from bihil.eval.high_level_rollout import plot_rollout, rollout_episodes, rollout_metrics
 from bihil.paths import resolve
 from bihil.policy.high_level import (
-    HighLevelExport,
     HighLevelPolicy,
     LossWeights,
+    export_module,
     high_level_loss,
     variant_name,
 )
@@ -133,7 +133,7 @@ def train_high_level(
             cfg["train"],
             run_dir,
             val_fn=make_val_fn(high, val_episodes),
-            export=lambda m: (HighLevelExport(m), HighLevelExport(m).example_inputs()),
+            export=lambda m: (export_module(m), export_module(m).example_inputs()),
             model_name=f"high_{variant}",
             extra_state=lambda: {"kf_pos_weight": pos_weight, "subtask_names": names},
         )
@@ -183,17 +183,12 @@ def train_high_level(
 
 
 def image_encoder_id(cfg: Mapping[str, Any]) -> str:
-    """`high.encoder_id`, or the embed section's image encoder."""
+    """`high.encoder_id`, or the id of the embed section's image encoder."""
     if cfg["high"].get("encoder_id"):
         return str(cfg["high"]["encoder_id"])
-    embed = cfg.get("embed", {})
-    for key in ("image_encoder_id", "image_encoder", "encoder_id"):
-        if isinstance(embed.get(key), str) and embed[key]:
-            return embed[key]
-    raise ValueError(
-        "high_level: no image encoder to read embeddings of: set high.encoder_id (or the embed section's "
-        "image encoder)"
-    )
+    from bihil.embed.encoders import image_encoder_id as embed_image_encoder_id
+
+    return embed_image_encoder_id(cfg["embed"])
 
 
 def load_episode_series(
@@ -202,45 +197,45 @@ def load_episode_series(
     episode_id: str,
     cameras: Sequence[str],
     labels: Any,
-    frame_rate_hz: float,
+    camera_rate_hz: float,
     configuration: str = "",
 ) -> EpisodeSeries:
-    """One recorded episode: cached frame embeddings of `cameras` (config order) aligned with its labels.
+    """One recorded episode: cached frame embeddings of `cameras` (config order) with its labels.
 
-    `labels` holds the episode's rows of `labels.parquet` (a pyarrow table with `step`, `subtask_index`,
-    `spr`); a step is a frame index at the camera rate. Frames up to the first one that lacks an embedding
-    of some camera are kept."""
+    `labels` holds the episode's rows of `labels.parquet` (`step`, `subtask_index`, `spr`; a step is a frame
+    index at the camera rate). The frames kept are those every camera has an embedding of; they must be
+    every k-th frame from 0 (`embed.frame_stride` = k), and the series then runs at camera_rate / k."""
     from bihil.embed.cache import load_frame_embeddings
 
     where = f"{processed_task_dir}: episode {episode_id}"
     emb = load_frame_embeddings(processed_task_dir, encoder_id, episode_id)
     missing = [c for c in cameras if c not in emb]
     if missing:
-        raise ValueError(f"{where}: no {encoder_id} embeddings for cameras {missing} (have {sorted(emb)})")
+        raise ValueError(f"{where}: no {encoder_id} embeddings of cameras {missing} (has {sorted(emb)})")
     step = labels["step"].to_numpy().astype(np.int64)
     order = np.argsort(step)
-    if len(step) == 0 or step[order][0] != 0 or np.any(np.diff(step[order]) != 1):
+    step = step[order]
+    if len(step) == 0 or step[0] != 0 or np.any(np.diff(step) != 1):
         raise ValueError(f"{where}: label steps must run 0..n-1 without gaps")
-    n = len(step)
-    rows = []  # per camera: the embedding row of each frame 0..n-1 (-1: none)
+    common = set(step.tolist())
+    for cam in cameras:
+        common &= set(np.asarray(emb[cam][0]).tolist())
+    frames = np.array(sorted(common), dtype=np.int64)
+    if len(frames) < 2 or frames[0] != 0:
+        raise ValueError(f"{where}: frame 0 and a second frame need {encoder_id} embeddings of every camera")
+    k = int(frames[1] - frames[0])
+    if np.any(np.diff(frames) != k):
+        raise ValueError(f"{where}: embedded frames are not every {k}-th frame (gaps in the cache?)")
+    per_cam = []
     for cam in cameras:
         idx, e = emb[cam]
-        idx = np.asarray(idx, dtype=np.int64)
-        row = np.full(n, -1, dtype=np.int64)
-        ok = (idx >= 0) & (idx < n)
-        row[idx[ok]] = np.flatnonzero(ok)
-        if np.any(row < 0):
-            n = min(n, int(np.argmax(row < 0)))
-        rows.append((row, e))
-    if n == 0:
-        raise ValueError(f"{where}: frame 0 lacks a {encoder_id} embedding of some camera")
-    embeddings = np.stack([np.asarray(e)[row[:n]] for row, e in rows], axis=1).astype(np.float32)
+        per_cam.append(np.asarray(e)[np.searchsorted(np.asarray(idx), frames)])
     return EpisodeSeries(
         episode_id=episode_id,
-        embeddings=embeddings,
-        subtask=labels["subtask_index"].to_numpy()[order][:n].astype(np.int64),
-        spr=labels["spr"].to_numpy()[order][:n].astype(np.float32),
-        frame_rate_hz=float(frame_rate_hz),
+        embeddings=np.stack(per_cam, axis=1).astype(np.float32),
+        subtask=labels["subtask_index"].to_numpy()[order][frames].astype(np.int64),
+        spr=labels["spr"].to_numpy()[order][frames].astype(np.float32),
+        frame_rate_hz=float(camera_rate_hz) / k,
         configuration=configuration,
     )
 
@@ -255,36 +250,34 @@ def load_dataset_episodes(
     from bihil.data.episodes import read_episodes
     from bihil.data.labels import labels_path
     from bihil.data.layout import DatasetLayout
+    from bihil.data.splits import read_splits, splits_path
 
     layout = DatasetLayout.from_config(cfg)
     encoder_id = encoder_id or image_encoder_id(cfg)
-    splits = load_splits(layout.processed_dir)
+    split = read_splits(layout).get("episodes", {})
+    if not split.get("train") or not split.get("val"):
+        raise ValueError(f"{splits_path(layout)}: needs non-empty 'train' and 'val' parent episodes")
     infos = read_episodes(layout.episodes_path)
     lpath = labels_path(layout)
     if not lpath.is_file():
         raise FileNotFoundError(f"{lpath}: no labels; run the label stage first")
     table = pq.read_table(lpath, columns=["episode_id", "step", "subtask_index", "spr"])
+    ids = table["episode_id"].cast("string")
     out: dict[str, list[EpisodeSeries]] = {}
-    for split in ("train", "val"):
-        out[split] = []
-        for ep in splits[split]:
+    for name in ("train", "val"):
+        out[name] = []
+        for ep in split[name]:
             if ep not in infos:
                 raise ValueError(f"{layout.episodes_path}: split episode {ep} is not in the episode table")
-            rows = table.filter(pc.equal(table["episode_id"].cast("string"), ep))
+            rows = table.filter(pc.equal(ids, ep))
             if rows.num_rows == 0:
                 raise ValueError(f"{lpath}: no labels for episode {ep}")
             info = infos[ep]
-            out[split].append(
-                load_episode_series(
-                    layout.processed_dir,
-                    encoder_id,
-                    ep,
-                    list(cfg["task"]["cameras"]),
-                    rows,
-                    float(info["camera_rate_hz"]),
-                    str(info.get("configuration", "")),
-                )  # fmt: skip
-            )
+            series = load_episode_series(
+                layout.processed_dir, encoder_id, ep, list(cfg["task"]["cameras"]), rows,
+                float(info["camera_rate_hz"]), str(info.get("configuration", "")),
+            )  # fmt: skip
+            out[name].append(series)
     return out["train"], out["val"]
 
 

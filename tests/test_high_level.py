@@ -1,0 +1,376 @@
+"""High-level policy: losses, shapes per ablation, 1 Hz window samples, the stepper, rollout metrics and
+plot, a tiny training run (loss falls, MLflow gets params / metrics / plot / model, resume), and the
+real-data loader over a processed dataset with an embedding cache."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+import torch.nn.functional as F
+
+from bihil.data.high_level_dataset import (
+    EpisodeSeries,
+    HighLevelWindowDataset,
+    SyntheticSpec,
+    keyframe_targets,
+    synthetic_episodes,
+    window_frames,
+)
+from bihil.eval.high_level_rollout import (
+    EpisodeRollout,
+    keyframe_hits,
+    plot_rollout,
+    rollout_episode,
+    rollout_metrics,
+)
+from bihil.policy.high_level import (
+    VARIANTS,
+    HighLevelPolicy,
+    HighLevelStepper,
+    LossWeights,
+    export_module,
+    high_level_loss,
+    variant_overrides,
+    weighted_bce,
+)
+
+SPEC = SyntheticSpec(n_subtasks=6, kinds=3, n_cameras=2, dim=8, frame_rate_hz=5.0, subtask_s=(2.0, 3.0))
+
+
+def _high(make_cfg, *overrides):
+    return make_cfg(*overrides)["high"]
+
+
+def _policy(high, n_subtasks=6, dim=8, cameras=2) -> HighLevelPolicy:
+    torch.manual_seed(0)
+    return HighLevelPolicy.from_config(high, emb_dim=dim, n_cameras=cameras, n_subtasks=n_subtasks)
+
+
+# --- losses ---
+
+
+def test_weighted_bce_weighs_positive_terms_only():
+    logits = torch.tensor([[0.3, -1.2, 2.0], [0.0, 0.5, -0.4]])
+    pos = torch.ones_like(logits)
+    neg = torch.zeros_like(logits)
+    plain_pos = F.binary_cross_entropy_with_logits(logits, pos)
+    assert torch.isclose(weighted_bce(logits, pos, 4.0), 4.0 * plain_pos)
+    assert torch.isclose(weighted_bce(logits, neg, 4.0), F.binary_cross_entropy_with_logits(logits, neg))
+    # A mixed target, against the formula: -[w y log s(x) + (1 - y) log(1 - s(x))], averaged.
+    y = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    s = torch.sigmoid(logits)
+    manual = -(3.0 * y * torch.log(s) + (1 - y) * torch.log(1 - s)).mean()
+    assert torch.isclose(weighted_bce(logits, y, 3.0), manual)
+
+
+def test_total_loss_is_the_weighted_sum_and_absent_heads_add_nothing():
+    torch.manual_seed(1)
+    out = {"cmd_logits": torch.randn(4, 6), "spr": torch.rand(4), "kf_logits": torch.randn(4, 5)}
+    batch = {
+        "subtask": torch.tensor([0, 1, 2, 3]),
+        "spr": torch.rand(4),
+        "kf_target": (torch.rand(4, 5) > 0.7),
+    }
+    w = LossWeights(cmd=0.5, prog=2.0, kf=3.0, kf_pos_weight=5.0)
+    total, parts = high_level_loss(out, batch, w)
+    ce = F.cross_entropy(out["cmd_logits"], batch["subtask"])
+    mae = (out["spr"] - batch["spr"]).abs().mean()
+    bce = weighted_bce(out["kf_logits"], batch["kf_target"].float(), 5.0)
+    assert torch.isclose(total, 0.5 * ce + 2.0 * mae + 3.0 * bce)
+    assert set(parts) == {"loss", "loss_cmd", "loss_prog", "loss_kf"}
+    total_cmd, parts_cmd = high_level_loss({"cmd_logits": out["cmd_logits"]}, batch, w)
+    assert torch.isclose(total_cmd, 0.5 * ce) and set(parts_cmd) == {"loss", "loss_cmd"}
+
+
+# --- model shapes per ablation ---
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_outputs_per_variant(make_cfg, variant):
+    high = _high(make_cfg, *variant_overrides(variant))
+    model = _policy(high).eval()
+    B, N, K = 3, high["window"], high["k_max"]
+    window = torch.randn(B, N, 2, 8)
+    memory, mask = torch.randn(B, K, 2, 8), torch.zeros(B, K, dtype=torch.bool)
+    mask[0, :2] = True
+    out = model(window, memory, mask)
+    expected = (
+        {"cmd_logits"}
+        | ({"spr"} if high["use_spr"] else set())
+        | ({"kf_logits"} if high["use_keyframes"] else set())
+    )
+    assert set(out) == expected
+    assert out["cmd_logits"].shape == (B, 6)
+    if high["use_spr"]:
+        assert out["spr"].shape == (B,) and bool(((out["spr"] >= 0) & (out["spr"] <= 1)).all())
+    if high["use_keyframes"]:
+        assert out["kf_logits"].shape == (B, N)
+        # Padded memory slots are ignored; filled ones are not.
+        other = memory.clone()
+        other[:, 2:] = 100.0
+        assert torch.allclose(model(window, other, mask)["cmd_logits"], out["cmd_logits"], atol=1e-5)
+        other[0, 0] = 100.0
+        assert not torch.allclose(model(window, other, mask)["cmd_logits"][0], out["cmd_logits"][0])
+    else:
+        assert model.k_max == 0  # no memory tokens at all
+    export = export_module(model)
+    flat = export(*export.example_inputs(B))
+    assert flat.shape == (B, max(stop for _, stop in export.output_layout().values()))
+
+
+def test_wrong_window_shape_names_the_expected_one(make_cfg):
+    model = _policy(_high(make_cfg))
+    with pytest.raises(ValueError, match=r"expected \(B, 5, 2, 8\)"):
+        model(torch.zeros(1, 4, 2, 8))
+
+
+# --- samples ---
+
+
+def test_windows_cover_every_phase_and_pad_with_the_phase_start():
+    assert window_frames(2, 5, 10) == [2, 2, 2, 2, 2]
+    assert window_frames(27, 5, 10) == [7, 7, 7, 17, 27]
+    assert window_frames(57, 5, 10) == [17, 27, 37, 47, 57]
+
+
+def test_dataset_items_match_the_episode(make_cfg):
+    high = _high(make_cfg)
+    eps = synthetic_episodes(2, SPEC)
+    data = HighLevelWindowDataset(eps, high, noise=False)
+    assert len(data) == sum(ep.n_frames for ep in eps)  # every frame is the current frame of one sample
+    stride = data.stride
+    assert stride == 5
+    e, s = data.locate(len(data) - 1)
+    assert (e, s) == (1, eps[1].n_frames - 1)
+    item = data[len(data) - 1]
+    frames = window_frames(s, high["window"], stride)
+    assert torch.equal(item["window"], torch.from_numpy(eps[1].embeddings[frames]))
+    assert int(item["subtask"]) == eps[1].subtask[s] and math.isclose(float(item["spr"]), eps[1].spr[s])
+    # Noise-free memory: one keyframe per subtask end before the current tick (the latest K_max).
+    n_ends_before = int((eps[1].subtask_ends + stride / 2 < s - stride + 1).sum())
+    assert int(item["memory_mask"].sum()) == min(n_ends_before, high["k_max"])
+    assert item["memory"].shape == (high["k_max"], 2, 8)
+    # Slot 0 is the most recent keyframe.
+    ends = eps[1].subtask_ends
+    nearest = s % stride + np.floor((ends - s % stride) / stride + 0.5).astype(int) * stride
+    assert torch.equal(
+        item["memory"][0], torch.from_numpy(eps[1].embeddings[nearest[nearest <= s - stride][-1]])
+    )
+    # The BCE weight balances the classes: n_neg / n_pos over all window frames.
+    targets = torch.stack([data[i]["kf_target"] for i in range(len(data))])
+    assert math.isclose(
+        data.kf_pos_weight(), int((targets == 0).sum()) / int((targets == 1).sum()), rel_tol=1e-9
+    )
+
+
+def test_noisy_memory_stays_in_the_past(make_cfg):
+    high = _high(make_cfg, "high.mem_spurious_prob=1.0", "high.mem_jitter_ticks=2")
+    eps = synthetic_episodes(1, SPEC)
+    data = HighLevelWindowDataset(eps, high, noise=True)
+    torch.manual_seed(0)
+    for i in range(0, len(data), 7):
+        _, s = data.locate(i)
+        item = data[i]
+        n = int(item["memory_mask"].sum())
+        assert n <= high["k_max"]
+        for slot in range(n):  # every memory embedding is a frame before the current one, on its grid
+            hits = [f for f in range(s % data.stride, s - data.stride + 1, data.stride)
+                    if torch.equal(item["memory"][slot], torch.from_numpy(eps[0].embeddings[f]))]  # fmt: skip
+            assert hits, (i, slot)
+
+
+def test_bad_episode_data_is_refused_by_name():
+    emb = np.zeros((10, 2, 4), np.float32)
+    with pytest.raises(ValueError, match="ep_x: 10 embedded frames"):
+        EpisodeSeries("ep_x", emb, np.zeros(9, np.int64), np.zeros(10, np.float32), 10.0)
+    emb[3, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="ep_y: non-finite"):
+        EpisodeSeries("ep_y", emb, np.zeros(10, np.int64), np.zeros(10, np.float32), 10.0)
+
+
+# --- stepper, rollout, metrics, plot ---
+
+
+def test_stepper_window_and_memory_follow_the_ticks(make_cfg):
+    high = _high(make_cfg)
+    model = _policy(high)
+    st = HighLevelStepper(model, high, frame_rate_hz=5.0)
+    eps = synthetic_episodes(1, SPEC)
+    outs = [st.step(f, eps[0].embeddings[f]) for f in range(3, 60, 5)]
+    assert outs[0].window_frames == [3] * 5 and outs[6].window_frames == [13, 18, 23, 28, 33]
+    for o in outs:
+        assert all(k < o.frame_index for k in o.memory_in)  # K_t holds frames before t
+        assert len(o.memory_in) <= high["k_max"] and len(o.keyframe_probs) == 5
+    with pytest.raises(ValueError, match="reset"):
+        st.step(3, eps[0].embeddings[3])
+    with pytest.raises(ValueError, match=r"expected \(2, 8\)"):
+        st.step(100, np.zeros((2, 7)))
+
+
+def test_keyframe_hits_and_metrics():
+    assert keyframe_hits([10, 52, 200], [12, 50, 100], tolerance=5) == (2, 2)
+    assert keyframe_hits([], [12], tolerance=5) == (0, 0)
+    r = EpisodeRollout(
+        episode_id="e", phase=0, frame_rate_hz=10.0, n_frames=40, frames=np.array([0, 10, 20, 30]),
+        true_subtask=np.array([0, 0, 1, 1]), pred_subtask=np.array([0, 1, 1, 0]),
+        true_spr=np.array([0.0, 0.5, 0.0, 0.5]), pred_spr=np.array([0.1, 0.5, 0.2, 0.5]),
+        keyframes=[14, 33], memory=[14, 33], subtask_ends=np.array([19]), uses_keyframes=True,
+    )  # fmt: skip
+    m = rollout_metrics([r], kf_tolerance_s=1.0)
+    assert m["cmd_acc"] == 0.5 and m["cmd_acc_first_half"] == 0.5 and m["cmd_acc_second_half"] == 0.5
+    assert math.isclose(m["spr_mae"], 0.075)
+    assert m["kf_recall"] == 1.0 and m["kf_precision"] == 0.5
+
+
+def test_rollout_and_plot(make_cfg, tmp_path):
+    high = _high(make_cfg)
+    ep = synthetic_episodes(1, SPEC)[0]
+    r = rollout_episode(_policy(high), high, ep, phase=2)
+    assert list(r.frames[:3]) == [2, 7, 12] and len(r.pred_subtask) == len(r.frames)
+    path = plot_rollout(r, [f"s{i}" for i in range(6)], tmp_path / "plots" / "e.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="phase 5"):
+        rollout_episode(_policy(high), high, ep, phase=5)
+
+
+# --- training ---
+
+
+@pytest.mark.slow
+def test_tiny_training_lowers_the_loss_tracks_and_resumes(make_cfg, tmp_path, monkeypatch):
+    import mlflow
+
+    import bihil.train.high_level as hl
+
+    cfg = make_cfg("train.progress=false", "train.device=cpu")
+    eps = synthetic_episodes(3, SPEC)
+    names = [f"s{i}" for i in range(6)]
+    # First attempt dies in its second validation (step 40), after the step-20 checkpoint.
+    calls, real_metrics = [], hl.rollout_metrics
+
+    def dying(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed")
+        return real_metrics(*args, **kwargs)
+
+    monkeypatch.setattr(hl, "rollout_metrics", dying)
+    with pytest.raises(KeyboardInterrupt):
+        hl.train_high_level(cfg, eps[:2], eps[2:], subtask_names=names, run_dir=tmp_path / "run")
+    monkeypatch.setattr(hl, "rollout_metrics", real_metrics)
+    # Started again with the same config: it resumes from step 20 in the same MLflow run.
+    res = hl.train_high_level(cfg, eps[:2], eps[2:], subtask_names=names, run_dir=tmp_path / "run")
+    assert res.fit.resumed_from == 20 and res.fit.step == 40
+    client = mlflow.tracking.MlflowClient()
+    history = client.get_metric_history(res.run_id, "train/loss")
+    # One run; the steps after the last checkpoint (25..40) were logged by both attempts.
+    assert sorted({m.step for m in history}) == list(range(5, 41, 5))
+    by_step = {m.step: m.value for m in history}  # the resumed attempt's values (logged last)
+    assert by_step[40] < 0.7 * by_step[5], by_step
+    assert {"cmd_acc", "spr_mae", "kf_recall", "kf_precision"} <= set(res.metrics)
+    assert res.plots and res.plots[0].is_file()
+    run = client.get_run(res.run_id)
+    assert run.data.tags["variant"] == "bihil" and run.data.params["high.lr"] == str(cfg["high"]["lr"])
+    assert float(run.data.params["high.kf_pos_weight_used"]) == pytest.approx(res.kf_pos_weight)
+    expected = {"val/cmd_acc", "val/spr_mae", "val/kf_recall", "final/cmd_acc", "train/loss_kf"}
+    assert expected <= set(run.data.metrics)
+    assert [a.path for a in client.list_artifacts(res.run_id, "rollouts")] == ["rollouts/synthetic_002.png"]
+    loaded = mlflow.pytorch.load_model(res.fit.model_uri)
+    export = export_module(res.model.eval())
+    x = export.example_inputs(2)
+    assert torch.allclose(loaded(*x), export(*x), atol=1e-5)
+
+
+def test_command_only_variant_trains_without_memory(make_cfg, tmp_path):
+    from bihil.train.high_level import train_high_level
+
+    cfg = make_cfg(
+        "train.progress=false", "train.device=cpu", "high.schedule.steps=10", *variant_overrides("wo_kf_spr")
+    )
+    eps = synthetic_episodes(2, SPEC)
+    res = train_high_level(cfg, eps[:1], eps[1:], subtask_names=[f"s{i}" for i in range(6)],
+                           run_dir=tmp_path, track=False, plot=False)  # fmt: skip
+    assert res.variant == "wo_kf_spr" and set(res.metrics) >= {"cmd_acc"}
+    assert "spr_mae" not in res.metrics and "kf_recall" not in res.metrics
+
+
+def test_paper_profile_has_the_papers_constants():
+    from bihil.config import compose_config, to_dict
+
+    high = to_dict(compose_config(["profile=paper"]))["high"]
+    assert (high["window"], high["rate_hz"], high["k_max"], high["lr"]) == (5, 1.0, 8, 1e-4)
+    assert (high["w_cmd"], high["w_prog"], high["w_kf"]) == (1.0, 1.0, 1.0)
+
+
+# --- real-data loader ---
+
+
+class _FakeEncoder:
+    """Stands in for `ImageEncoder` in `embed_episode`: embeds a flat frame as its mean brightness."""
+
+    key = "fake-key"
+    encoder_id = "fake"
+
+    def embed_images(self, images):
+        return np.stack([np.full(4, float(np.mean(img)), np.float32) for img in images])
+
+
+def test_loader_reads_labels_splits_and_the_embedding_cache(make_cfg, tmp_path):
+    from synthetic_dataset import frame_brightness, write_synthetic_dataset
+
+    from bihil.data.labels import write_labels
+    from bihil.data.layout import DatasetLayout
+    from bihil.embed.cache import embed_episode, frame_cache_path
+    from bihil.train.high_level import load_dataset_episodes
+
+    cfg = make_cfg("high.encoder_id=fake")
+    layout = DatasetLayout.from_config(cfg)
+    subtasks = cfg["task"]["subtasks"][:3]
+    syn = write_synthetic_dataset(
+        layout.processed_dir, layout.raw_dir, subtasks, n_episodes=3, duration_s=2.0
+    )
+    rows = [
+        {"episode_id": ep, "segment": i, "subtask_index": i, "instruction": sub["instruction"],
+         "start_s": float(b[i]), "end_s": float(b[i + 1])}
+        for ep, b in syn.boundaries.items() for i, sub in enumerate(subtasks)
+    ]  # fmt: skip
+    pq.write_table(pa.Table.from_pylist(rows), layout.annotations_path)
+    write_labels(cfg)
+    for ep in syn.episodes:
+        embed_episode(
+            layout.frames_path(ep),
+            frame_cache_path(layout.processed_dir, "fake", ep),
+            _FakeEncoder(),
+            stride=2,
+        )
+    (layout.dabi_dir).mkdir(parents=True, exist_ok=True)
+    split = {"train": syn.episodes[:2], "val": syn.episodes[2:]}
+    (layout.dabi_dir / "splits.json").write_text(json.dumps({"by": "parent_episode", "episodes": split}))
+    train, val = load_dataset_episodes(cfg)
+    assert [e.episode_id for e in train] == syn.episodes[:2] and [e.episode_id for e in val] == syn.episodes[
+        2:
+    ]
+    ep = val[0]
+    assert ep.frame_rate_hz == 50.0 and ep.n_frames == 100 and ep.embeddings.shape == (100, 2, 4)
+    assert ep.configuration == "left"
+    # Series frame i is camera frame 2 i: its embedding is that frame's brightness (JPEG-rounded).
+    assert abs(ep.embeddings[10, 0, 0] - frame_brightness(20)) < 2
+    bounds = syn.boundaries[ep.episode_id]
+    t = np.arange(100) * 2 / 100.0
+    assert list(ep.subtask) == list(np.searchsorted(bounds[1:-1], t, side="right"))
+    assert len(ep.subtask_ends) == 2
+    # A missing cache names the file.
+    frame_cache_path(layout.processed_dir, "fake", syn.episodes[2]).unlink()
+    with pytest.raises(FileNotFoundError, match=syn.episodes[2]):
+        load_dataset_episodes(cfg)
+
+
+def test_keyframe_targets_band():
+    t = keyframe_targets(30, np.array([10]), radius=3)
+    assert list(np.flatnonzero(t)) == [8, 9, 10, 11, 12, 13]
