@@ -1,11 +1,72 @@
-"""Config of the low-level force-aware CVAE policy."""
+"""Config of the low-level force-aware CVAE policy (`bihil/policy/low_level.py`).
+
+The paper's constants (Bi-HIL, "Training Setting"): 4 encoder / 7 decoder layers, 8 heads, hidden 512,
+feed-forward 3200, SPR in 10 uniform levels, Adam lr 1e-5, KL weight beta = 10, 100 Hz. Not in the paper
+(ACT's values unless said): chunk size, latent size, dropout, the CVAE encoder's depth, the execution
+horizon, the ensembling constant. `conf/profile/*.yaml` sets the sizes per profile."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from omegaconf import II
+
+from bihil.config.train import ScheduleConfig
+
+
+def _low_schedule() -> ScheduleConfig:
+    # best.pt follows what the robot runs: the prior (z = 0) prediction's L1 on held-out episodes.
+    return ScheduleConfig(val_metric="val/l1_prior")
 
 
 @dataclass
 class LowLevelConfig:
-    # Placeholder: the stage that owns this section adds its fields here.
-    enabled: bool = True
+    # bihil (instruction + SPR) | command_only (instruction: the w/o SPR and w/o KF&SPR ablations) |
+    # bi_act (no high-level input) | bi_act_no_force (no torque in or out: the follower runs by position)
+    variant: str = "bihil"
+    variants: list[str] = field(
+        default_factory=lambda: ["bihil", "command_only", "bi_act", "bi_act_no_force"]
+    )
+    # Action chunk: leader (angle, velocity[, torque]) at steps t + action_offset ... + chunk_size - 1.
+    chunk_size: int = 100
+    action_offset: int = 1  # the paper predicts the *next* leader state
+    # Transformer CVAE (ACT-style).
+    hidden_dim: int = 512
+    n_heads: int = 8
+    enc_layers: int = 4
+    dec_layers: int = 7
+    cvae_enc_layers: int = 4  # the CVAE (style) encoder over the target chunk; ACT uses enc_layers
+    ff_dim: int = 3200
+    dropout: float = 0.1
+    latent_dim: int = 32
+    pre_norm: bool = True  # pre-LayerNorm layers (steadier at small batch and low lr than ACT's post-norm)
+    activation: str = "relu"
+    # FiLM-conditioned EfficientNet (torchvision's B0 at multipliers 1; smaller is our CPU choice).
+    backbone_width_mult: float = 1.0
+    backbone_depth_mult: float = 1.0
+    backbone_stochastic_depth: float = 0.2
+    backbone_weights: str = ""  # a torchvision efficientnet_b0 state_dict file; empty: random init
+    film: bool = True  # FiLM after every MBConv block (only variants with an instruction)
+    # Images are resized to this inside the model (0: the camera's size), so training and runtime agree.
+    image_height: int = 0
+    image_width: int = 0
+    # Conditioning.
+    n_spr_levels: int = II("data.labels.n_spr_bins")
+    encoder_id: str = ""  # instruction-embedding cache; empty: the embed section's text encoder
+    # Loss and optimisation (paper: Adam, lr 1e-5, beta 10).
+    beta: float = 10.0
+    lr: float = 1.0e-5
+    weight_decay: float = 0.0
+    norm_std_floor: float = 1.0e-4  # a (near-)constant joint channel is not blown up by normalisation
+    schedule: ScheduleConfig = field(default_factory=_low_schedule)
+    # Samples: every sample_stride-th 100 Hz step of every DABI copy (1: all).
+    sample_stride: int = 1
+    val_sample_stride: int = 50  # validation reads fewer samples (held-out parent episodes)
+    val_max_samples: int = 512
+    val_batch_size: int = 32
+    # Inference at 100 Hz: query the model every execute_horizon steps (<= chunk_size); with temporal
+    # ensembling every step's action averages all chunks that cover it, weights exp(-ensemble_k * i),
+    # i = 0 for the oldest (ACT).
+    execute_horizon: int = 20
+    temporal_ensemble: bool = False
+    ensemble_k: float = 0.01

@@ -1,0 +1,250 @@
+"""Training samples of the low-level policy from the DABI table (`bihil/data/dabi.py`, docs/contracts.md).
+
+One sample per (copy, step), every `sample_stride`-th step: the images of every camera at the step's
+frame (`frames/<parent_episode>.parquet`, JPEG, shared by the ten copies), the follower's aligned state
+(angle, velocity[, torque]) as input, the leader's states at steps t + action_offset ... of the same copy
+as the target chunk (past the copy's end: the last state repeated, marked `is_pad`), the SigLIP embedding
+of the step's instruction and its SPR level (`spr_bin`)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import Dataset
+
+from bihil.data.layout import CAMERA, FRAME_INDEX, JPEG, DatasetLayout, joint_column
+from bihil.policy.low_level import QUANTITIES_FORCE, QUANTITIES_NO_FORCE, NormStats, get_variant
+
+FOLLOWER, LEADER = "follower", "leader"
+ROW_COLUMNS = ("copy_id", "parent_episode", "step", "frame_index", "instruction", "spr_bin")
+
+
+class LowLevelDataError(ValueError):
+    """DABI / frame data the low-level dataset cannot use (the message names the file)."""
+
+
+class FrameStore:
+    """JPEG bytes of every camera frame, loaded per episode on first use and decoded per sample.
+
+    Holding the compressed bytes (not decoded pixels) keeps a 60 s, 2-camera episode at tens of MB."""
+
+    def __init__(self, frames_path: Any, cameras: Sequence[str]):
+        self._path_of = frames_path  # episode_id -> Path
+        self.cameras = list(cameras)
+        self._episodes: dict[str, dict[str, tuple[np.ndarray, pa.BinaryArray]]] = {}
+
+    def _load(self, episode: str) -> dict[str, tuple[np.ndarray, pa.BinaryArray]]:
+        path = Path(self._path_of(episode))
+        if not path.is_file():
+            raise LowLevelDataError(f"{path}: frames of episode {episode} not found (run the convert stage)")
+        table = pq.read_table(path, columns=[CAMERA, FRAME_INDEX, JPEG])
+        out = {}
+        for cam in self.cameras:
+            sub = table.filter(pc.equal(table[CAMERA], cam))
+            if sub.num_rows == 0:
+                raise LowLevelDataError(f"{path}: no frames of camera {cam!r}")
+            fi = sub[FRAME_INDEX].to_numpy()
+            order = np.argsort(fi, kind="stable")
+            lookup = np.full(int(fi.max()) + 1, -1, dtype=np.int64)
+            lookup[fi[order]] = np.arange(len(fi))
+            out[cam] = (lookup, sub[JPEG].combine_chunks().take(pa.array(order)))
+        return out
+
+    def image(self, episode: str, camera: str, frame_index: int) -> np.ndarray:
+        """RGB uint8 (H, W, 3)."""
+        from bihil.embed.encoders import decode_jpeg
+
+        if episode not in self._episodes:
+            self._episodes[episode] = self._load(episode)
+        lookup, jpegs = self._episodes[episode][camera]
+        pos = lookup[frame_index] if 0 <= frame_index < len(lookup) else -1
+        if pos < 0:
+            raise LowLevelDataError(f"{self._path_of(episode)}: camera {camera!r} has no frame {frame_index}")
+        img, why = decode_jpeg(jpegs[int(pos)].as_py())
+        if img is None:
+            raise LowLevelDataError(f"{self._path_of(episode)}: camera {camera!r} frame {frame_index}: {why}")
+        return img
+
+    def __getstate__(self) -> dict[str, Any]:  # DataLoader workers load their own copies
+        return {**self.__dict__, "_episodes": {}}
+
+
+def _matrix(table: pa.Table, arm: str, quantities: Sequence[str], where: str) -> np.ndarray:
+    cols = []
+    for q in quantities:
+        name = joint_column(arm, q)
+        if name not in table.column_names:
+            raise LowLevelDataError(f"{where}: DABI table has no column {name!r}")
+        col = table[name].combine_chunks()
+        n_joint = col.type.list_size if pa.types.is_fixed_size_list(col.type) else None
+        flat = pc.list_flatten(col).to_numpy(zero_copy_only=False).astype(np.float32)
+        n_joint = n_joint or len(flat) // max(len(col), 1)
+        cols.append(flat.reshape(len(col), n_joint))
+    m = np.concatenate(cols, axis=1)
+    if not np.all(np.isfinite(m)):
+        bad = np.argwhere(~np.isfinite(m))[0]
+        raise LowLevelDataError(f"{where}: non-finite {arm} state at row {int(bad[0])}")
+    return m
+
+
+@dataclass
+class DatasetInfo:
+    cameras: list[str]
+    n_joints: int
+    quantities: list[str]
+    image_height: int
+    image_width: int
+    instruction_dim: int
+
+
+class LowLevelDataset(Dataset):
+    """Samples of the DABI rows in `table` (already one split). Items are dicts of tensors:
+    `images` (C, 3, H, W) uint8, `state` (S,), `actions` (chunk, A), `is_pad` (chunk,) bool,
+    `spr_level` () long, and `instruction` (D,) for variants with an instruction."""
+
+    def __init__(
+        self,
+        table: pa.Table,
+        frames: FrameStore,
+        variant: str,
+        chunk_size: int,
+        action_offset: int = 1,
+        instruction_embeddings: Mapping[str, np.ndarray] | None = None,
+        sample_stride: int = 1,
+        where: str = "DABI table",
+    ):
+        missing = [c for c in ROW_COLUMNS if c not in table.column_names]
+        if missing:
+            raise LowLevelDataError(f"{where}: missing column(s) {missing}")
+        if table.num_rows == 0:
+            raise LowLevelDataError(f"{where}: no rows")
+        if chunk_size <= 0 or sample_stride <= 0 or action_offset < 0:
+            raise ValueError(f"low: chunk_size {chunk_size}, sample_stride {sample_stride} must be positive")
+        v = get_variant(variant)
+        self.variant = v
+        self.quantities = list(QUANTITIES_FORCE if v.force else QUANTITIES_NO_FORCE)
+        self.frames = frames
+        self.chunk_size, self.action_offset = chunk_size, action_offset
+        self.state = _matrix(table, FOLLOWER, self.quantities, where)
+        self.leader = _matrix(table, LEADER, self.quantities, where)
+        self.n_joints = self.state.shape[1] // len(self.quantities)
+
+        copies = table["copy_id"].combine_chunks().cast(pa.string()).to_numpy(zero_copy_only=False)
+        step = table["step"].to_numpy()
+        # Rows must run copy by copy, step by step (dabi.py writes them so); a chunk never crosses copies.
+        new_copy = np.r_[True, copies[1:] != copies[:-1]]
+        if np.any(~new_copy & (np.diff(step, prepend=step[0] - 1) != 1)):
+            raise LowLevelDataError(f"{where}: rows of a copy are not consecutive steps")
+        starts = np.flatnonzero(new_copy)
+        if len(np.unique(copies[starts])) != len(starts):
+            raise LowLevelDataError(f"{where}: the rows of a copy are not contiguous")
+        ends = np.r_[starts[1:], len(copies)]
+        self.copy_end = np.repeat(ends, ends - starts)
+        self.parent = (
+            table["parent_episode"].combine_chunks().cast(pa.string()).to_numpy(zero_copy_only=False)
+        )
+        self.frame_index = table["frame_index"].to_numpy().astype(np.int64)
+        self.spr_bin = table["spr_bin"].to_numpy().astype(np.int64)
+        self.rows = np.flatnonzero(step % sample_stride == 0)
+
+        self.instruction = None
+        self.instruction_dim = 0
+        if v.instruction:
+            if not instruction_embeddings:
+                raise LowLevelDataError(
+                    f"{where}: variant {variant} needs instruction embeddings; none given"
+                )
+            codes = table["instruction"].combine_chunks().cast(pa.string()).dictionary_encode()
+            vocab = codes.dictionary.to_pylist()
+            unknown = sorted(set(vocab) - set(instruction_embeddings))
+            if unknown:
+                raise LowLevelDataError(
+                    f"{where}: no embedding for instruction(s) {unknown[:3]} (run the embed stage)"
+                )
+            self.instruction_table = np.stack(
+                [np.asarray(instruction_embeddings[n], np.float32) for n in vocab]
+            )
+            self.instruction = codes.indices.to_numpy().astype(np.int64)
+            self.instruction_dim = self.instruction_table.shape[1]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def info(self) -> DatasetInfo:
+        img = self.images(int(self.rows[0]))
+        return DatasetInfo(
+            list(self.frames.cameras),
+            self.n_joints,
+            self.quantities,
+            int(img.shape[2]),
+            int(img.shape[3]),
+            self.instruction_dim,
+        )
+
+    def images(self, i: int) -> torch.Tensor:
+        ep, fi = str(self.parent[i]), int(self.frame_index[i])
+        imgs = [self.frames.image(ep, cam, fi) for cam in self.frames.cameras]
+        return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        i = int(self.rows[k])
+        first = i + self.action_offset
+        idx = np.arange(first, first + self.chunk_size)
+        is_pad = idx >= self.copy_end[i]
+        idx = np.minimum(idx, self.copy_end[i] - 1)
+        item = {
+            "images": self.images(i),
+            "state": torch.from_numpy(self.state[i]),
+            "actions": torch.from_numpy(self.leader[idx]),
+            "is_pad": torch.from_numpy(is_pad),
+            "spr_level": torch.tensor(self.spr_bin[i]),
+        }
+        if self.instruction is not None:
+            item["instruction"] = torch.from_numpy(self.instruction_table[self.instruction[i]])
+        return item
+
+    def norm_stats(self, std_floor: float) -> NormStats:
+        """Mean / std of the follower state and the leader state over every row (the training split)."""
+
+        def ms(m: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+            m64 = m.astype(np.float64)
+            mean, std = m64.mean(0), np.maximum(m64.std(0), std_floor)
+            return torch.from_numpy(mean.astype(np.float32)), torch.from_numpy(std.astype(np.float32))
+
+        sm, ss = ms(self.state)
+        am, as_ = ms(self.leader)
+        return NormStats(sm, ss, am, as_)
+
+
+def load_split(
+    layout: DatasetLayout,
+    split: str,
+    low: Mapping[str, Any],
+    instruction_embeddings: Mapping[str, np.ndarray] | None,
+    sample_stride: int,
+) -> LowLevelDataset:
+    """The low-level dataset of one split ("train" / "val") of `layout`'s DABI table."""
+    from bihil.data.dabi import read_dabi, read_meta
+
+    meta = read_meta(layout)
+    if not meta:
+        raise LowLevelDataError(f"{layout.dabi_dir}: no DABI table (run the augment stage)")
+    table = read_dabi(layout, split)
+    return LowLevelDataset(
+        table,
+        FrameStore(layout.frames_path, meta["cameras"]),
+        str(low["variant"]),
+        int(low["chunk_size"]),
+        int(low["action_offset"]),
+        instruction_embeddings,
+        sample_stride,
+        where=f"{layout.dabi_dir} ({split} split)",
+    )

@@ -1,0 +1,450 @@
+"""The low-level force-aware policy: an ACT-style transformer CVAE written here.
+
+    images of every camera --FiLM-EfficientNet(instruction)--> feature tokens ┐
+    follower (angle, velocity[, torque]) -> state token                      ├─ encoder ─ decoder(chunk
+    z (CVAE latent; 0 at run time), instruction token, SPR-level token      ┘            queries) -> head
+    -> chunk of future leader (angle, velocity[, torque]), normalised
+
+Training: a CVAE encoder reads [CLS, state, target chunk] for q(z | chunk); L = L1 + beta KL(q || N(0, I)).
+Variants (one implementation): which conditioning tokens exist and whether torque is in the state and the
+action. Normalisation statistics (from the training split) are buffers, so they travel in the state_dict.
+Every decoder layer's output feeds the next and only the last layer's feeds the head (ACT's code kept
+the first layer's output of seven, so six were dead weight)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from torch import nn
+from torch.nn import functional as F
+
+from bihil.atomic import atomic_path
+from bihil.config.low import LowLevelConfig
+from bihil.policy.efficientnet import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    BackboneSpec,
+    FilmEfficientNet,
+    feature_hw,
+    load_backbone_weights,
+)
+
+POLICY_FORMAT = 1  # bump when the saved policy file's layout changes
+QUANTITIES_FORCE = ("position", "velocity", "effort")
+QUANTITIES_NO_FORCE = ("position", "velocity")
+
+
+@dataclass(frozen=True)
+class Variant:
+    instruction: bool  # SigLIP instruction: FiLM + a token
+    spr: bool  # SPR level token
+    force: bool  # torque in the state and in the action
+
+
+VARIANTS: dict[str, Variant] = {
+    "bihil": Variant(instruction=True, spr=True, force=True),
+    "command_only": Variant(instruction=True, spr=False, force=True),
+    "bi_act": Variant(instruction=False, spr=False, force=True),
+    "bi_act_no_force": Variant(instruction=False, spr=False, force=False),
+}
+
+
+def get_variant(name: str) -> Variant:
+    if name not in VARIANTS:
+        raise ValueError(f"low.variant: unknown variant {name!r}; expected one of {sorted(VARIANTS)}")
+    return VARIANTS[name]
+
+
+def low_config(cfg: LowLevelConfig | Mapping[str, Any]) -> LowLevelConfig:
+    """The `low` section as a typed object (from the composed config's plain dict, schema-checked)."""
+    if isinstance(cfg, LowLevelConfig):
+        return cfg
+    data = dict(cfg)
+    if isinstance(data.get("n_spr_levels"), str):  # an unresolved interpolation outside a full config
+        raise ValueError("low.n_spr_levels: pass the resolved `low` section (bihil.config.to_dict)")
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(LowLevelConfig), data))  # type: ignore[return-value]
+
+
+@dataclass
+class PolicySpec:
+    """What the data fixes about the model: stored with it, checked at run time."""
+
+    cameras: list[str]
+    n_joints: int
+    instruction_dim: int  # 0 for variants without an instruction
+    camera_height: int  # the images the policy is given (resized inside to the config's size)
+    camera_width: int
+    quantities: list[str] = field(default_factory=lambda: list(QUANTITIES_FORCE))
+
+    @property
+    def state_dim(self) -> int:
+        return self.n_joints * len(self.quantities)
+
+    @property
+    def action_dim(self) -> int:
+        return self.state_dim
+
+
+@dataclass
+class NormStats:
+    state_mean: torch.Tensor
+    state_std: torch.Tensor
+    action_mean: torch.Tensor
+    action_std: torch.Tensor
+
+
+@dataclass
+class LowLevelOutput:
+    actions: torch.Tensor  # (B, chunk, A) normalised prediction
+    mu: torch.Tensor | None = None  # (B, latent) posterior, training only
+    logvar: torch.Tensor | None = None
+    target: torch.Tensor | None = None  # (B, chunk, A) normalised target, when one was given
+
+
+def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu, exp(logvar)) || N(0, I)), summed over latent dims, mean over the batch (ACT)."""
+    return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=1).mean()
+
+
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | None) -> torch.Tensor:
+    """Mean |pred - target| over the chunk steps that exist (padding past an episode's end excluded)."""
+    err = (pred - target).abs()
+    if is_pad is None:
+        return err.mean()
+    valid = (~is_pad).unsqueeze(-1).to(err.dtype)
+    return (err * valid).sum() / (valid.sum() * err.shape[-1]).clamp_min(1.0)
+
+
+def cvae_loss(out: LowLevelOutput, is_pad: torch.Tensor | None, beta: float) -> tuple[torch.Tensor, dict]:
+    if out.target is None or out.mu is None or out.logvar is None:
+        raise ValueError("cvae_loss: the model was called without a target chunk")
+    l1 = masked_l1(out.actions, out.target, is_pad)
+    kl = kl_divergence(out.mu, out.logvar)
+    return l1 + beta * kl, {"l1": l1.detach(), "kl": kl.detach()}
+
+
+def _encoder(cfg: LowLevelConfig, layers: int) -> nn.TransformerEncoder:
+    layer = nn.TransformerEncoderLayer(
+        cfg.hidden_dim,
+        cfg.n_heads,
+        cfg.ff_dim,
+        cfg.dropout,
+        cfg.activation,
+        batch_first=True,
+        norm_first=cfg.pre_norm,
+    )
+    norm = nn.LayerNorm(cfg.hidden_dim) if cfg.pre_norm else None
+    return nn.TransformerEncoder(layer, layers, norm=norm, enable_nested_tensor=False)
+
+
+class LowLevelPolicy(nn.Module):
+    def __init__(self, cfg: LowLevelConfig | Mapping[str, Any], spec: PolicySpec):
+        super().__init__()
+        cfg = low_config(cfg)
+        self.cfg, self.spec = cfg, spec
+        self.variant = get_variant(cfg.variant)
+        expected = list(QUANTITIES_FORCE if self.variant.force else QUANTITIES_NO_FORCE)
+        if list(spec.quantities) != expected:
+            raise ValueError(
+                f"low.variant {cfg.variant}: state quantities must be {expected}, got {spec.quantities}"
+            )
+        if self.variant.instruction and spec.instruction_dim <= 0:
+            raise ValueError(f"low.variant {cfg.variant} needs instruction embeddings (instruction_dim > 0)")
+        if cfg.hidden_dim % cfg.n_heads:
+            raise ValueError(f"low: hidden_dim {cfg.hidden_dim} is not divisible by n_heads {cfg.n_heads}")
+        d, s_dim, a_dim = cfg.hidden_dim, spec.state_dim, spec.action_dim
+        self.image_hw = (cfg.image_height or spec.camera_height, cfg.image_width or spec.camera_width)
+
+        bspec = BackboneSpec(cfg.backbone_width_mult, cfg.backbone_depth_mult, cfg.backbone_stochastic_depth)
+        film_dim = spec.instruction_dim if (self.variant.instruction and cfg.film) else 0
+        self.backbone = FilmEfficientNet(bspec, film_dim)
+        if cfg.backbone_weights:
+            load_backbone_weights(self.backbone.backbone, cfg.backbone_weights)
+        self.input_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
+        fh, fw = feature_hw(*self.image_hw, bspec)
+        self.n_image_tokens = len(spec.cameras) * fh * fw
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+        # Conditioning tokens: latent, state, [instruction], [SPR level].
+        self.latent_proj = nn.Linear(cfg.latent_dim, d)
+        self.state_proj = nn.Linear(s_dim, d)
+        self.instr_proj = nn.Linear(spec.instruction_dim, d) if self.variant.instruction else None
+        self.spr_embed = nn.Embedding(cfg.n_spr_levels, d) if self.variant.spr else None
+        n_cond = 2 + int(self.variant.instruction) + int(self.variant.spr)
+        self.pos_embed = nn.Parameter(torch.randn(1, n_cond + self.n_image_tokens, d) * 0.02)
+        self.encoder = _encoder(cfg, cfg.enc_layers)
+        dec_layer = nn.TransformerDecoderLayer(
+            d, cfg.n_heads, cfg.ff_dim, cfg.dropout, cfg.activation, batch_first=True, norm_first=cfg.pre_norm
+        )
+        self.decoder = nn.TransformerDecoder(dec_layer, cfg.dec_layers, norm=nn.LayerNorm(d))
+        self.query_embed = nn.Parameter(torch.randn(1, cfg.chunk_size, d) * 0.02)
+        self.action_head = nn.Linear(d, a_dim)
+
+        # CVAE (style) encoder over [CLS, state, target chunk].
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, d))
+        self.cvae_state_proj = nn.Linear(s_dim, d)
+        self.cvae_action_proj = nn.Linear(a_dim, d)
+        self.cvae_pos = nn.Parameter(torch.randn(1, 2 + cfg.chunk_size, d) * 0.02)
+        self.cvae_encoder = _encoder(cfg, cfg.cvae_enc_layers)
+        self.latent_head = nn.Linear(d, 2 * cfg.latent_dim)
+
+        self.register_buffer("state_mean", torch.zeros(s_dim))
+        self.register_buffer("state_std", torch.ones(s_dim))
+        self.register_buffer("action_mean", torch.zeros(a_dim))
+        self.register_buffer("action_std", torch.ones(a_dim))
+
+    # --- normalisation ---
+
+    def set_normalization(self, stats: NormStats) -> None:
+        for name in ("state_mean", "state_std", "action_mean", "action_std"):
+            value = getattr(stats, name).to(getattr(self, name))
+            if value.shape != getattr(self, name).shape or not torch.isfinite(value).all():
+                raise ValueError(f"normalisation {name}: shape {tuple(value.shape)} or non-finite values")
+            getattr(self, name).copy_(value)
+
+    def normalize_actions(self, a: torch.Tensor) -> torch.Tensor:
+        return (a - self.action_mean) / self.action_std
+
+    def denormalize_actions(self, a: torch.Tensor) -> torch.Tensor:
+        return a * self.action_std + self.action_mean
+
+    # --- forward ---
+
+    def image_tokens(self, images: torch.Tensor, instruction: torch.Tensor | None) -> torch.Tensor:
+        """(B, C, 3, H, W) uint8 (or float in [0, 1]) -> (B, C * h * w, hidden)."""
+        b, c = images.shape[:2]
+        if c != len(self.spec.cameras):
+            raise ValueError(f"low-level policy: {c} camera images, the model has {len(self.spec.cameras)}")
+        x = images.flatten(0, 1)
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        if tuple(x.shape[-2:]) != self.image_hw:
+            x = F.interpolate(x, size=self.image_hw, mode="bilinear", align_corners=False, antialias=True)
+        x = (x - self.pixel_mean) / self.pixel_std
+        cond = instruction.repeat_interleave(c, dim=0) if instruction is not None else None
+        feats = self.input_proj(self.backbone(x, cond))  # (B*C, d, h, w)
+        return feats.flatten(2).transpose(1, 2).reshape(b, -1, feats.shape[1])
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        state: torch.Tensor,
+        instruction: torch.Tensor | None = None,
+        spr_level: torch.Tensor | None = None,
+        actions: torch.Tensor | None = None,
+        is_pad: torch.Tensor | None = None,
+    ) -> LowLevelOutput:
+        """Raw (unnormalised) state and target chunk in, normalised chunk out. Without `actions`, z = 0
+        (the prior mean: what the robot runs)."""
+        if self.variant.instruction and instruction is None:
+            raise ValueError(f"low.variant {self.cfg.variant}: needs the instruction embedding")
+        if self.variant.spr and spr_level is None:
+            raise ValueError(f"low.variant {self.cfg.variant}: needs the SPR level")
+        b = state.shape[0]
+        state_n = (state - self.state_mean) / self.state_std
+        mu = logvar = target = None
+        if actions is not None:
+            target = self.normalize_actions(actions)
+            tokens = torch.cat(
+                [
+                    self.cls_token.expand(b, -1, -1),
+                    self.cvae_state_proj(state_n)[:, None],
+                    self.cvae_action_proj(target),
+                ],
+                dim=1,
+            )
+            mask = None
+            if is_pad is not None:  # CLS and state are never padding
+                mask = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=is_pad.device), is_pad], dim=1)
+            h = self.cvae_encoder(tokens + self.cvae_pos, src_key_padding_mask=mask)[:, 0]
+            mu, logvar = self.latent_head(h).chunk(2, dim=-1)
+            # Sampled in training; the posterior mean in eval, so validation does not consume the RNG.
+            z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu
+        else:
+            z = state.new_zeros(b, self.cfg.latent_dim)
+
+        cond = [self.latent_proj(z), self.state_proj(state_n)]
+        instr = instruction if self.variant.instruction else None
+        if self.instr_proj is not None:
+            cond.append(self.instr_proj(instr))
+        if self.spr_embed is not None:
+            cond.append(self.spr_embed(spr_level.long()))
+        tokens = torch.cat(
+            [torch.stack(cond, dim=1), self.image_tokens(images, instr if self.cfg.film else None)], 1
+        )
+        memory = self.encoder(tokens + self.pos_embed)
+        hs = self.decoder(self.query_embed.expand(b, -1, -1), memory)
+        return LowLevelOutput(self.action_head(hs), mu, logvar, target)
+
+    @torch.no_grad()
+    def predict(
+        self,
+        images: torch.Tensor,
+        state: torch.Tensor,
+        instruction: torch.Tensor | None = None,
+        spr_level: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """(B, chunk, A) leader targets in physical units (z = 0)."""
+        return self.denormalize_actions(self(images, state, instruction, spr_level).actions)
+
+
+class LowLevelExport(nn.Module):
+    """Inference as a fixed-signature module (the MLflow pt2 model): all four inputs always, unused ones
+    ignored by variants that have no instruction / SPR."""
+
+    def __init__(self, policy: LowLevelPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(
+        self, images: torch.Tensor, state: torch.Tensor, instruction: torch.Tensor, spr_level: torch.Tensor
+    ) -> torch.Tensor:
+        v = self.policy.variant
+        out = self.policy(images, state, instruction if v.instruction else None, spr_level if v.spr else None)
+        return self.policy.denormalize_actions(out.actions)
+
+
+def example_inputs(policy: LowLevelPolicy, batch: int = 2) -> tuple[torch.Tensor, ...]:
+    """Inputs of the right shapes (batch > 1 keeps the exported batch dimension dynamic)."""
+    s = policy.spec
+    return (
+        torch.zeros(batch, len(s.cameras), 3, s.camera_height, s.camera_width, dtype=torch.uint8),
+        torch.zeros(batch, s.state_dim),
+        torch.zeros(batch, max(s.instruction_dim, 1)),
+        torch.zeros(batch, dtype=torch.long),
+    )
+
+
+# --- saving a trained policy for the evaluator ---
+
+
+def save_policy(path: str | Path, policy: LowLevelPolicy, extra: Mapping[str, Any] | None = None) -> Path:
+    """One file with config, spec and weights (plain data: loads with weights_only=True)."""
+    path = Path(path)
+    state = {
+        "format": POLICY_FORMAT,
+        "config": asdict(policy.cfg),
+        "spec": asdict(policy.spec),
+        "state_dict": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
+        "extra": dict(extra or {}),
+    }
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+    return path
+
+
+def load_policy(path: str | Path, map_location: str | torch.device = "cpu") -> LowLevelPolicy:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no low-level policy here (train it first: bihil.train.low_level)")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:
+        raise RuntimeError(f"{path}: not a readable policy file ({type(err).__name__}: {err})") from err
+    if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
+        raise RuntimeError(f"{path}: not a bihil low-level policy of format {POLICY_FORMAT}")
+    cfg = dict(state["config"])
+    cfg["backbone_weights"] = ""  # the weights are in the file; the original path need not exist here
+    policy = LowLevelPolicy(cfg, PolicySpec(**state["spec"]))
+    policy.load_state_dict(state["state_dict"])
+    return policy.eval()
+
+
+# --- running at 100 Hz ---
+
+
+class LowLevelRunner:
+    """The policy at control rate: one `step` per 100 Hz tick, a model query only when the chunker needs
+    one. Give it what the robot has (per-camera RGB uint8 images in `spec.cameras` order, the follower's
+    angle / velocity / torque, the current instruction embedding and SPR); it returns the leader targets
+    for this tick. For `bi_act_no_force` there is no `effort` (the follower then runs by position)."""
+
+    def __init__(
+        self,
+        policy: LowLevelPolicy,
+        execute_horizon: int | None = None,
+        temporal_ensemble: bool | None = None,
+        ensemble_k: float | None = None,
+        device: str | torch.device = "cpu",
+        fold_bn: bool = True,
+    ):
+        import copy
+
+        from bihil.policy.chunking import ActionChunker
+        from bihil.policy.efficientnet import fold_batchnorm
+
+        cfg = policy.cfg
+        model = copy.deepcopy(policy).eval().to(device)
+        if fold_bn:
+            fold_batchnorm(model)  # a runtime copy: the saved policy keeps torchvision's keys
+        self.policy, self.device = model, torch.device(device)
+        self.spec = policy.spec
+        self.chunker = ActionChunker(
+            cfg.chunk_size,
+            self.spec.action_dim,
+            cfg.execute_horizon if execute_horizon is None else execute_horizon,
+            cfg.temporal_ensemble if temporal_ensemble is None else temporal_ensemble,
+            cfg.ensemble_k if ensemble_k is None else ensemble_k,
+        )
+
+    def reset(self) -> None:
+        self.chunker.reset()
+
+    def _inputs(
+        self,
+        images: Any,
+        follower: Mapping[str, Any],
+        instruction: Any,
+        spr: float | None,
+    ) -> tuple[torch.Tensor, ...]:
+        from bihil.data.labels import spr_bin
+
+        spec, v = self.spec, self.policy.variant
+        if isinstance(images, Mapping):
+            images = [images[c] for c in spec.cameras]
+        if len(images) != len(spec.cameras):
+            raise ValueError(f"low-level runner: {len(images)} images for cameras {spec.cameras}")
+        img = torch.from_numpy(np.stack([np.asarray(i, dtype=np.uint8) for i in images])).permute(0, 3, 1, 2)
+        state = np.concatenate([np.asarray(follower[q], np.float32).reshape(-1) for q in spec.quantities])
+        if state.shape != (spec.state_dim,):
+            raise ValueError(
+                f"low-level runner: follower state has {state.shape[0]} values, expected {spec.state_dim}"
+            )
+        instr = torch.zeros(1, max(spec.instruction_dim, 1))
+        if v.instruction:
+            if instruction is None:
+                raise ValueError(
+                    f"low-level runner: variant {self.policy.cfg.variant} needs the instruction embedding"
+                )
+            instr = torch.as_tensor(np.asarray(instruction, np.float32)).reshape(1, -1)
+        level = torch.zeros(1, dtype=torch.long)
+        if v.spr:
+            if spr is None:
+                raise ValueError(f"low-level runner: variant {self.policy.cfg.variant} needs the SPR")
+            level = torch.as_tensor(spr_bin(np.array([spr]), self.policy.cfg.n_spr_levels).astype(np.int64))
+        d = self.device
+        return img[None].to(d), torch.from_numpy(state)[None].to(d), instr.to(d), level.to(d)
+
+    def step(
+        self,
+        images: Any,
+        follower: Mapping[str, Any],
+        instruction: Any = None,
+        spr: float | None = None,
+    ) -> dict[str, np.ndarray]:
+        def query() -> np.ndarray:
+            img, state, instr, level = self._inputs(images, follower, instruction, spr)
+            v = self.policy.variant
+            with torch.inference_mode():
+                out = self.policy(img, state, instr if v.instruction else None, level if v.spr else None)
+                return self.policy.denormalize_actions(out.actions)[0].cpu().numpy()
+
+        action = self.chunker.step(query)
+        j = self.spec.n_joints
+        return {q: action[k * j : (k + 1) * j] for k, q in enumerate(self.spec.quantities)}

@@ -1,0 +1,353 @@
+"""The low-level CVAE: EfficientNet keys, FiLM, variants, losses, chunking, data, training."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bihil.data.low_level_dataset import LowLevelDataError, load_split
+from bihil.data.low_level_synthetic import INSTRUCTIONS, synthetic_instruction_embeddings, write_synthetic
+from bihil.policy.chunking import ActionChunker
+from bihil.policy.efficientnet import (
+    BackboneSpec,
+    EfficientNet,
+    FilmEfficientNet,
+    fold_batchnorm,
+    load_backbone_weights,
+)
+from bihil.policy.low_level import (
+    QUANTITIES_FORCE,
+    QUANTITIES_NO_FORCE,
+    VARIANTS,
+    LowLevelPolicy,
+    LowLevelRunner,
+    PolicySpec,
+    kl_divergence,
+    load_policy,
+    masked_l1,
+)
+
+# torchvision efficientnet_b0, from its documented architecture (MBConv table of the EfficientNet paper,
+# torchvision.models.efficientnet): block -> (in, expanded, squeeze, out, kernel). Stage 1 has no expand conv.
+B0_BLOCKS = {
+    "1.0": (32, 32, 8, 16, 3),
+    "2.0": (16, 96, 4, 24, 3),
+    "2.1": (24, 144, 6, 24, 3),
+    "3.0": (24, 144, 6, 40, 5),
+    "3.1": (40, 240, 10, 40, 5),
+    "4.0": (40, 240, 10, 80, 3),
+    "4.1": (80, 480, 20, 80, 3),
+    "4.2": (80, 480, 20, 80, 3),
+    "5.0": (80, 480, 20, 112, 5),
+    "5.1": (112, 672, 28, 112, 5),
+    "5.2": (112, 672, 28, 112, 5),
+    "6.0": (112, 672, 28, 192, 5),
+    "6.1": (192, 1152, 48, 192, 5),
+    "6.2": (192, 1152, 48, 192, 5),
+    "6.3": (192, 1152, 48, 192, 5),
+    "7.0": (192, 1152, 48, 320, 3),
+}
+TORCHVISION_B0_PARAMS = 5_288_548  # torchvision's EfficientNet_B0_Weights.IMAGENET1K_V1 "num_params"
+
+
+def _bn(prefix: str, c: int) -> dict[str, tuple[int, ...]]:
+    return {
+        f"{prefix}.weight": (c,),
+        f"{prefix}.bias": (c,),
+        f"{prefix}.running_mean": (c,),
+        f"{prefix}.running_var": (c,),
+        f"{prefix}.num_batches_tracked": (),
+    }
+
+
+def torchvision_b0_keys() -> dict[str, tuple[int, ...]]:
+    keys = {"features.0.0.weight": (32, 3, 3, 3), **_bn("features.0.1", 32)}
+    for block, (cin, mid, sq, cout, k) in B0_BLOCKS.items():
+        p = f"features.{block}.block"
+        i = 0
+        if mid != cin:
+            keys[f"{p}.0.0.weight"] = (mid, cin, 1, 1)
+            keys.update(_bn(f"{p}.0.1", mid))
+            i = 1
+        keys[f"{p}.{i}.0.weight"] = (mid, 1, k, k)
+        keys.update(_bn(f"{p}.{i}.1", mid))
+        keys[f"{p}.{i + 1}.fc1.weight"] = (sq, mid, 1, 1)
+        keys[f"{p}.{i + 1}.fc1.bias"] = (sq,)
+        keys[f"{p}.{i + 1}.fc2.weight"] = (mid, sq, 1, 1)
+        keys[f"{p}.{i + 1}.fc2.bias"] = (mid,)
+        keys[f"{p}.{i + 2}.0.weight"] = (cout, mid, 1, 1)
+        keys.update(_bn(f"{p}.{i + 2}.1", cout))
+    keys["features.8.0.weight"] = (1280, 320, 1, 1)
+    keys.update(_bn("features.8.1", 1280))
+    keys["classifier.1.weight"] = (1000, 1280)
+    keys["classifier.1.bias"] = (1000,)
+    return keys
+
+
+def test_efficientnet_state_dict_matches_torchvision_b0():
+    net = EfficientNet(classifier=True)
+    got = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    want = torchvision_b0_keys()
+    assert sorted(set(want) - set(got)) == [] and sorted(set(got) - set(want)) == []
+    assert got == want
+    assert sum(p.numel() for p in net.parameters()) == TORCHVISION_B0_PARAMS
+    assert net.features(torch.zeros(1, 3, 96, 128)).shape == (1, 1280, 3, 4)
+
+
+def test_backbone_weights_load_and_bad_file_is_named(tmp_path):
+    src = EfficientNet(classifier=True)
+    for p in src.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    path = tmp_path / "b0.pt"
+    torch.save(src.state_dict(), path)
+    film = FilmEfficientNet(BackboneSpec(), film_dim=4)
+    ignored = load_backbone_weights(film.backbone, path)
+    assert ignored == ["classifier.1.weight", "classifier.1.bias"]
+    src.eval(), film.eval()
+    x = torch.rand(1, 3, 64, 64)
+    # FiLM starts as the identity, so the pretrained features come through unchanged.
+    assert torch.allclose(film(x, torch.randn(1, 4)), src.features(x), atol=1e-5)
+    with pytest.raises(FileNotFoundError, match="nothing_here.pt"):
+        load_backbone_weights(film.backbone, tmp_path / "nothing_here.pt")
+    small = FilmEfficientNet(BackboneSpec(width_mult=0.5), 0)
+    with pytest.raises(ValueError, match="b0.pt"):
+        load_backbone_weights(small.backbone, path)
+
+
+def test_film_changes_features():
+    net = FilmEfficientNet(BackboneSpec(width_mult=0.25, depth_mult=0.25), film_dim=6).eval()
+    x = torch.rand(2, 3, 32, 32)
+    c1, c2 = torch.randn(2, 6), torch.randn(2, 6)
+    base = net(x, None)
+    assert torch.equal(net(x, c1), base)  # zero-initialised generators: identity before training
+    for film in net.film:
+        torch.nn.init.normal_(film.proj.weight, std=0.5)
+    f1, f2 = net(x, c1), net(x, c2)
+    assert not torch.allclose(f1, base, atol=1e-4) and not torch.allclose(f1, f2, atol=1e-4)
+    assert torch.allclose(net(x, c1), f1)  # deterministic given the condition
+
+
+def _spec(variant: str, instruction_dim: int = 12) -> PolicySpec:
+    v = VARIANTS[variant]
+    q = QUANTITIES_FORCE if v.force else QUANTITIES_NO_FORCE
+    return PolicySpec(["top", "gripper"], 5, instruction_dim if v.instruction else 0, 48, 64, list(q))
+
+
+def _batch(spec: PolicySpec, b: int = 3, chunk: int = 10):
+    g = torch.Generator().manual_seed(0)
+    return {
+        "images": torch.randint(0, 256, (b, 2, 3, 48, 64), dtype=torch.uint8, generator=g),
+        "state": torch.randn(b, spec.state_dim, generator=g),
+        "instruction": torch.randn(b, 12, generator=g),
+        "spr_level": torch.randint(0, 10, (b,), generator=g),
+        "actions": torch.randn(b, chunk, spec.action_dim, generator=g),
+        "is_pad": torch.zeros(b, chunk, dtype=torch.bool),
+    }
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_shapes_of_every_variant(make_cfg, variant):
+    low = dict(make_cfg()["low"], variant=variant)
+    spec = _spec(variant)
+    model = LowLevelPolicy(low, spec)
+    batch = _batch(spec)
+    out = model(**batch)
+    a_dim = 15 if VARIANTS[variant].force else 10
+    assert spec.action_dim == a_dim
+    assert out.actions.shape == (3, 10, a_dim) and out.target.shape == (3, 10, a_dim)
+    assert out.mu.shape == (3, 8) and out.logvar.shape == (3, 8)
+    prior = model.predict(batch["images"], batch["state"], batch["instruction"], batch["spr_level"])
+    assert prior.shape == (3, 10, a_dim)
+    # Conditioning reaches the output exactly for the variants that have it.
+    model.eval()
+    b2 = dict(batch, instruction=torch.randn(3, 12), spr_level=(batch["spr_level"] + 5) % 10)
+    for f in model.backbone.film or []:
+        torch.nn.init.normal_(f.proj.weight, std=0.5)
+    a = model(batch["images"], batch["state"], batch["instruction"], batch["spr_level"]).actions
+    b = model(b2["images"], b2["state"], b2["instruction"], b2["spr_level"]).actions
+    uses_high = VARIANTS[variant].instruction or VARIANTS[variant].spr
+    assert (not torch.allclose(a, b)) == uses_high
+
+
+def test_missing_conditioning_is_refused(make_cfg):
+    model = LowLevelPolicy(dict(make_cfg()["low"], variant="bihil"), _spec("bihil"))
+    batch = _batch(_spec("bihil"))
+    with pytest.raises(ValueError, match="instruction"):
+        model(batch["images"], batch["state"], None, batch["spr_level"])
+    with pytest.raises(ValueError, match="unknown variant"):
+        LowLevelPolicy(dict(make_cfg()["low"], variant="nope"), _spec("bihil"))
+
+
+def test_kl_and_masked_l1():
+    assert kl_divergence(torch.zeros(4, 3), torch.zeros(4, 3)).item() == 0.0
+    # KL(N(1, 1) || N(0, 1)) = 0.5 per dimension; KL(N(0, e) || N(0, 1)) = 0.5 (e - 1 - 1) per dimension.
+    assert kl_divergence(torch.ones(2, 3), torch.zeros(2, 3)).item() == pytest.approx(1.5)
+    assert kl_divergence(torch.zeros(1, 2), torch.ones(1, 2)).item() == pytest.approx(math.e - 2)
+    pred, target = torch.zeros(2, 4, 3), torch.ones(2, 4, 3)
+    pad = torch.zeros(2, 4, dtype=torch.bool)
+    pad[:, 2:] = True
+    pred[:, 2:] = 100.0  # padded steps are ignored whatever their error
+    assert masked_l1(pred, target, pad).item() == pytest.approx(1.0)
+    assert masked_l1(pred, target, None).item() > 10
+
+
+def test_every_decoder_layer_is_used(make_cfg):
+    low = dict(make_cfg()["low"], dec_layers=3)
+    spec = _spec("bihil")
+    model = LowLevelPolicy(low, spec)
+    batch = _batch(spec)
+    out = model(**batch)
+    out.actions.abs().sum().backward()
+    for i, layer in enumerate(model.decoder.layers):
+        grads = [p.grad for p in layer.parameters()]
+        assert all(g is not None and g.abs().sum() > 0 for g in grads), f"decoder layer {i} gets no gradient"
+    model.eval()
+    before = model(batch["images"], batch["state"], batch["instruction"], batch["spr_level"]).actions
+    with torch.no_grad():
+        model.decoder.layers[-1].linear2.weight.add_(0.5)
+    after = model(batch["images"], batch["state"], batch["instruction"], batch["spr_level"]).actions
+    assert not torch.allclose(before, after)
+
+
+def test_chunking_executes_horizon_then_requeries():
+    calls = []
+
+    def query_at(t0):
+        def q():
+            calls.append(t0)
+            return np.arange(6)[:, None] * np.ones((6, 2)) + 100 * t0
+
+        return q
+
+    ch = ActionChunker(chunk_size=6, action_dim=2, execute_horizon=4)
+    out = [ch.step(query_at(t))[0] for t in range(10)]
+    assert calls == [0, 4, 8]
+    assert out == [0, 1, 2, 3, 400, 401, 402, 403, 800, 801]
+    ch.reset()
+    assert ch.step(query_at(0))[0] == 0 and ch.queries == 1
+    with pytest.raises(ValueError, match="execute_horizon"):
+        ActionChunker(6, 2, execute_horizon=7)
+    with pytest.raises(ValueError, match="shape"):
+        ActionChunker(6, 2, 1).step(lambda: np.zeros((5, 2)))
+
+
+def test_temporal_ensembling_weights_older_chunks_more():
+    k = 0.5
+    ch = ActionChunker(chunk_size=3, action_dim=1, execute_horizon=1, temporal_ensemble=True, ensemble_k=k)
+    values = [10.0, 20.0, 30.0, 40.0]
+    got = [ch.step(lambda v=v: np.full((3, 1), v))[0] for v in values]
+    w = np.exp(-k * np.arange(3))
+    assert got[0] == 10.0
+    assert got[1] == pytest.approx((w[0] * 10 + w[1] * 20) / w[:2].sum())
+    assert got[2] == pytest.approx((w @ [10, 20, 30]) / w.sum())
+    assert got[3] == pytest.approx((w @ [20, 30, 40]) / w.sum())  # the t=0 chunk no longer covers t=3
+
+
+@pytest.fixture
+def synthetic(tmp_path):
+    """A 3-episode synthetic processed dataset under the `test` profile's processed dir for task balls."""
+    processed = tmp_path / "processed" / "balls"
+    layout = write_synthetic(processed, n_episodes=3, duration_s=0.6, n_copies=2)
+    return layout, synthetic_instruction_embeddings(12)
+
+
+def test_dataset_follows_the_dabi_contract(make_cfg, synthetic):
+    layout, emb = synthetic
+    low = dict(make_cfg()["low"], variant="bihil", chunk_size=10, action_offset=1)
+    train = load_split(layout, "train", low, emb, 1)
+    val = load_split(layout, "val", low, emb, 1)
+    assert len(train) == 2 * 2 * 60 and len(val) == 2 * 60  # episodes x copies x steps
+    assert set(train.parent) == {"syn_000", "syn_001"} and set(val.parent) == {"syn_002"}
+    item = train[0]
+    assert item["images"].shape == (2, 3, 48, 64) and item["images"].dtype == torch.uint8
+    assert item["state"].shape == (15,) and item["actions"].shape == (10, 15)
+    assert torch.equal(item["actions"][0], torch.from_numpy(train.leader[1]))  # next leader state
+    assert torch.equal(item["instruction"], torch.from_numpy(emb[INSTRUCTIONS[0]]))
+    # The last step of the first copy: every target is past the copy's end, padded with its last state.
+    last = train[59]
+    assert last["is_pad"].all()
+    assert torch.equal(last["actions"][-1], torch.from_numpy(train.leader[59]))
+    assert not train[60]["is_pad"].any()  # the next copy starts afresh
+    stats = train.norm_stats(1e-4)
+    assert torch.allclose(stats.state_mean, torch.from_numpy(train.state.mean(0)), atol=1e-5)
+    assert stats.state_mean.shape == (15,)
+    nf = load_split(layout, "train", dict(low, variant="bi_act_no_force"), None, 3)
+    assert nf[0]["state"].shape == (10,) and "instruction" not in nf[0] and len(nf) == 2 * 2 * 20
+    with pytest.raises(LowLevelDataError, match="no embedding for instruction"):
+        load_split(layout, "train", low, {"other": np.zeros(12, np.float32)}, 1)
+
+
+def test_missing_frames_name_the_file(make_cfg, synthetic):
+    layout, emb = synthetic
+    layout.frames_path("syn_000").unlink()
+    data = load_split(layout, "train", dict(make_cfg()["low"], variant="bi_act"), None, 1)
+    with pytest.raises(LowLevelDataError, match="syn_000.parquet"):
+        data[0]
+
+
+def test_tiny_training_lowers_loss_and_round_trips(make_cfg, synthetic, tmp_path):
+    from bihil.train.low_level import train_low_level
+
+    _, emb = synthetic
+    cfg = make_cfg("train.device=cpu", "train.progress=false")
+    res = train_low_level(cfg, "bihil", track=False, embeddings=emb)
+    hist = [h["train/loss"] for h in res.fit.history]
+    assert hist[-1] < 0.7 * hist[0], hist
+    assert res.fit.step == cfg["low"]["schedule"]["steps"]
+    assert {"val/l1_prior", "val/mae_position", "val/mae_effort"} <= set(res.fit.val_metrics)
+    # Normalisation statistics travel with the model; the saved policy reproduces the trained one.
+    loaded = load_policy(res.policy_path)
+    assert torch.allclose(loaded.state_mean, res.policy.state_mean) and loaded.state_std.min() > 0
+    spec = loaded.spec
+    batch = _batch(spec, chunk=cfg["low"]["chunk_size"])
+    batch["images"] = batch["images"][..., :48, :64]
+    res.policy.eval()
+    want = res.policy.predict(batch["images"], batch["state"], batch["instruction"], batch["spr_level"])
+    got = loaded.predict(batch["images"], batch["state"], batch["instruction"], batch["spr_level"])
+    assert torch.allclose(want, got, atol=1e-6)
+    # The 100 Hz runner (batch norm folded) gives the same first action as the model.
+    runner = LowLevelRunner(loaded)
+    imgs = [batch["images"][0, c].permute(1, 2, 0).numpy() for c in range(2)]
+    j = spec.n_joints
+    follower = {q: batch["state"][0, k * j : (k + 1) * j].numpy() for k, q in enumerate(spec.quantities)}
+    spr = (int(batch["spr_level"][0]) + 0.5) / cfg["low"]["n_spr_levels"]
+    act = runner.step(imgs, follower, batch["instruction"][0].numpy(), spr)
+    assert set(act) == {"position", "velocity", "effort"}
+    assert np.allclose(np.concatenate([act[q] for q in spec.quantities]), want[0, 0].numpy(), atol=1e-4)
+    # Resuming a finished run does no more steps and keeps the result.
+    again = train_low_level(cfg, "bihil", track=False, embeddings=emb)
+    assert again.fit.resumed_from == res.fit.step and not again.fit.history
+
+
+def test_fold_batchnorm_is_exact():
+    net = EfficientNet(BackboneSpec(width_mult=0.25, depth_mult=0.25))
+    net.train()
+    net(torch.rand(4, 3, 32, 32))  # non-trivial running statistics
+    net.eval()
+    x = torch.rand(2, 3, 32, 32)
+    want = net(x)
+    assert torch.allclose(fold_batchnorm(net)(x), want, atol=1e-5)
+
+
+def test_training_tracks_to_mlflow_with_model(make_cfg, synthetic):
+    import mlflow
+
+    from bihil.train.low_level import train_low_level
+
+    cfg = make_cfg(
+        "train.device=cpu", "train.progress=false", "low.schedule.steps=5", "low.schedule.val_interval=5"
+    )
+    res = train_low_level(cfg, "bi_act_no_force", track=True)
+    run = mlflow.tracking.MlflowClient().get_run(res.run_id)
+    assert run.data.tags["variant"] == "bi_act_no_force" and run.data.params["low.hidden_dim"] == "32"
+    assert "val/l1_prior" in run.data.metrics and "train/kl" in run.data.metrics
+    exported = mlflow.pytorch.load_model(res.fit.model_uri)
+    spec = res.policy.spec
+    batch = _batch(spec, b=2, chunk=cfg["low"]["chunk_size"])
+    args = (batch["images"], batch["state"], torch.zeros(2, 1), torch.zeros(2, dtype=torch.long))
+    res.policy.eval()
+    want = res.policy.predict(batch["images"], batch["state"])
+    assert torch.allclose(exported(*args), want, atol=1e-5)
