@@ -71,7 +71,7 @@ def arm_body_xml(
         )
 
     cam = (
-        f'<camera name="{prefix}gripper_cam" pos="-0.04 0 0.045" xyaxes="1 0 0 0 -1 0" fovy="75"/>'
+        f'<camera name="{prefix}gripper_cam" pos="-0.035 0 0.03" xyaxes="0 -1 0 -1 0 0" fovy="80"/>'
         if collide
         else ""
     )

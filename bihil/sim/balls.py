@@ -19,6 +19,7 @@ from bihil.sim.arm import ArmSpec, arm_actuator_xml, arm_body_xml, arm_equality_
 from bihil.sim.task import GRIP_CLOSE, GRIP_OPEN, ArmPair, Scene, SubtaskPlan, Waypoint, jitter
 
 DRAWERS = ("top", "middle", "bottom")
+CAMERAS = {"top": "top", "gripper": "follower/gripper_cam"}  # recorded name -> MJCF camera
 BALL_FOR_DRAWER = {"top": "green", "middle": "red", "bottom": "white"}
 BALL_RGBA = {"green": "0.1 0.75 0.2 1", "red": "0.85 0.1 0.1 1", "white": "0.95 0.95 0.95 1"}
 
@@ -168,8 +169,8 @@ def build_scene(
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="10" jacobian="dense"/>
   <visual>
-    <global offwidth="{w}" offheight="{h}"/>
-    <quality shadowsize="0" offsamples="0"/>
+    <global offwidth="{w * len(CAMERAS)}" offheight="{h}"/>
+    <quality shadowsize="0" offsamples="0" numslices="8" numstacks="4" numquads="1"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5"/>
   </visual>
   <default>
@@ -203,7 +204,7 @@ def build_scene(
     return Scene(
         xml=xml,
         pairs={"": ArmPair(leader="leader/", follower="follower/", follower_base=(0.0, 0.0, 0.0))},
-        cameras={"top": "top", "gripper": "follower/gripper_cam"},
+        cameras=dict(CAMERAS),
         facts=facts,
     )
 

@@ -112,36 +112,139 @@ def contact_joint_torque(model, data, dofs: np.ndarray) -> np.ndarray:
 
 
 class Cameras:
-    """Offscreen rendering of the scene's cameras into JPEG, one small renderer shared by all."""
+    """Offscreen rendering of the scene's cameras into JPEG.
+
+    All cameras render side by side into one offscreen buffer (one viewport each) and are read back
+    with a single glReadPixels: on a software GL (CPU machines) per-call overhead dominates at these
+    small sizes. Shadows, reflections, skybox and haze are off, and the scene is coarsely tessellated
+    (see the scene's <visual>), which keeps a 96x128 frame well under a millisecond."""
 
     def __init__(self, model, scene: Scene, camera_names: list[str], cam_cfg: dict):
         import mujoco
+        from mujoco import gl_context
 
         self.names = camera_names
-        self.mj_names = [scene.cameras[c] for c in camera_names]
-        self.renderer = mujoco.Renderer(model, int(cam_cfg["height"]), int(cam_cfg["width"]))
+        self.w, self.h = int(cam_cfg["width"]), int(cam_cfg["height"])
+        n = len(camera_names)
+        if model.vis.global_.offwidth < n * self.w or model.vis.global_.offheight < self.h:
+            raise ValueError(
+                f"scene's offscreen buffer {model.vis.global_.offwidth}x{model.vis.global_.offheight} is smaller "
+                f"than {n} cameras of {self.w}x{self.h} side by side"
+            )
+        self._gl = gl_context.GLContext(n * self.w, self.h)
+        self._gl.make_current()
+        self._mjr = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr)
+        self._scn = mujoco.MjvScene(model, maxgeom=max(100, 2 * model.ngeom))
+        for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX", "mjRND_HAZE"):
+            self._scn.flags[getattr(mujoco.mjtRndFlag, flag)] = 0
+        self._opt = mujoco.MjvOption()
+        self._pert = mujoco.MjvPerturb()
+        self._cams = []
+        for c in camera_names:
+            cam = mujoco.MjvCamera()
+            cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+            cam.fixedcamid = model.camera(scene.cameras[c]).id
+            self._cams.append(cam)
+        self._rects = [mujoco.MjrRect(i * self.w, 0, self.w, self.h) for i in range(n)]
+        self._all = mujoco.MjrRect(0, 0, n * self.w, self.h)
+        self._buf = np.zeros((self.h, n * self.w, 3), dtype=np.uint8)
         self.quality = int(cam_cfg["jpeg_quality"])
+        self._model = model
+
+    def render(self, data) -> np.ndarray:
+        """All cameras side by side, RGB, top row first: (h, n*w, 3)."""
+        import mujoco
+
+        for cam, rect in zip(self._cams, self._rects, strict=True):
+            mujoco.mjv_updateScene(self._model, data, self._opt, self._pert, cam, mujoco.mjtCatBit.mjCAT_ALL, self._scn)
+            mujoco.mjr_render(rect, self._scn, self._mjr)
+        mujoco.mjr_readPixels(self._buf, None, self._all, self._mjr)
+        return self._buf[::-1]  # OpenGL's rows start at the bottom
 
     def capture(self, data) -> list[bytes]:
         import cv2
 
+        img = self.render(data)
         out = []
-        for cam in self.mj_names:
-            self.renderer.update_scene(data, camera=cam)
-            rgb = self.renderer.render()
-            ok, buf = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+        for i in range(len(self._cams)):
+            bgr = np.ascontiguousarray(img[:, i * self.w : (i + 1) * self.w, ::-1])
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
             if not ok:
-                raise RuntimeError(f"JPEG encoding failed for camera {cam}")
+                raise RuntimeError(f"JPEG encoding failed for camera {self.names[i]}")
             out.append(buf.tobytes())
         return out
 
     def close(self) -> None:
-        self.renderer.close()
+        self._mjr.free()
+        self._gl.free()
 
 
 def episode_seed(base_seed: int, index: int) -> int:
     """Distinct, reproducible seed per episode index."""
     return int(np.random.SeedSequence([base_seed, index]).generate_state(1)[0])
+
+
+class SimWorld:
+    """One episode's world: the task scene in MuJoCo, its arm pair, the identified model the observers
+    use, the subtask tracker, the failure check and the cameras. Shared by teleoperated recording and
+    closed-loop evaluation, so both see exactly the same physics, sensors and success criteria."""
+
+    def __init__(self, cfg: dict[str, Any], configuration: str, seed: int, *, render: bool = True):
+        os.environ.setdefault("MUJOCO_GL", cfg["sim"]["render_backend"])
+        import mujoco
+
+        from bihil.sim.kinematics import inverse_kinematics
+
+        task, sim = cfg["task"], cfg["sim"]
+        self.cfg = cfg
+        self.module = load_task_module(task["sim_module"])
+        self.rng = np.random.default_rng(seed)
+        self.arm = ArmSpec()
+        self.scene = self.module.build_scene(
+            task["scene"], configuration, self.rng, sim["camera"], sim["position_jitter_m"], self.arm
+        )
+        model = mujoco.MjModel.from_xml_string(self.scene.xml)
+        model.opt.timestep = float(sim["timestep"])
+        model.opt.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{sim['integrator'].upper()}")
+        self.model, self.data = model, mujoco.MjData(model)
+        pair = self.scene.pairs[""]
+        self.leader, self.follower = arm_index(model, pair.leader), arm_index(model, pair.follower)
+        self.q_home = np.append(inverse_kinematics(self.arm, np.array(HOME_TCP)), self.arm.ranges[4][1] * 0.85)
+        for idx in (self.leader, self.follower):
+            self.data.qpos[idx.qpos] = self.q_home
+        mujoco.mj_forward(model, self.data)
+        # Nominal inertia: the mass-matrix diagonal at the start pose (the follower's = the leader's).
+        full_m = np.zeros((model.nv, model.nv))
+        mujoco.mj_fullM(model, self.data, full_m)
+        self.j_n = np.diag(full_m)[self.follower.dof].copy()
+        c = sim["controller"]
+        self.gains = Gains(c["kp"], c["kd"], c["kf"], c["g_dob"], c["g_vel"])
+        self.dt = float(sim["timestep"])
+        self.tau_limit = np.array(self.arm.torque_limits)
+        self.friction_scale = float(c["friction_model_scale"])
+        names = [s["name"] for s in task["subtasks"]]
+        self.tracker = SubtaskTracker(names, self.module.subtask_checks(model, self.scene))
+        self.failed = self.module.failure_check(model, self.scene)
+        self.cameras = Cameras(model, self.scene, list(task["cameras"]), sim["camera"]) if render else None
+        self.camera_every = max(1, int(round(1.0 / (float(sim["camera"]["rate_hz"]) * self.dt))))
+        self.max_steps = int(float(task["time_limit_s"]) / self.dt)
+
+    def friction_model(self, dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Coulomb, viscous) coefficients of the identified friction model for these DOFs; the RFOB
+        subtracts c * tanh(w / eps) + v * w."""
+        return (
+            self.model.dof_frictionloss[dofs] * self.friction_scale,
+            self.model.dof_damping[dofs] * self.friction_scale,
+        )
+
+    def close(self) -> None:
+        if self.cameras is not None:
+            self.cameras.close()
+
+
+# Velocity scale of the smoothed Coulomb friction in the identified model [rad/s].
+FRICTION_SMOOTHING = 1e-3
 
 
 def run_episode(
@@ -153,54 +256,26 @@ def run_episode(
     render: bool = True,
     diagnostics: bool = False,
 ) -> EpisodeResult:
-    """Simulate one demonstration. `cfg` is the plain-dict project config."""
-    os.environ.setdefault("MUJOCO_GL", cfg["sim"]["render_backend"])
+    """Simulate one teleoperated demonstration. `cfg` is the plain-dict project config."""
     import mujoco
 
     wall0 = time.perf_counter()
     task, sim = cfg["task"], cfg["sim"]
-    mod = load_task_module(task["sim_module"])
-    rng = np.random.default_rng(seed)
-    arm = ArmSpec()
-    scene = mod.build_scene(task["scene"], configuration, rng, sim["camera"], sim["position_jitter_m"], arm)
-    model = mujoco.MjModel.from_xml_string(scene.xml)
-    model.opt.timestep = float(sim["timestep"])
-    model.opt.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{sim['integrator'].upper()}")
-    data = mujoco.MjData(model)
-    pair = scene.pairs[""]
-    li, fi = arm_index(model, pair.leader), arm_index(model, pair.follower)
-
-    from bihil.sim.kinematics import inverse_kinematics
-
-    q_home = np.append(inverse_kinematics(arm, np.array(HOME_TCP)), arm.ranges[4][1] * 0.85)
-    for idx in (li, fi):
-        data.qpos[idx.qpos] = q_home
-    mujoco.mj_forward(model, data)
-    # Nominal inertia: the mass-matrix diagonal at the start pose (the follower's, identical to the leader's).
-    full_m = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, data, full_m)
-    j_n = np.diag(full_m)[fi.dof].copy()
-    ctl_cfg = sim["controller"]
-    gains = Gains(ctl_cfg["kp"], ctl_cfg["kd"], ctl_cfg["kf"], ctl_cfg["g_dob"], ctl_cfg["g_vel"])
-    dt = float(sim["timestep"])
-    ctrl = BilateralController(q_home, q_home, j_n, gains, dt, np.array(arm.torque_limits))
-    # The identified friction model the RFOB subtracts: viscous + smoothed Coulomb.
-    fscale = float(ctl_cfg["friction_model_scale"])
+    world = SimWorld(cfg, configuration, seed, render=render)
+    model, data, dt, rng = world.model, world.data, world.dt, world.rng
+    li, fi, q_home = world.leader, world.follower, world.q_home
+    ctrl = BilateralController(q_home, q_home, world.j_n, world.gains, dt, world.tau_limit)
     both_dof = np.concatenate([li.dof, fi.dof])
-    fric_c = model.dof_frictionloss[both_dof] * fscale
-    fric_v = model.dof_damping[both_dof] * fscale
-    fric_eps = 1e-3
+    fric_c, fric_v = world.friction_model(both_dof)
+    fric_eps = FRICTION_SMOOTHING
     both_q = np.concatenate([li.qpos, fi.qpos])
     act = np.concatenate([li.act, fi.act])
+    mod, scene, arm = world.module, world.scene, world.arm
 
     plan = mod.make_plan(scene, task["subtasks"], sim["operator"], rng)
     op = ScriptedOperator(plan, arm, sim["operator"], rng, q_home, dt)
-    tracker = SubtaskTracker([s["name"] for s in task["subtasks"]], mod.subtask_checks(model, scene))
-    failed = mod.failure_check(model, scene)
-
-    cams = Cameras(model, scene, list(task["cameras"]), sim["camera"]) if render else None
-    cam_every = max(1, int(round(1.0 / (float(sim["camera"]["rate_hz"]) * dt))))
-    n_max = int(float(task["time_limit_s"]) / dt)
+    tracker, failed, cams = world.tracker, world.failed, world.cameras
+    cam_every, n_max = world.camera_every, world.max_steps
     n_j = len(ARM_JOINTS)
     log = np.zeros((n_max, 3, 2 * n_j))  # position, velocity, effort of [leader | follower]
     diag_contact = np.zeros((n_max, n_j)) if diagnostics else None
@@ -243,8 +318,7 @@ def run_episode(
             diag_contact[k] = contact_joint_torque(model, data, fi.dof)
             diag_hand[k] = hand
     n = k + 1
-    if cams is not None:
-        cams.close()
+    world.close()
     log = log[:n]
     joints = {
         "leader": {"position": log[:, 0, :n_j], "velocity": log[:, 1, :n_j], "effort": log[:, 2, :n_j]},

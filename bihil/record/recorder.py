@@ -1,0 +1,158 @@
+"""Record demonstrations: simulate an episode, write its MCAP file and its annotation file.
+
+Layout (docs/contracts.md): `<raw_dir>/<task>/<episode_id>.mcap` and, beside it,
+`<episode_id>.annotations.csv`, what a person annotating the video would write."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bihil.data.annotations import write_csv
+from bihil.paths import resolve
+from bihil.record.reader import RecordingError, read_metadata
+from bihil.record.writer import EpisodeRecording, write_episode_mcap
+from bihil.sim.arm import ARM_JOINTS
+from bihil.sim.episode import EpisodeResult, episode_seed, run_episode
+
+ANNOTATION_SUFFIX = ".annotations.csv"
+NS = 1_000_000_000
+
+
+@dataclass
+class EpisodeSummary:
+    episode_id: str
+    configuration: str
+    seed: int
+    path: str
+    duration_s: float
+    subtasks_completed: int
+    n_subtasks: int
+    success: bool
+    failure: str | None
+    bytes: int
+    wall_s: float
+    skipped: bool = False  # an identical recording was already there
+
+
+def episode_id(task: str, index: int) -> str:
+    return f"{task}_{index:03d}"
+
+
+def episode_plan(cfg: dict[str, Any], index: int) -> tuple[str, str, int]:
+    """(episode id, configuration, seed) of episode `index`: configurations alternate."""
+    confs = cfg["task"]["configurations"]
+    return episode_id(cfg["task"]["name"], index), confs[index % len(confs)], episode_seed(int(cfg["seed"]), index)
+
+
+def recording_key(cfg: dict[str, Any], configuration: str, seed: int) -> str:
+    """What determines a recording: the task, simulator config, configuration, seed and software version.
+    An existing file with the same key is the same recording, so it is not recorded again."""
+    payload = {
+        "task": cfg["task"],
+        "sim": cfg["sim"],
+        "configuration": configuration,
+        "seed": seed,
+        "version": version("bihil"),
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def raw_task_dir(cfg: dict[str, Any]) -> Path:
+    return resolve(cfg["paths"]["raw_dir"]) / cfg["task"]["name"]
+
+
+def to_recording(cfg: dict[str, Any], result: EpisodeResult, key: str) -> EpisodeRecording:
+    sim, task = cfg["sim"], cfg["task"]
+    t_ns = np.round(result.t * NS).astype(np.int64)
+    frame_ns = np.round(result.frame_t * NS).astype(np.int64)
+    names = {arm: [f"{arm}/{j}" for j in ARM_JOINTS] for arm in result.joints}
+    metadata = {
+        "episode_id": result.episode_id,
+        "task": task["name"],
+        "configuration": result.configuration,
+        "seed": result.seed,
+        "joint_rate_hz": 1.0 / result.dt,
+        "camera_rate_hz": float(sim["camera"]["rate_hz"]),
+        "cameras": list(task["cameras"]),
+        "arms": list(result.joints),
+        "joint_names": names,
+        "duration_s": float(result.t[-1]),
+        "n_joint_samples": int(len(result.t)),
+        "n_frames": {c: int(len(result.frame_t)) for c in task["cameras"]},
+        "subtasks_completed": result.completed,
+        "subtask_completed_at_s": [round(t, 3) for t in result.completed_at],
+        "n_subtasks": len(task["subtasks"]),
+        "success": result.failure is None and len(result.completed) == len(task["subtasks"]),
+        "failure": result.failure,
+        "profile": cfg["profile"],
+        "software_version": version("bihil"),
+        "image_width": int(sim["camera"]["width"]),
+        "image_height": int(sim["camera"]["height"]),
+        "recording_key": key,
+        "scene": result.scene_facts,
+        "effort": "RFOB reaction-torque estimate (N m; N for the gripper)",
+    }
+    return EpisodeRecording(
+        episode_id=result.episode_id,
+        metadata=metadata,
+        joint_names=names,
+        joint_t_ns=t_ns,
+        joints=result.joints,
+        camera_t_ns={c: frame_ns for c in task["cameras"]},
+        camera_jpeg=result.frames,
+    )
+
+
+def _existing(path: Path, key: str) -> dict[str, Any] | None:
+    """The metadata of an existing, readable recording with the same key."""
+    if not path.exists():
+        return None
+    try:
+        meta = read_metadata(path)
+    except RecordingError:
+        return None
+    return meta if meta.get("recording_key") == key else None
+
+
+def record_episode(cfg: dict[str, Any], index: int) -> EpisodeSummary:
+    """Simulate and write episode `index`, unless the same recording already exists."""
+    ep_id, configuration, seed = episode_plan(cfg, index)
+    out_dir = raw_task_dir(cfg)
+    path = out_dir / f"{ep_id}.mcap"
+    key = recording_key(cfg, configuration, seed)
+    meta = _existing(path, key)
+    if meta is not None and (out_dir / f"{ep_id}{ANNOTATION_SUFFIX}").exists():
+        return EpisodeSummary(
+            ep_id, configuration, seed, str(path), meta["duration_s"], len(meta["subtasks_completed"]),
+            meta["n_subtasks"], meta["success"], meta["failure"], path.stat().st_size, 0.0, skipped=True,
+        )
+    result = run_episode(cfg, ep_id, configuration, seed)
+    rec = to_recording(cfg, result, key)
+    # The annotation first: the MCAP file is what marks the episode as recorded.
+    spans = [(s.start_s, s.end_s, s.instruction) for s in result.spans]
+    write_csv(out_dir / f"{ep_id}{ANNOTATION_SUFFIX}", ep_id, spans)
+    size = write_episode_mcap(path, rec)
+    return EpisodeSummary(
+        ep_id, configuration, seed, str(path), float(result.t[-1]), len(result.completed),
+        len(cfg["task"]["subtasks"]), rec.metadata["success"], result.failure, size, result.wall_s,
+    )
+
+
+def summary_table(summaries: list[EpisodeSummary]) -> dict[str, Any]:
+    """Totals for the flow's report."""
+    return {
+        "episodes": len(summaries),
+        "recorded": sum(not s.skipped for s in summaries),
+        "skipped": sum(s.skipped for s in summaries),
+        "successful": sum(s.success for s in summaries),
+        "duration_s": round(sum(s.duration_s for s in summaries), 2),
+        "bytes": sum(s.bytes for s in summaries),
+        "rows": [asdict(s) for s in summaries],
+    }
