@@ -271,6 +271,11 @@ def run_episode(
     both_q = np.concatenate([li.qpos, fi.qpos])
     act = np.concatenate([li.act, fi.act])
     mod, scene, arm = world.module, world.scene, world.arm
+    if diagnostics:
+        # The gripper DOF also feels the contacts on the mirrored finger, through the equality (q_r = q_l).
+        finger_r = model.jnt_dofadr[model.joint(scene.pairs[""].follower + "finger_r").id]
+        truth_dofs = np.append(fi.dof, finger_r)
+        truth_map = np.vstack([np.eye(len(fi.dof)), np.eye(len(fi.dof))[-1]])
 
     plan = mod.make_plan(scene, task["subtasks"], sim["operator"], rng)
     op = ScriptedOperator(plan, arm, sim["operator"], rng, q_home, dt)
@@ -315,7 +320,7 @@ def run_episode(
                 break
         mujoco.mj_step(model, data)
         if diagnostics:
-            diag_contact[k] = contact_joint_torque(model, data, fi.dof)
+            diag_contact[k] = contact_joint_torque(model, data, truth_dofs) @ truth_map
             diag_hand[k] = hand
     n = k + 1
     world.close()
