@@ -30,6 +30,17 @@ from bihil.policy.low_level import (
     masked_l1,
 )
 
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Conv-heavy tests on a shared machine: one thread avoids OpenMP contention (the test profile's
+    train.num_threads does the same inside fit)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 # torchvision efficientnet_b0, from its documented architecture (MBConv table of the EfficientNet paper,
 # torchvision.models.efficientnet): block -> (in, expanded, squeeze, out, kernel). Stage 1 has no expand conv.
 B0_BLOCKS = {
@@ -337,9 +348,7 @@ def test_training_tracks_to_mlflow_with_model(make_cfg, synthetic):
 
     from bihil.train.low_level import train_low_level
 
-    cfg = make_cfg(
-        "train.device=cpu", "train.progress=false", "low.schedule.steps=5", "low.schedule.val_interval=5"
-    )
+    cfg = make_cfg("train.device=cpu", "train.progress=false", "low.schedule.steps=5", "low.schedule.val_interval=5")
     res = train_low_level(cfg, "bi_act_no_force", track=True)
     run = mlflow.tracking.MlflowClient().get_run(res.run_id)
     assert run.data.tags["variant"] == "bi_act_no_force" and run.data.params["low.hidden_dim"] == "32"

@@ -16,6 +16,9 @@ from omegaconf import II
 class TrainConfig:
     device: str = "auto"  # auto (cuda if available, else cpu) | cpu | cuda | cuda:N
     num_workers: int = 0  # DataLoader worker processes; 0 decodes in the training process
+    # torch intra-op threads (0: torch's default, one per core). On a machine shared with other work, 1
+    # avoids OpenMP threads spinning against each other (measured here: 10-50x slower steps at 2 of 2).
+    num_threads: int = 0
     seed: int = II("seed")  # seeds torch, numpy, python and the sampling order
     resume: bool = True  # continue from <run_dir>/checkpoints/last.pt when it exists
     keep_checkpoints: int = 2  # step checkpoints kept besides last.pt and best.pt (0: only those)

@@ -133,9 +133,7 @@ class StepBatchSampler:
     Each epoch is a DistributedSampler permutation (seeded by `seed` and the epoch; this rank's shard;
     a world of 1 off torchrun), cut into full batches. Skipping to a step skips indices only, no data."""
 
-    def __init__(
-        self, n: int, batch_size: int, seed: int, rank: int, world_size: int, start_step: int = 0
-    ) -> None:
+    def __init__(self, n: int, batch_size: int, seed: int, rank: int, world_size: int, start_step: int = 0) -> None:
         self.sampler = DistributedSampler(
             range(n), num_replicas=world_size, rank=rank, shuffle=True, seed=seed, drop_last=True
         )
@@ -255,6 +253,8 @@ def fit(
     if sched.steps <= 0 or sched.batch_size <= 0 or sched.log_interval <= 0:
         raise ValueError(f"schedule: steps, batch_size and log_interval must be positive, got {sched}")
 
+    if tcfg.num_threads > 0:
+        torch.set_num_threads(tcfg.num_threads)
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = resolve_device(tcfg.device, local_rank)
     ctx: DistContext = init_distributed(device, tcfg.ddp_backend)
@@ -364,9 +364,7 @@ def _fit(
         value = result.val_metrics.get(sched.val_metric)
         if value is not None and (result.best_val is None or value < result.best_val):
             result.best_val = value
-            save_checkpoint(
-                ckpt_dir / BEST, model, optimizer, done, value, extra_state() if extra_state else None
-            )
+            save_checkpoint(ckpt_dir / BEST, model, optimizer, done, value, extra_state() if extra_state else None)
             result.best_checkpoint = ckpt_dir / BEST
 
     with progress:
@@ -378,9 +376,7 @@ def _fit(
             with autocast:
                 loss, metrics = loss_fn(net, batch)
             if not torch.isfinite(loss.detach()).all():
-                raise FloatingPointError(
-                    f"{model_name}: loss is {loss.item()} at step {step} (run_dir {run_dir})"
-                )
+                raise FloatingPointError(f"{model_name}: loss is {loss.item()} at step {step} (run_dir {run_dir})")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if sched.grad_clip_norm > 0:
@@ -412,9 +408,7 @@ def _fit(
                 extra = extra_state() if extra_state else None
                 save_checkpoint(last_path, model, optimizer, done, result.best_val, extra)
                 if tcfg.keep_checkpoints > 0:
-                    save_checkpoint(
-                        ckpt_dir / f"step_{done:08d}.pt", model, optimizer, done, result.best_val, extra
-                    )
+                    save_checkpoint(ckpt_dir / f"step_{done:08d}.pt", model, optimizer, done, result.best_val, extra)
                     _prune(ckpt_dir, tcfg.keep_checkpoints)
                 result.last_checkpoint = last_path
             result.step = done
@@ -475,6 +469,4 @@ def _tensor_signature(inputs: tuple[np.ndarray, ...], output: Any) -> Any:
     outputs = None
     if isinstance(output, torch.Tensor):
         outputs = Schema([spec(output.detach().cpu().numpy(), None)])
-    return ModelSignature(
-        inputs=Schema([spec(a, n) for a, n in zip(inputs, names, strict=True)]), outputs=outputs
-    )
+    return ModelSignature(inputs=Schema([spec(a, n) for a, n in zip(inputs, names, strict=True)]), outputs=outputs)

@@ -31,10 +31,14 @@ low:  # a tiny low-level CVAE: seconds of training in pytest (2 decoder layers, 
   backbone_width_mult: 0.25
   backbone_depth_mult: 0.25
   backbone_stochastic_depth: 0.0
+  image_height: 24  # resized inside the model: the backbone's cost dominates even at this size
+  image_width: 32
   lr: 1.0e-3
   beta: 1.0
   execute_horizon: 5
   val_sample_stride: 5
   val_max_samples: 32
   val_batch_size: 16
-  schedule: {steps: 30, batch_size: 8, log_interval: 5, val_interval: 15, checkpoint_interval: 15, val_metric: val/l1_prior}
+  schedule: {steps: 24, batch_size: 8, log_interval: 4, val_interval: 12, checkpoint_interval: 12, val_metric: val/l1_prior}
+train:  # one torch thread: pytest shares the cores with other work (OpenMP contention)
+  num_threads: 1
