@@ -1,0 +1,259 @@
+"""The simulator: kinematics, the bilateral controller, the scripted operator, subtask checks, and the
+bilateral-control properties of a whole demonstration (tracking, force reflection, RFOB vs truth)."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from bihil.sim import balls
+from bihil.sim.arm import ArmSpec
+from bihil.sim.controller import AutonomousController, BilateralController, Gains, JointObserver
+from bihil.sim.episode import SimWorld, SubtaskTracker, episode_seed, run_episode
+from bihil.sim.kinematics import UnreachableError, forward_kinematics, inverse_kinematics
+from bihil.sim.operator import min_jerk
+from bihil.sim.task import load_task_module
+
+GAINS = Gains(kp=900.0, kd=60.0, kf=1.0, g_dob=200.0, g_vel=400.0)
+
+
+# --- kinematics ----------------------------------------------------------------------------------
+def test_ik_inverts_fk_over_the_workspace():
+    arm = ArmSpec()
+    rng = np.random.default_rng(0)
+    poses = np.column_stack(
+        [rng.uniform(0.12, 0.26, 200), rng.uniform(-0.15, 0.15, 200), rng.uniform(0.03, 0.15, 200),
+         rng.uniform(math.pi / 2, math.pi, 200)]
+    )
+    ok = []
+    for p in poses:
+        try:
+            q = inverse_kinematics(arm, p)
+        except UnreachableError:
+            continue
+        ok.append(np.abs(forward_kinematics(arm, q) - p).max())
+    assert len(ok) > 100  # most of this box is reachable
+    assert max(ok) < 1e-9
+
+
+def test_ik_matches_the_mjcf_model():
+    """The closed-form model and the MJCF arm agree on where the TCP is."""
+    cfg_cam = {"width": 64, "height": 48}
+    scene = balls.build_scene({}, "left", np.random.default_rng(0), cfg_cam)
+    model = mujoco.MjModel.from_xml_string(scene.xml)
+    data = mujoco.MjData(model)
+    arm = ArmSpec()
+    target = np.array([0.2, 0.05, 0.08, 2.5])
+    q = inverse_kinematics(arm, target)
+    for i, j in enumerate(("joint1", "joint2", "joint3", "joint4")):
+        data.qpos[model.jnt_qposadr[model.joint(f"follower/{j}").id]] = q[i]
+    mujoco.mj_kinematics(model, data)
+    assert np.allclose(data.site("follower/tcp").xpos, target[:3], atol=1e-6)
+
+
+def test_unreachable_pose_is_refused_with_the_joint_named():
+    with pytest.raises(UnreachableError, match="out of reach"):
+        inverse_kinematics(ArmSpec(), np.array([0.6, 0.0, 0.1, math.pi / 2]))
+
+
+# --- controller ----------------------------------------------------------------------------------
+def test_velocity_observer_converges_to_a_ramp_slope():
+    obs = JointObserver(np.zeros(1), np.ones(1), GAINS, 1e-3)
+    for k in range(1, 200):
+        obs.update(np.array([0.5 * k * 1e-3]), np.zeros(1), np.zeros(1))
+    assert obs.w[0] == pytest.approx(0.5, rel=1e-3)
+
+
+def _double_integrator(j: float, tau_ext: float, steps: int, dt: float = 1e-3):
+    """A unit joint J q'' = tau_motor + tau_ext, under the observer; returns the observer."""
+    obs = JointObserver(np.zeros(1), np.array([j]), GAINS, dt)
+    q = w = 0.0
+    tau = np.zeros(1)
+    for _ in range(steps):
+        obs.update(np.array([q]), tau, np.zeros(1))
+        tau = obs.tau_dis.copy()  # cancel the estimated disturbance (pure DOB compensation)
+        acc = (tau[0] + tau_ext) / j
+        w += acc * dt
+        q += w * dt
+    return obs, q
+
+
+def test_dob_cancels_and_rfob_estimates_a_constant_external_torque():
+    obs, q = _double_integrator(j=0.02, tau_ext=0.3, steps=300)
+    # Reaction convention: the estimate is minus the external torque; the DOB cancels it.
+    assert obs.tau_reac[0] == pytest.approx(-0.3, rel=0.02)
+    assert obs.tau_dis[0] == pytest.approx(-0.3, rel=0.02)
+    # Uncompensated, 0.3 N m on 0.02 kg m^2 for 0.3 s moves the joint 0.675 rad; with the DOB only the
+    # observer's transient (~5 ms) gets through.
+    assert abs(q) < 0.05
+
+
+def test_bilateral_law_is_symmetric_and_saturates():
+    ctl = BilateralController(np.zeros(2), np.zeros(2), np.array([0.01, 0.01]), GAINS, 1e-3, np.array([0.5, 0.5]))
+    theta = np.array([0.01, 0.0, -0.01, 0.0])  # leader ahead on joint 0, follower behind
+    tau = ctl.step(theta, np.zeros(4))
+    assert tau[0] < 0 < tau[2]  # the position channel pulls them together
+    assert tau[0] == pytest.approx(-tau[2])
+    ctl2 = BilateralController(np.zeros(1), np.zeros(1), np.array([10.0]), GAINS, 1e-3, np.array([0.5]))
+    assert np.abs(ctl2.step(np.array([1.0, -1.0]), np.zeros(2))).max() == pytest.approx(0.5)
+
+
+def test_autonomous_controller_without_force_ignores_torque():
+    a = AutonomousController(np.zeros(1), np.array([0.01]), GAINS, 1e-3, np.array([5.0]))
+    b = AutonomousController(np.zeros(1), np.array([0.01]), GAINS, 1e-3, np.array([5.0]))
+    cmd = np.array([0.02])
+    ta = a.step(np.zeros(1), np.zeros(1), cmd, np.zeros(1), None)
+    tb = b.step(np.zeros(1), np.zeros(1), cmd, np.zeros(1), np.array([0.4]))
+    assert ta[0] > 0
+    assert tb[0] == pytest.approx(ta[0] - 0.5 * GAINS.kf * 0.4)
+
+
+# --- operator, plan and checks ------------------------------------------------------------------
+def test_min_jerk_endpoints():
+    s = min_jerk(np.array([0.0, 0.5, 1.0]))
+    assert s.tolist() == [0.0, 0.5, 1.0]
+
+
+@pytest.mark.parametrize("configuration", ["left", "right"])
+def test_plan_covers_every_subtask_and_every_waypoint_is_reachable(make_cfg, configuration):
+    cfg = make_cfg()
+    rng = np.random.default_rng(1)
+    scene = balls.build_scene({}, configuration, rng, cfg["sim"]["camera"])
+    plan = balls.make_plan(scene, cfg["task"]["subtasks"], cfg["sim"]["operator"], rng)
+    assert [p.name for p in plan] == [s["name"] for s in cfg["task"]["subtasks"]]
+    arm = ArmSpec()
+    for sub in plan:
+        for wp in sub.waypoints:
+            inverse_kinematics(arm, np.array(wp.pose))  # raises if not
+    # Green is where the configuration says.
+    green_y = scene.facts["balls_xy"]["green"][1]
+    assert (green_y > 0) == (configuration == "left")
+
+
+def test_scene_rejects_bad_configuration_and_unknown_scene_keys():
+    with pytest.raises(ValueError, match="configuration"):
+        balls.build_scene({}, "middle", np.random.default_rng(0), {"width": 8, "height": 8})
+    with pytest.raises(ValueError, match="unknown keys"):
+        balls.build_scene({"drawer_widht": 0.1}, "left", np.random.default_rng(0), {"width": 8, "height": 8})
+
+
+def test_task_module_interface_is_checked():
+    with pytest.raises(ValueError, match="cannot be imported"):
+        load_task_module("bihil.sim.no_such_task")
+    with pytest.raises(ValueError, match="lacks"):
+        load_task_module("bihil.sim.kinematics")
+
+
+def test_predicates_follow_the_simulator_state(make_cfg):
+    world = SimWorld(make_cfg(), "left", 3, render=False)
+    m, d = world.model, world.data
+    checks = balls.subtask_checks(m, world.scene)
+    assert not checks["open_top_drawer"](d) and not checks["pick_green_ball"](d)
+    # Open the top drawer by hand: open, but the others are not.
+    d.qpos[m.jnt_qposadr[m.joint("drawer_top").id]] = 0.06
+    mujoco.mj_forward(m, d)
+    assert checks["open_top_drawer"](d) and not checks["open_middle_drawer"](d)
+    # Put the green ball into the open top drawer: placed, not yet closed with it inside.
+    ball = m.jnt_qposadr[m.joint("ball_green").id]
+    drawer_pos = d.body("drawer_top").xpos
+    d.qpos[ball : ball + 3] = drawer_pos + np.array([0.05, 0.0, 0.02])
+    mujoco.mj_forward(m, d)
+    assert checks["place_green_ball"](d) and not checks["close_top_drawer"](d)
+    d.qpos[m.jnt_qposadr[m.joint("drawer_top").id]] = 0.0
+    d.qpos[ball : ball + 3] = d.qpos[ball : ball + 3] + np.array([0.06, 0.0, 0.0])
+    mujoco.mj_forward(m, d)
+    assert checks["close_top_drawer"](d)
+    # A ball under the table is a failure.
+    d.qpos[ball : ball + 3] = [0.0, 0.0, -0.5]
+    mujoco.mj_forward(m, d)
+    assert "green" in world.failed(d)
+
+
+def test_tracker_completes_subtasks_in_order_only():
+    state = {"a": False, "b": True}
+    tr = SubtaskTracker(["a", "b"], {"a": lambda d: state["a"], "b": lambda d: state["b"]})
+    tr.update(0.0, None)
+    assert tr.completed == []  # b holds, but a comes first
+    state["a"] = True
+    tr.update(1.0, None)
+    tr.update(2.0, None)
+    assert tr.completed == ["a", "b"] and tr.completed_at == [1.0, 2.0] and tr.all_done
+    with pytest.raises(ValueError, match="no check"):
+        SubtaskTracker(["a", "zzz"], {"a": lambda d: True})
+
+
+def test_episode_seeds_are_distinct_and_reproducible():
+    seeds = [episode_seed(0, i) for i in range(50)]
+    assert len(set(seeds)) == 50 and seeds == [episode_seed(0, i) for i in range(50)]
+
+
+# --- whole demonstrations ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def demo():
+    """One teleoperated demonstration with ground-truth diagnostics (no cameras: physics only)."""
+    from bihil.config import compose_config, to_dict
+
+    cfg = to_dict(compose_config(["profile=test"]))
+    return run_episode(cfg, "t", "left", episode_seed(0, 0), render=False, diagnostics=True)
+
+
+def test_scripted_demonstration_completes_all_subtasks(demo):
+    assert demo.failure is None
+    assert len(demo.completed) == 12
+    assert all(b > a for a, b in zip(demo.completed_at, demo.completed_at[1:], strict=False))
+    # Annotation spans: contiguous, covering the recording, one per subtask.
+    assert [s.name for s in demo.spans] == demo.completed
+    assert demo.spans[0].start_s == 0.0 and demo.spans[-1].end_s == pytest.approx(demo.t[-1])
+    assert all(a.end_s == b.start_s for a, b in zip(demo.spans, demo.spans[1:], strict=False))
+    # Each subtask's check passes inside (or at the end of) its own annotated span.
+    for span, t_done in zip(demo.spans, demo.completed_at, strict=True):
+        assert span.start_s <= t_done <= span.end_s + 0.05
+
+
+def test_follower_tracks_leader_in_free_motion(demo):
+    free = np.abs(demo.true_contact_torque).max(axis=1) < 1e-9
+    err = demo.joints["leader"]["position"][free, :4] - demo.joints["follower"]["position"][free, :4]
+    assert free.mean() > 0.3
+    # 2 mrad RMS is ~0.5 mm at the TCP; measured ~0.3 mrad.
+    assert np.sqrt(np.mean(err**2)) < 2e-3
+
+
+def _contact_steps(demo) -> np.ndarray:
+    """Steps where the follower's arm joints feel contact (pushing/pulling a drawer, gripping, the table)."""
+    return np.abs(demo.true_contact_torque[:, :4]).max(axis=1) > 0.05
+
+
+def test_leader_feels_what_the_follower_feels(demo):
+    contact = _contact_steps(demo)
+    assert contact.sum() > 1000  # > 1 s of contact in a demonstration
+    tau_l = demo.joints["leader"]["effort"][contact, :4]
+    tau_f = demo.joints["follower"]["effort"][contact, :4]
+    each = min(np.abs(tau_l).mean(), np.abs(tau_f).mean())
+    # Each side clearly non-zero (tens of mN m), their sum small: the action-reaction goal tau_l + tau_f = 0.
+    # The residual is the force loop's transient at contact onsets (observer bandwidth 200 rad/s);
+    # measured ~0.17 of each side's mean.
+    assert each > 0.05
+    assert np.abs(tau_l + tau_f).mean() < 0.3 * each
+
+
+def test_rfob_follows_the_true_external_torque(demo):
+    contact = _contact_steps(demo)
+    est = demo.joints["follower"]["effort"][:, 1:4]  # pitch joints: the ones loaded by pushes and pulls
+    true = -demo.true_contact_torque[:, 1:4]  # reaction convention
+    # 20 ms moving average on both: the contact solver's force chatters at 1 kHz, the RFOB is low-passed
+    # at 200 rad/s (5 ms). After it the error is a few % of the signal (measured ~4%).
+    kernel = np.ones(20) / 20
+    smooth = lambda x: np.apply_along_axis(lambda c: np.convolve(c, kernel, mode="same"), 0, x)  # noqa: E731
+    e, t = smooth(est)[contact], smooth(true)[contact]
+    assert np.sqrt(np.mean((e - t) ** 2)) < 0.15 * np.sqrt(np.mean(t**2))
+    for j in range(3):
+        assert np.corrcoef(est[contact, j], true[contact, j])[0, 1] > 0.9
+
+
+@pytest.mark.parametrize("configuration", ["right"])
+def test_a_right_configuration_demo_succeeds_too(make_cfg, configuration):
+    r = run_episode(make_cfg(), "t", configuration, episode_seed(0, 1), render=False)
+    assert r.success and len(r.completed) == 12
