@@ -36,8 +36,10 @@ from bihil.policy.high_level import (
     LossWeights,
     export_module,
     high_level_loss,
+    variant_name,
     variant_overrides,
     weighted_bce,
+    with_variant,
 )
 
 SPEC = SyntheticSpec(n_subtasks=6, kinds=3, n_cameras=2, dim=8, frame_rate_hz=5.0, subtask_s=(2.0, 3.0))
@@ -122,6 +124,17 @@ def test_outputs_per_variant(make_cfg, variant):
     export = export_module(model)
     flat = export(*export.example_inputs(B))
     assert flat.shape == (B, max(stop for _, stop in export.output_layout().values()))
+
+
+def test_variant_switches(make_cfg):
+    cfg = make_cfg()
+    for name, switches in VARIANTS.items():
+        high = with_variant(cfg, name)["high"]
+        assert {k: high[k] for k in switches} == switches and variant_name(**switches) == name
+        assert make_cfg(*variant_overrides(name))["high"] == high
+    assert cfg["high"]["use_keyframes"] and cfg["high"]["use_spr"]  # the copy left the original alone
+    with pytest.raises(ValueError, match="unknown variant 'nope'"):
+        with_variant(cfg, "nope")
 
 
 def test_wrong_window_shape_names_the_expected_one(make_cfg):

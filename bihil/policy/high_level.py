@@ -37,6 +37,13 @@ def variant_overrides(name: str) -> list[str]:
     return [f"high.{k}={str(v).lower()}" for k, v in VARIANTS[name].items()]
 
 
+def with_variant(cfg: Mapping[str, Any], name: str) -> dict[str, Any]:
+    """A copy of a plain config with the high-level switches of variant `name` set."""
+    if name not in VARIANTS:
+        raise ValueError(f"high_level: unknown variant {name!r}; known: {sorted(VARIANTS)}")
+    return {**cfg, "high": {**cfg["high"], **VARIANTS[name]}}
+
+
 def variant_name(use_keyframes: bool, use_spr: bool) -> str:
     for name, sw in VARIANTS.items():
         if sw == {"use_keyframes": bool(use_keyframes), "use_spr": bool(use_spr)}:
@@ -234,9 +241,7 @@ class HighLevelStepper:
     The window holds the last N ticks' frames (the first frame repeats until N ticks have passed, as in
     training); the memory is a `KeyframeMemory` over the frames the policy has seen."""
 
-    def __init__(
-        self, model: HighLevelPolicy, high: Any, frame_rate_hz: float, device: str | torch.device = "cpu"
-    ):
+    def __init__(self, model: HighLevelPolicy, high: Any, frame_rate_hz: float, device: str | torch.device = "cpu"):
         self.model = model.eval()
         self.device = torch.device(device)
         self.window = model.window
@@ -262,9 +267,7 @@ class HighLevelStepper:
         if not np.all(np.isfinite(emb)):
             raise ValueError(f"high_level: non-finite embedding at frame {frame_index}")
         if self._frames and frame_index <= self._frames[-1]:
-            raise ValueError(
-                f"high_level: frame {frame_index} after {self._frames[-1]}; reset() between episodes"
-            )
+            raise ValueError(f"high_level: frame {frame_index} after {self._frames[-1]}; reset() between episodes")
         self._frames.append(int(frame_index))
         self._seen[int(frame_index)] = emb
         recent = self._frames[-self.window :]

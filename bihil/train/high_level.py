@@ -28,6 +28,7 @@ from bihil.policy.high_level import (
     export_module,
     high_level_loss,
     variant_name,
+    with_variant,
 )
 from bihil.train.loop import FitResult, fit
 
@@ -148,16 +149,12 @@ def train_high_level(
                 if r.episode_id in seen:
                     continue
                 seen.add(r.episode_id)
-                path = plot_rollout(
-                    r, names, run_dir / "plots" / f"{r.episode_id}.png", f"{r.episode_id} ({variant})"
-                )
+                path = plot_rollout(r, names, run_dir / "plots" / f"{r.episode_id}.png", f"{r.episode_id} ({variant})")
                 plots.append(path)
         if active is not None:
             import mlflow
 
-            mlflow.log_metrics(
-                {f"final/{k}": v for k, v in metrics.items() if not math.isnan(v)}, step=res.step
-            )
+            mlflow.log_metrics({f"final/{k}": v for k, v in metrics.items() if not math.isnan(v)}, step=res.step)
             for p in plots:
                 mlflow.log_artifact(str(p), artifact_path="rollouts")
         return HighLevelResult(
@@ -282,9 +279,14 @@ def load_dataset_episodes(
 
 
 def train_high_level_from_dataset(
-    cfg: Mapping[str, Any], encoder_id: str | None = None, run_dir: str | Path | None = None
+    cfg: Mapping[str, Any],
+    variant: str | None = None,
+    encoder_id: str | None = None,
+    run_dir: str | Path | None = None,
 ) -> HighLevelResult:
-    """The real-data run: the labelled dataset's parent episodes and cached embeddings, split by parent
-    episode, one variant as `cfg["high"]` selects (`bihil.policy.high_level.variant_overrides`)."""
+    """The real-data run: the labelled dataset's parent episodes with their cached frame embeddings, split
+    by parent episode (`dabi/splits.json`), one variant (`VARIANTS`; None: as `cfg["high"]` says)."""
+    if variant is not None:
+        cfg = with_variant(cfg, variant)
     train, val = load_dataset_episodes(cfg, encoder_id)
     return train_high_level(cfg, train, val, run_dir=run_dir)
