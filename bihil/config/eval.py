@@ -1,11 +1,50 @@
-"""Config of closed-loop evaluation."""
+"""Config of closed-loop evaluation (`bihil/eval/`, `flows/evaluate.py`).
+
+The trained system drives the follower in the simulator the demos were recorded in: the high-level policy
+at `high_rate_hz`, the low-level policy at `low_rate_hz`, the follower's controller at 1 / sim.timestep.
+Trials run on seeds of their own stream (`seed_stream`), never the recording's."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from omegaconf import II
+
+
+@dataclass
+class VideoConfig:
+    enabled: bool = True
+    fps: float = 25.0  # mp4 frame rate (simulated time, real speed); a divisor of the camera rate
+    trial: int = 0  # which trial of each configuration is filmed (and plotted), -1: none
+    quality: int = 6  # imageio-ffmpeg quality 0..10
 
 
 @dataclass
 class EvalConfig:
-    # Placeholder: the stage that owns this section adds its fields here.
-    enabled: bool = True
+    # What to evaluate (bihil.eval.policies.VARIANTS): the paper's models, `oracle` (the scripted operator
+    # replayed through the autonomous path), `hold` (holds the start pose: a known failure).
+    variants: list[str] = field(
+        default_factory=lambda: ["bi_act", "bi_act_no_force", "wo_kf_spr", "wo_spr", "wo_kf", "bihil"]
+    )
+    trials_per_configuration: int = 10
+    configurations: list[str] = field(default_factory=list)  # empty: every configuration of the task
+    seed: int = II("seed")
+    # Eval seeds are SeedSequence([seed, seed_stream, configuration index, trial]); recordings use
+    # SeedSequence([seed, episode index]), so the two streams never share a seed (checked at run time).
+    seed_stream: int = 7919
+    # Rates. The low-level policy acts once per camera frame (its training data is at the camera rate).
+    high_rate_hz: float = II("high.rate_hz")
+    low_rate_hz: float = II("sim.camera.rate_hz")
+    # Between low-level ticks the 1 kHz controller tracks: `hold` the tick's action, or `linear` from the
+    # previous action to this one (the action is the leader state one low-level step ahead).
+    interpolation: str = "linear"
+    time_limit_s: float = II("task.time_limit_s")  # a trial that runs past this is cut off
+    # The oracle's action at low tick i is the recorded leader at tick i + oracle_offset (the trained
+    # policies' action_offset: they predict the next leader state).
+    oracle_offset: int = II("low.action_offset")
+    torch_threads: int = 1  # per rollout worker (workers x threads <= cores)
+    device: str = "cpu"
+    # Where trained policies are read from: <runs_dir>/<task>/{high,low}/<variant>/ (training's run dirs).
+    runs_dir: str = II("paths.runs_dir")
+    high_checkpoint: str = "best.pt"  # in <high run dir>/checkpoints/; falls back to last.pt
+    video: VideoConfig = field(default_factory=VideoConfig)

@@ -1,0 +1,252 @@
+"""Closed-loop rollouts: a policy drives the follower in the simulator the demos were recorded in.
+
+    trial_plan(cfg, variant) -> [TrialSpec]      which configurations and seeds (never a training seed)
+    run_rollout(cfg, policy, trial) -> Rollout   one trial, policy in the loop
+
+Per control step (1 kHz, `sim.timestep`), as `run_episode` records: at a camera step the task's subtask
+checks and the failure check run on the state the cameras see; at a high-level tick (`eval.high_rate_hz`)
+the high level updates its command / SPR / keyframe memory; at a low-level tick (`eval.low_rate_hz`) the
+low level gives the next leader state; every step the follower's half of the 4-channel law
+(`AutonomousController`) tracks the command (`CommandInterpolator`), by position only when the policy
+has no force channel. A trial ends on success (every subtask done), on a failure, or at the time limit."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bihil.eval.policies import EvalPolicy, LiveFrames, Observation
+from bihil.eval.schedule import CommandInterpolator, HierarchySchedule
+
+END_SUCCESS, END_FAILURE, END_TIME_LIMIT = "success", "failure", "time_limit"
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    variant: str
+    configuration: str
+    trial: int  # index within the configuration
+    seed: int
+    film: bool = False  # record a video and the high-level trace plot of this trial
+
+
+@dataclass
+class Rollout:
+    variant: str
+    configuration: str
+    trial: int
+    seed: int
+    n_subtasks: int
+    completed: list[str]
+    completed_at: list[float]
+    end: str  # success | failure | time_limit
+    failure: str | None
+    sim_s: float  # simulated seconds
+    wall_s: float
+    policy_s: float  # inside the policy's ticks, rendering excluded
+    render_s: float  # rendering + JPEG for the policy
+    reset_s: float = 0.0  # the policy's reset (the oracle records its demonstration here)
+    n_high_ticks: int = 0
+    n_low_ticks: int = 0
+    trace: list[dict[str, Any]] = field(default_factory=list)  # per high tick: t, subtask, spr, memory...
+    video: list[np.ndarray] | None = None  # RGB frames at eval.video.fps (filmed trials)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.end == END_SUCCESS
+
+    @property
+    def n_completed(self) -> int:
+        return len(self.completed)
+
+    def summary(self) -> dict[str, Any]:
+        """One flat row (no trace / video): what the report and the CSV take."""
+        return {
+            "variant": self.variant,
+            "configuration": self.configuration,
+            "trial": self.trial,
+            "seed": self.seed,
+            "n_subtasks": self.n_subtasks,
+            "n_completed": self.n_completed,
+            "success": self.success,
+            "end": self.end,
+            "failure": self.failure or "",
+            "sim_s": round(self.sim_s, 3),
+            "wall_s": round(self.wall_s, 3),
+            "policy_s": round(self.policy_s, 3),
+            "render_s": round(self.render_s, 3),
+            "reset_s": round(self.reset_s, 3),
+            "completed_at": ";".join(f"{t:.2f}" for t in self.completed_at),
+            **{k: v for k, v in self.extra.items() if isinstance(v, int | float | str | bool)},
+        }
+
+
+# --- seeds ---
+
+
+def eval_seed(cfg: Mapping[str, Any], configuration_index: int, trial: int) -> int:
+    ev = cfg["eval"]
+    ss = np.random.SeedSequence([int(ev["seed"]), int(ev["seed_stream"]), int(configuration_index), int(trial)])
+    return int(ss.generate_state(1)[0])
+
+
+def training_seeds(cfg: Mapping[str, Any]) -> set[int]:
+    from bihil.sim.episode import episode_seed
+
+    return {episode_seed(int(cfg["seed"]), i) for i in range(int(cfg["n_episodes"]))}
+
+
+def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
+    """`eval.trials_per_configuration` trials of every configuration (`eval.configurations`, default the
+    task's), on seeds of the eval stream; a seed that a recorded demo used is refused."""
+    ev, task = cfg["eval"], cfg["task"]
+    confs = list(ev["configurations"] or task["configurations"])
+    unknown = [c for c in confs if c not in task["configurations"]]
+    if unknown:
+        raise ValueError(f"eval.configurations: {unknown} not in task {task['name']}'s {task['configurations']}")
+    n = int(ev["trials_per_configuration"])
+    if n < 1:
+        raise ValueError(f"eval.trials_per_configuration={n}: must be >= 1")
+    film = int(ev["video"]["trial"]) if ev["video"]["enabled"] else -1
+    train = training_seeds(cfg)
+    plan = []
+    for conf in confs:
+        ci = list(task["configurations"]).index(conf)
+        for k in range(n):
+            seed = eval_seed(cfg, ci, k)
+            if seed in train:
+                raise ValueError(f"eval: seed {seed} of trial {conf}/{k} is a recording seed; change eval.seed_stream")
+            plan.append(TrialSpec(variant, conf, k, seed, film=k == film))
+    return plan
+
+
+# --- one rollout ---
+
+FRICTION_SMOOTHING = 1e-3  # as the recording's identified model (bihil.sim.episode)
+
+
+def run_rollout(cfg: Mapping[str, Any], policy: EvalPolicy, trial: TrialSpec) -> Rollout:
+    """Run one trial with `policy` in the loop. `cfg` is the full plain config."""
+    import mujoco
+
+    from bihil.sim.controller import AutonomousController
+    from bihil.sim.episode import SimWorld
+
+    wall0 = time.perf_counter()
+    ev, task = cfg["eval"], cfg["task"]
+    render = bool(policy.needs_images or trial.film)
+    world = SimWorld(dict(cfg), trial.configuration, trial.seed, render=render)
+    try:
+        sched = HierarchySchedule.from_config(cfg)
+        if sched.dt != world.dt:
+            raise ValueError(f"eval: schedule period {sched.dt} s differs from the world's {world.dt} s")
+        model, data, fi, li = world.model, world.data, world.follower, world.leader
+        n_j = len(fi.dof)
+        ctrl = AutonomousController(world.q_home, world.j_n, world.gains, world.dt, world.tau_limit)
+        fric_c, fric_v = world.friction_model(fi.dof)
+        interp = CommandInterpolator(
+            ev["interpolation"], sched.low_every, np.concatenate([world.q_home, np.zeros(2 * n_j)])
+        )
+        frames = LiveFrames(world, list(task["cameras"]))
+        tracker, failed = world.tracker, world.failed
+        n_max = int(round(float(ev["time_limit_s"]) / world.dt))
+        video_every = 0
+        video: list[np.ndarray] | None = None
+        if trial.film and world.cameras is not None:
+            video_every = max(1, int(round(1.0 / (float(ev["video"]["fps"]) * world.dt))))
+            video = []
+        r0 = time.perf_counter()
+        policy.reset(trial.configuration, trial.seed)
+        reset_s = time.perf_counter() - r0
+        qpos, qfrc_bias, ctrl_arr = data.qpos, data.qfrc_bias, data.ctrl
+        obs = ctrl.obs
+        end, failure = END_TIME_LIMIT, None
+        policy_s, n_high, n_low = 0.0, 0, 0
+        trace: list[dict[str, Any]] = []
+        force = bool(policy.force)
+        k = 0
+        for k in range(n_max):  # noqa: B007 (k is the trial's length afterwards)
+            if sched.is_camera(k):
+                t = k * world.dt
+                tracker.update(t, data)
+                failure = failed(data)
+                if failure:
+                    end = END_FAILURE
+                    break
+                if tracker.all_done:
+                    end = END_SUCCESS
+                    break
+                if video is not None and k % video_every == 0:
+                    video.append(world.cameras.render(data).copy())
+            if sched.is_low(k):
+                t = k * world.dt
+                # The follower as the recording logged it: the observer's state after the last update
+                # (velocity and RFOB torque lag the encoder by one 1 ms step, as they do in a real loop).
+                o = Observation(
+                    t, k, sched.low_tick_index(k), sched.frame_index(k),
+                    {"position": qpos[fi.qpos].copy(), "velocity": obs.w.copy(), "effort": obs.tau_reac.copy()},
+                    frames.at(k),
+                )  # fmt: skip
+                r0 = frames.render_s
+                p0 = time.perf_counter()
+                if sched.is_high(k):
+                    hs = policy.high_tick(o)
+                    n_high += 1
+                    if hs is not None:
+                        trace.append(
+                            {
+                                "t": t,
+                                "frame_index": o.frame_index,
+                                "subtask_index": hs.subtask_index,
+                                "spr": hs.spr,
+                                "keyframe_probs": hs.keyframe_probs,
+                                "window_frames": hs.window_frames,
+                                "memory": hs.memory,
+                                "n_completed": len(tracker.completed),
+                            }
+                        )
+                cmd = policy.low_tick(o)
+                n_low += 1
+                effort = cmd.effort if (force and cmd.effort is not None) else np.zeros(n_j)
+                interp.set(np.concatenate([cmd.position, cmd.velocity, effort]))
+                policy_s += time.perf_counter() - p0 - (frames.render_s - r0)
+            c = interp.value()
+            theta_f = qpos[fi.qpos]
+            tau_model = qfrc_bias[fi.dof] + fric_c * np.tanh(obs.w / FRICTION_SMOOTHING) + fric_v * obs.w
+            ctrl_arr[fi.act] = ctrl.step(theta_f, tau_model, c[:n_j], c[n_j : 2 * n_j], c[2 * n_j :] if force else None)
+            # The leader arm is in the model (hidden, no contacts) but unused: hold it against gravity.
+            ctrl_arr[li.act] = qfrc_bias[li.dof]
+            mujoco.mj_step(model, data)
+        extra: dict[str, Any] = {"renders": frames.renders}
+        demo = getattr(policy, "demo", None)
+        if demo is not None:  # the oracle: did the demonstration it replays succeed?
+            extra["demo_success"] = bool(demo.success)
+            extra["demo_n_completed"] = len(demo.completed)
+        return Rollout(
+            variant=trial.variant,
+            configuration=trial.configuration,
+            trial=trial.trial,
+            seed=trial.seed,
+            n_subtasks=len(tracker.names),
+            completed=list(tracker.completed),
+            completed_at=list(tracker.completed_at),
+            end=end,
+            failure=failure,
+            sim_s=k * world.dt,
+            wall_s=time.perf_counter() - wall0,
+            policy_s=policy_s,
+            render_s=frames.render_s,
+            reset_s=reset_s,
+            n_high_ticks=n_high,
+            n_low_ticks=n_low,
+            trace=trace,
+            video=video,
+            extra=extra,
+        )
+    finally:
+        world.close()

@@ -1,0 +1,406 @@
+"""What the closed-loop evaluator drives the follower with: one interface, one adapter per kind of policy.
+
+    EvalPolicy.reset(configuration, seed)     a new trial
+    EvalPolicy.high_tick(obs) -> HighState    at the high-level rate (None: no high level)
+    EvalPolicy.low_tick(obs) -> LeaderCommand at the low-level rate: the predicted leader state
+
+Kinds (`VARIANTS`):
+- `trained`: the paper's models as training left them: the high level from its run directory's checkpoint
+  (`HighLevelStepper`, with its keyframe memory), the low level from `policy.pt` (`LowLevelRunner`, with
+  action chunking / temporal ensembling), live frames embedded by the same frozen encoder as the cache.
+- `oracle`: the scripted operator's demonstration for the trial's seed (recorded by `run_episode` in the
+  same world), its leader angle / velocity / RFOB torque replayed at the low-level rate through the
+  autonomous path. It proves the evaluation sound: what a perfect low-level policy would score.
+- `hold`: the start pose, forever (a known outcome: nothing completes)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bihil.paths import resolve
+
+QUANTITIES = ("position", "velocity", "effort")
+
+
+@dataclass(frozen=True)
+class VariantSpec:
+    name: str
+    label: str  # as the paper's tables name it
+    kind: str  # trained | oracle | hold
+    high: str | None = None  # high-level variant (bihil.policy.high_level.VARIANTS); None: no high level
+    low: str | None = None  # low-level variant (bihil.policy.low_level.VARIANTS)
+
+
+VARIANTS: dict[str, VariantSpec] = {
+    v.name: v
+    for v in (
+        VariantSpec("bi_act", "Bi-ACT (Baseline)", "trained", None, "bi_act"),
+        VariantSpec("bi_act_no_force", "Bi-ACT w/o force", "trained", None, "bi_act_no_force"),
+        VariantSpec("wo_kf_spr", "Bi-HIL (w/o KF&SPR)", "trained", "wo_kf_spr", "command_only"),
+        VariantSpec("wo_spr", "Bi-HIL (w/o SPR)", "trained", "wo_spr", "command_only"),
+        VariantSpec("wo_kf", "Bi-HIL (w/o KF)", "trained", "wo_kf", "bihil"),
+        VariantSpec("bihil", "Bi-HIL (Proposed)", "trained", "bihil", "bihil"),
+        VariantSpec("oracle", "Scripted operator (oracle)", "oracle"),
+        VariantSpec("hold", "Hold start pose", "hold"),
+    )
+}
+
+
+def get_variant(name: str) -> VariantSpec:
+    if name not in VARIANTS:
+        raise ValueError(f"eval.variants: unknown variant {name!r}; expected one of {sorted(VARIANTS)}")
+    return VARIANTS[name]
+
+
+@dataclass
+class LeaderCommand:
+    """The leader state the follower's controller tracks; `effort` None = position only (no force)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    effort: np.ndarray | None = None
+
+
+@dataclass
+class HighState:
+    """What the high level decided at a tick (for the low level, and for the plot)."""
+
+    subtask_index: int
+    spr: float | None = None
+    keyframe_probs: list[float] | None = None
+    window_frames: list[int] = field(default_factory=list)
+    memory: list[int] = field(default_factory=list)  # keyframes after this tick's update (frame indices)
+
+
+class LiveFrames:
+    """The current camera frames, rendered only when someone asks (most low-level ticks reuse a chunk and
+    need no image). Frames go through JPEG like the recorded ones, so the policies see what they were
+    trained on (same encoder, same quality)."""
+
+    def __init__(self, world, cameras: list[str]):
+        self.world, self.cameras = world, list(cameras)
+        self._k = -1
+        self._jpegs: list[bytes] | None = None
+        self._rgb: dict[str, np.ndarray] = {}
+        self.render_s = 0.0
+        self.renders = 0
+
+    def at(self, step: int) -> LiveFrames:
+        if step != self._k:
+            self._k, self._jpegs, self._rgb = step, None, {}
+        return self
+
+    def jpegs(self) -> list[bytes]:
+        """JPEG bytes per camera, in `cameras` order."""
+        if self._jpegs is None:
+            import time
+
+            if self.world.cameras is None:
+                raise RuntimeError("eval: the policy needs camera frames but the world renders none")
+            t0 = time.perf_counter()
+            self._jpegs = self.world.cameras.capture(self.world.data)
+            self.render_s += time.perf_counter() - t0
+            self.renders += 1
+        return self._jpegs
+
+    def rgb(self, camera: str) -> np.ndarray:
+        if camera not in self._rgb:
+            from bihil.embed.encoders import decode_jpeg
+
+            i = self.cameras.index(camera)
+            img, why = decode_jpeg(self.jpegs()[i])
+            if img is None:
+                raise RuntimeError(f"eval: live frame of camera {camera} did not decode ({why})")
+            self._rgb[camera] = img
+        return self._rgb[camera]
+
+    # A Mapping-like view (camera -> RGB) for `LowLevelRunner.step`, which indexes it only when querying.
+    def __getitem__(self, camera: str) -> np.ndarray:
+        return self.rgb(camera)
+
+    def keys(self):
+        return list(self.cameras)
+
+    def __iter__(self):
+        return iter(self.cameras)
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+
+Mapping.register(LiveFrames)
+
+
+@dataclass
+class Observation:
+    t: float  # seconds since the start of the trial
+    step: int  # control step
+    low_tick: int  # low-level tick index
+    frame_index: int  # camera frame index (camera-rate timeline, as in the recordings)
+    follower: dict[str, np.ndarray]  # position / velocity / effort (RFOB), as recorded
+    frames: LiveFrames
+
+
+class EvalPolicy:
+    """Base: subclasses fill in the ticks. `force`: the effort channel is commanded; `needs_images`: the
+    world must render (the evaluator renders anyway for a filmed trial)."""
+
+    name = "policy"
+    force = True
+    needs_images = False
+
+    def reset(self, configuration: str, seed: int) -> None:  # noqa: B027 (optional hook)
+        pass
+
+    def high_tick(self, obs: Observation) -> HighState | None:
+        return None
+
+    def low_tick(self, obs: Observation) -> LeaderCommand:
+        raise NotImplementedError
+
+    def close(self) -> None:  # noqa: B027 (optional hook)
+        pass
+
+
+class HoldPolicy(EvalPolicy):
+    """Commands the follower's pose at the trial's first tick, at rest: it stays home; nothing completes."""
+
+    name = "hold"
+
+    def reset(self, configuration: str, seed: int) -> None:
+        self.q: np.ndarray | None = None
+
+    def low_tick(self, obs: Observation) -> LeaderCommand:
+        if self.q is None:
+            self.q = np.array(obs.follower["position"], dtype=np.float64)
+        z = np.zeros_like(self.q)
+        return LeaderCommand(self.q, z, z)
+
+
+class OraclePolicy(EvalPolicy):
+    """The scripted operator's demonstration in the trial's world, replayed at the low-level rate.
+
+    `reset` records the teleoperated demo for (configuration, seed) without cameras; low tick i returns the
+    recorded leader at tick i + `offset` (clamped to the last sample: the leader rests at the end)."""
+
+    name = "oracle"
+
+    def __init__(self, cfg: Mapping[str, Any], low_every: int, offset: int):
+        self.cfg, self.low_every, self.offset = cfg, int(low_every), int(offset)
+        self.demo = None
+        self._traj: dict[str, np.ndarray] = {}
+
+    def reset(self, configuration: str, seed: int) -> None:
+        from bihil.sim.episode import run_episode
+
+        self.demo = run_episode(dict(self.cfg), f"oracle_{configuration}_{seed}", configuration, seed, render=False)
+        lead = self.demo.joints["leader"]
+        self._traj = {q: np.asarray(lead[q])[:: self.low_every] for q in QUANTITIES}
+        names = [s["name"] for s in self.cfg["task"]["subtasks"]]
+        self._span_start = np.array([s.start_s for s in self.demo.spans])
+        self._span_end = np.array([s.end_s for s in self.demo.spans])
+        self._span_index = np.array([names.index(s.name) for s in self.demo.spans])
+
+    @property
+    def demo_success(self) -> bool:
+        return bool(self.demo is not None and self.demo.success)
+
+    def high_tick(self, obs: Observation) -> HighState | None:
+        """The demonstration's own subtask and SPR at this time (ground truth, for the plot)."""
+        if not len(self._span_start):
+            return None
+        i = int(np.clip(np.searchsorted(self._span_start, obs.t, side="right") - 1, 0, len(self._span_start) - 1))
+        length = max(self._span_end[i] - self._span_start[i], 1e-9)
+        spr = float(np.clip((obs.t - self._span_start[i]) / length, 0.0, 1.0))
+        return HighState(int(self._span_index[i]), spr)
+
+    def low_tick(self, obs: Observation) -> LeaderCommand:
+        if self.demo is None:
+            raise RuntimeError("oracle: low_tick before reset()")
+        n = len(self._traj["position"])
+        i = min(obs.low_tick + self.offset, n - 1)
+        return LeaderCommand(*(self._traj[q][i] for q in QUANTITIES))
+
+
+# --- the trained models ---
+
+
+def high_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
+    return resolve(cfg["eval"]["runs_dir"]) / cfg["task"]["name"] / "high" / variant
+
+
+def low_policy_path(cfg: Mapping[str, Any], variant: str) -> Path:
+    from bihil.train.low_level import POLICY_FILE
+
+    return resolve(cfg["eval"]["runs_dir"]) / cfg["task"]["name"] / "low" / variant / POLICY_FILE
+
+
+def load_high_level(cfg: Mapping[str, Any], variant: str):
+    """(model, high config section) of a trained high-level variant, from its run directory."""
+    from bihil.policy.high_level import VARIANTS as HIGH_VARIANTS
+    from bihil.policy.high_level import HighLevelPolicy
+    from bihil.train.loop import LAST, checkpoint_dir, load_checkpoint
+
+    if variant not in HIGH_VARIANTS:
+        raise ValueError(f"eval: unknown high-level variant {variant!r}; expected one of {sorted(HIGH_VARIANTS)}")
+    high = dict(cfg["high"])
+    high.update(HIGH_VARIANTS[variant])
+    ckpts = checkpoint_dir(high_run_dir(cfg, variant))
+    path = ckpts / cfg["eval"]["high_checkpoint"]
+    if not path.exists():
+        path = ckpts / LAST
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{ckpts}: no high-level checkpoint ({cfg['eval']['high_checkpoint']} or {LAST}) for variant "
+            f"{variant}; train it first (bihil.train.high_level)"
+        )
+    state = load_checkpoint(path)
+    sd = state["model"]
+    try:
+        emb_dim, n_cameras = int(sd["in_norm.weight"].shape[0]), int(sd["cam_emb"].shape[0])
+        n_subtasks = int(sd["cmd_head.weight"].shape[0])
+    except KeyError as err:
+        raise RuntimeError(f"{path}: not a high-level policy checkpoint (no {err} in its weights)") from err
+    task = cfg["task"]
+    names = [s["name"] for s in task["subtasks"]]
+    saved = state.get("extra", {}).get("subtask_names")
+    if n_subtasks != len(names) or (saved is not None and list(saved) != names):
+        raise ValueError(f"{path}: trained on subtasks {saved or n_subtasks}, the task has {names}")
+    if n_cameras != len(task["cameras"]):
+        raise ValueError(f"{path}: trained on {n_cameras} cameras, the task has {list(task['cameras'])}")
+    model = HighLevelPolicy.from_config(high, emb_dim=emb_dim, n_cameras=n_cameras, n_subtasks=n_subtasks)
+    try:
+        model.load_state_dict(sd)
+    except RuntimeError as err:
+        raise RuntimeError(f"{path}: weights do not fit the `high` config's sizes ({err})") from err
+    return model.eval(), high
+
+
+class HierarchicalPolicy(EvalPolicy):
+    """A trained high level (or none, for Bi-ACT) over a trained low level.
+
+    High tick: embed the current frame of every camera, step the `HighLevelStepper` (keyframe memory
+    inside), keep its command (as the instruction's embedding) and SPR until the next tick. Low tick: the
+    `LowLevelRunner` (chunking) on the live images, the follower state and the held command / SPR."""
+
+    needs_images = True
+
+    def __init__(
+        self,
+        name: str,
+        low_runner,
+        stepper=None,
+        image_encoder=None,
+        instructions: list[str] | None = None,
+        instruction_embeddings: Mapping[str, np.ndarray] | None = None,
+        cameras: list[str] | None = None,
+    ):
+        self.name = name
+        self.low, self.stepper, self.encoder = low_runner, stepper, image_encoder
+        v = low_runner.policy.variant
+        self.force = bool(v.force)
+        self.cameras = list(cameras or low_runner.spec.cameras)
+        if (v.instruction or v.spr) and stepper is None:
+            raise ValueError(f"eval {name}: the low level needs a command / SPR but there is no high level")
+        if v.spr and not stepper.model.use_spr:
+            raise ValueError(f"eval {name}: the low level needs the SPR, the high level predicts none")
+        self._instr: list[np.ndarray] = []
+        if v.instruction:
+            missing = [s for s in instructions or [] if s not in (instruction_embeddings or {})]
+            if not instructions or missing:
+                raise ValueError(f"eval {name}: no instruction embeddings for {missing or 'the task'}")
+            self._instr = [np.asarray(instruction_embeddings[s], np.float32) for s in instructions]
+        self._state: HighState | None = None
+
+    def reset(self, configuration: str, seed: int) -> None:
+        self.low.reset()
+        if self.stepper is not None:
+            self.stepper.reset()
+        self._state = None
+
+    def high_tick(self, obs: Observation) -> HighState | None:
+        if self.stepper is None:
+            return None
+        emb = self.encoder.embed_jpegs(obs.frames.jpegs())  # (cameras, D), cameras in task order
+        out = self.stepper.step(obs.frame_index, emb)
+        self._state = HighState(
+            out.subtask_index, out.spr, out.keyframe_probs, list(out.window_frames), list(out.memory_out)
+        )
+        return self._state
+
+    def low_tick(self, obs: Observation) -> LeaderCommand:
+        v = self.low.policy.variant
+        instr = spr = None
+        if self.stepper is not None:
+            if self._state is None:
+                raise RuntimeError(f"eval {self.name}: low tick before the first high tick")
+            instr = self._instr[self._state.subtask_index] if v.instruction else None
+            spr = self._state.spr if v.spr else None
+        act = self.low.step(obs.frames, obs.follower, instr, spr)
+        return LeaderCommand(act["position"], act["velocity"], act.get("effort") if self.force else None)
+
+
+def load_trained(cfg: Mapping[str, Any], variant: str) -> HierarchicalPolicy:
+    spec = get_variant(variant)
+    if spec.kind != "trained":
+        raise ValueError(f"eval: variant {variant} is not a trained policy")
+    import torch
+
+    from bihil.data.layout import DatasetLayout
+    from bihil.policy.high_level import HighLevelStepper
+    from bihil.policy.low_level import LowLevelRunner, load_policy
+
+    ev = cfg["eval"]
+    torch.set_num_threads(int(ev["torch_threads"]))
+    task = cfg["task"]
+    low = load_policy(low_policy_path(cfg, spec.low), map_location=ev["device"])
+    if low.cfg.variant != spec.low:
+        raise ValueError(f"{low_policy_path(cfg, spec.low)}: holds variant {low.cfg.variant}, expected {spec.low}")
+    if list(low.spec.cameras) != list(task["cameras"]):
+        raise ValueError(
+            f"{low_policy_path(cfg, spec.low)}: trained on cameras {low.spec.cameras}, task has {task['cameras']}"
+        )
+    runner = LowLevelRunner(low, device=ev["device"])
+    stepper = encoder = emb = None
+    if spec.high is not None:
+        from bihil.embed.stage import image_encoder
+        from bihil.train.high_level import image_encoder_id
+        from bihil.train.low_level import instruction_embeddings
+
+        model, high = load_high_level(cfg, spec.high)
+        stepper = HighLevelStepper(model, high, float(cfg["sim"]["camera"]["rate_hz"]), ev["device"])
+        encoder = image_encoder(dict(cfg))
+        if encoder.encoder_id != image_encoder_id(cfg):
+            raise ValueError(
+                f"eval {variant}: the high level was trained on {image_encoder_id(cfg)} embeddings, the embed "
+                f"config builds {encoder.encoder_id}"
+            )
+        if low.variant.instruction:
+            emb = instruction_embeddings(cfg, DatasetLayout.from_config(cfg))
+    return HierarchicalPolicy(
+        variant,
+        runner,
+        stepper,
+        encoder,
+        [s["instruction"] for s in task["subtasks"]],
+        emb,
+        list(task["cameras"]),
+    )
+
+
+def make_policy(cfg: Mapping[str, Any], variant: str) -> EvalPolicy:
+    """The policy of an evaluation variant (`eval.variants`)."""
+    from bihil.eval.schedule import HierarchySchedule
+
+    spec = get_variant(variant)
+    if spec.kind == "oracle":
+        sched = HierarchySchedule.from_config(cfg)
+        return OraclePolicy(cfg, sched.low_every, int(cfg["eval"]["oracle_offset"]))
+    if spec.kind == "hold":
+        return HoldPolicy()
+    return load_trained(cfg, variant)
