@@ -103,9 +103,7 @@ def test_outputs_per_variant(make_cfg, variant):
     mask[0, :2] = True
     out = model(window, memory, mask)
     expected = (
-        {"cmd_logits"}
-        | ({"spr"} if high["use_spr"] else set())
-        | ({"kf_logits"} if high["use_keyframes"] else set())
+        {"cmd_logits"} | ({"spr"} if high["use_spr"] else set()) | ({"kf_logits"} if high["use_keyframes"] else set())
     )
     assert set(out) == expected
     assert out["cmd_logits"].shape == (B, 6)
@@ -172,14 +170,10 @@ def test_dataset_items_match_the_episode(make_cfg):
     # Slot 0 is the most recent keyframe.
     ends = eps[1].subtask_ends
     nearest = s % stride + np.floor((ends - s % stride) / stride + 0.5).astype(int) * stride
-    assert torch.equal(
-        item["memory"][0], torch.from_numpy(eps[1].embeddings[nearest[nearest <= s - stride][-1]])
-    )
+    assert torch.equal(item["memory"][0], torch.from_numpy(eps[1].embeddings[nearest[nearest <= s - stride][-1]]))
     # The BCE weight balances the classes: n_neg / n_pos over all window frames.
     targets = torch.stack([data[i]["kf_target"] for i in range(len(data))])
-    assert math.isclose(
-        data.kf_pos_weight(), int((targets == 0).sum()) / int((targets == 1).sum()), rel_tol=1e-9
-    )
+    assert math.isclose(data.kf_pos_weight(), int((targets == 0).sum()) / int((targets == 1).sum()), rel_tol=1e-9)
 
 
 def test_noisy_memory_stays_in_the_past(make_cfg):
@@ -298,6 +292,10 @@ def test_tiny_training_lowers_the_loss_tracks_and_resumes(make_cfg, tmp_path, mo
     export = export_module(res.model.eval())
     x = export.example_inputs(2)
     assert torch.allclose(loaded(*x), export(*x), atol=1e-5)
+    # The closed-loop runner's way in: the run directory's checkpoint rebuilds the same policy.
+    again, extra = hl.load_high_level(tmp_path / "run")
+    assert extra["subtask_names"] == names and extra["high"]["kf_threshold"] == cfg["high"]["kf_threshold"]
+    assert torch.allclose(export_module(again)(*x), export(*x), atol=1e-6)
 
 
 def test_command_only_variant_trains_without_memory(make_cfg, tmp_path):
@@ -345,9 +343,7 @@ def test_loader_reads_labels_splits_and_the_embedding_cache(make_cfg, tmp_path):
     cfg = make_cfg("high.encoder_id=fake")
     layout = DatasetLayout.from_config(cfg)
     subtasks = cfg["task"]["subtasks"][:3]
-    syn = write_synthetic_dataset(
-        layout.processed_dir, layout.raw_dir, subtasks, n_episodes=3, duration_s=2.0
-    )
+    syn = write_synthetic_dataset(layout.processed_dir, layout.raw_dir, subtasks, n_episodes=3, duration_s=2.0)
     rows = [
         {"episode_id": ep, "segment": i, "subtask_index": i, "instruction": sub["instruction"],
          "start_s": float(b[i]), "end_s": float(b[i + 1])}
@@ -366,9 +362,7 @@ def test_loader_reads_labels_splits_and_the_embedding_cache(make_cfg, tmp_path):
     split = {"train": syn.episodes[:2], "val": syn.episodes[2:]}
     (layout.dabi_dir / "splits.json").write_text(json.dumps({"by": "parent_episode", "episodes": split}))
     train, val = load_dataset_episodes(cfg)
-    assert [e.episode_id for e in train] == syn.episodes[:2] and [e.episode_id for e in val] == syn.episodes[
-        2:
-    ]
+    assert [e.episode_id for e in train] == syn.episodes[:2] and [e.episode_id for e in val] == syn.episodes[2:]
     ep = val[0]
     assert ep.frame_rate_hz == 50.0 and ep.n_frames == 100 and ep.embeddings.shape == (100, 2, 4)
     assert ep.configuration == "left"

@@ -74,6 +74,33 @@ def make_val_fn(high: Mapping[str, Any], episodes: Sequence[EpisodeSeries]):
     return val_fn
 
 
+def _plain(tree: Any) -> Any:
+    """Nested dicts / lists of primitives only (what a weights_only checkpoint may hold)."""
+    if isinstance(tree, Mapping):
+        return {str(k): _plain(v) for k, v in tree.items()}
+    if isinstance(tree, list | tuple):
+        return [_plain(v) for v in tree]
+    return tree
+
+
+def load_high_level(path: str | Path, which: str = "last") -> tuple[HighLevelPolicy, dict[str, Any]]:
+    """A trained policy (eval mode) from a run directory (`which`: last | best) or a checkpoint file, and
+    the checkpoint's extras: `high` (the config section it trained with: the stepper's memory settings),
+    `subtask_names`, `kf_pos_weight`, `hparams`."""
+    from bihil.train.loop import BEST, LAST, checkpoint_dir, load_checkpoint
+
+    path = Path(path)
+    if path.is_dir():
+        path = checkpoint_dir(path) / {"last": LAST, "best": BEST}[which]
+    state = load_checkpoint(path)
+    extra = state.get("extra", {})
+    if "hparams" not in extra:
+        raise ValueError(f"{path}: not a high-level policy checkpoint (no hparams in its extras)")
+    model = HighLevelPolicy(**extra["hparams"])
+    model.load_state_dict(state["model"])
+    return model.eval(), extra
+
+
 def _check_labels(episodes: Sequence[EpisodeSeries], n_subtasks: int, what: str) -> None:
     for ep in episodes:
         if ep.subtask.min() < 0 or ep.subtask.max() >= n_subtasks:
@@ -136,7 +163,12 @@ def train_high_level(
             val_fn=make_val_fn(high, val_episodes),
             export=lambda m: (export_module(m), export_module(m).example_inputs()),
             model_name=f"high_{variant}",
-            extra_state=lambda: {"kf_pos_weight": pos_weight, "subtask_names": names},
+            extra_state=lambda: {
+                "kf_pos_weight": pos_weight,
+                "subtask_names": names,
+                "hparams": dict(model.hparams),
+                "high": _plain(high),
+            },
         )
         model.eval()
         device = str(next(model.parameters()).device)
