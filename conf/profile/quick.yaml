@@ -1,7 +1,9 @@
 # @package _global_
 # The default: sized for one CPU machine (2 cores), offline.
 profile: quick
-n_episodes: 6
+n_episodes: 8  # 6 for training (-> 60 with DABI) and 2 held out, one per configuration
+data:
+  split: {val_fraction: 0.25}
 sim:
   camera: {width: 128, height: 96, rate_hz: 100.0}
 high:  # CPU-sized high-level policy (the paper gives no size); window, K_max, loss weights as the paper
@@ -11,3 +13,19 @@ high:  # CPU-sized high-level policy (the paper gives no size); window, K_max, l
   ff_dim: 512
   lr: 3.0e-4
   schedule: {steps: 3000, batch_size: 64, log_interval: 20, val_interval: 500, checkpoint_interval: 500, grad_clip_norm: 1.0, val_metric: val/cmd_err}
+low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/config/low.py's docstring)
+  image_height: 72  # the 96x128 frames at 0.75 (aspect kept): 3x3 feature tokens per camera
+  image_width: 96
+  backbone_width_mult: 0.5
+  backbone_depth_mult: 0.25  # one MBConv block per stage: 7 blocks instead of 16
+  hidden_dim: 256
+  n_heads: 8
+  enc_layers: 2
+  dec_layers: 3
+  cvae_enc_layers: 1
+  ff_dim: 512  # with the chunk, the decoder's matmuls are most of a batch-1 query on CPU
+  chunk_size: 40  # 0.4 s at 100 Hz
+  execute_horizon: 10
+  lr: 1.0e-4  # 10x the paper's: a few thousand steps, not the paper's many epochs
+  beta: 10.0
+  schedule: {steps: 3000, batch_size: 32, log_interval: 20, val_interval: 250, checkpoint_interval: 250, grad_clip_norm: 10.0, val_metric: val/l1_prior}

@@ -4,6 +4,7 @@ profile: test
 n_episodes: 2
 sim:
   camera: {width: 64, height: 48, rate_hz: 100.0}
+  operator: {speed: 1.6}  # ~50 s demonstrations (10/10 complete at this speed)
 high:  # a tiny high-level policy: a few seconds of training in pytest
   d_model: 32
   n_layers: 1
