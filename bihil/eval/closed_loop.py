@@ -13,7 +13,7 @@ has no force channel. A trial ends on success (every subtask done), on a failure
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -53,7 +53,7 @@ class Rollout:
     n_high_ticks: int = 0
     n_low_ticks: int = 0
     trace: list[dict[str, Any]] = field(default_factory=list)  # per high tick: t, subtask, spr, memory...
-    video: list[np.ndarray] | None = None  # RGB frames at eval.video.fps (filmed trials)
+    n_video_frames: int = 0  # frames handed to `on_frame` (filmed trials)
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -130,8 +130,14 @@ def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
 FRICTION_SMOOTHING = 1e-3  # as the recording's identified model (bihil.sim.episode)
 
 
-def run_rollout(cfg: Mapping[str, Any], policy: EvalPolicy, trial: TrialSpec) -> Rollout:
-    """Run one trial with `policy` in the loop. `cfg` is the full plain config."""
+def run_rollout(
+    cfg: Mapping[str, Any],
+    policy: EvalPolicy,
+    trial: TrialSpec,
+    on_frame: Callable[[np.ndarray], None] | None = None,
+) -> Rollout:
+    """Run one trial with `policy` in the loop. `cfg` is the full plain config. A filmed trial hands every
+    camera view (all cameras side by side, RGB) at `eval.video.fps` to `on_frame` (e.g. a video writer)."""
     import mujoco
 
     from bihil.sim.controller import AutonomousController
@@ -139,7 +145,8 @@ def run_rollout(cfg: Mapping[str, Any], policy: EvalPolicy, trial: TrialSpec) ->
 
     wall0 = time.perf_counter()
     ev, task = cfg["eval"], cfg["task"]
-    render = bool(policy.needs_images or trial.film)
+    film = trial.film and on_frame is not None
+    render = bool(policy.needs_images or film)
     world = SimWorld(dict(cfg), trial.configuration, trial.seed, render=render)
     try:
         sched = HierarchySchedule.from_config(cfg)
@@ -155,11 +162,8 @@ def run_rollout(cfg: Mapping[str, Any], policy: EvalPolicy, trial: TrialSpec) ->
         frames = LiveFrames(world, list(task["cameras"]))
         tracker, failed = world.tracker, world.failed
         n_max = int(round(float(ev["time_limit_s"]) / world.dt))
-        video_every = 0
-        video: list[np.ndarray] | None = None
-        if trial.film and world.cameras is not None:
-            video_every = max(1, int(round(1.0 / (float(ev["video"]["fps"]) * world.dt))))
-            video = []
+        video_every = max(1, int(round(1.0 / (float(ev["video"]["fps"]) * world.dt)))) if film else 0
+        n_video = 0
         r0 = time.perf_counter()
         policy.reset(trial.configuration, trial.seed)
         reset_s = time.perf_counter() - r0
@@ -181,8 +185,9 @@ def run_rollout(cfg: Mapping[str, Any], policy: EvalPolicy, trial: TrialSpec) ->
                 if tracker.all_done:
                     end = END_SUCCESS
                     break
-                if video is not None and k % video_every == 0:
-                    video.append(world.cameras.render(data).copy())
+                if film and k % video_every == 0:
+                    on_frame(world.cameras.render(data))
+                    n_video += 1
             if sched.is_low(k):
                 t = k * world.dt
                 # The follower as the recording logged it: the observer's state after the last update
@@ -245,7 +250,7 @@ def run_rollout(cfg: Mapping[str, Any], policy: EvalPolicy, trial: TrialSpec) ->
             n_high_ticks=n_high,
             n_low_ticks=n_low,
             trace=trace,
-            video=video,
+            n_video_frames=n_video,
             extra=extra,
         )
     finally:

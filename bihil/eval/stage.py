@@ -1,0 +1,201 @@
+"""The evaluate stage: trials of every variant -> per-variant reports in the run tree and MLflow -> the
+comparison table read back from MLflow. What `flows/evaluate.py` calls; every function takes the full
+plain config.
+
+    run_trial(cfg, trial) -> dict                 one trial (worker side; films and plots it if asked)
+    write_variant_report(cfg, variant, results)   report.md / report.csv / outcomes.csv / traces.json
+    log_variant_report(cfg, variant, report)      one MLflow run per variant: metrics + artifacts
+    comparison_from_mlflow(cfg, variants)         the latest eval run of each variant -> one ResultTable
+
+Files: <runs_dir>/<task>/eval/<variant>/{report.md, report.csv, outcomes.csv, traces.json, videos/, plots/}."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from bihil.atomic import atomic_write_text
+from bihil.eval.closed_loop import TrialSpec, run_rollout, trial_plan
+from bihil.eval.policies import VARIANTS, EvalPolicy, get_variant, make_policy
+from bihil.eval.report import ALL, ResultTable, outcomes_csv, read_outcomes_csv, result_table
+from bihil.paths import resolve
+
+STAGE = "eval"
+OUTCOMES_FILE = "outcomes.csv"
+
+# Policies loaded in this process, by (variant, config hash): a worker runs many trials of one variant.
+_POLICIES: dict[tuple[str, str], EvalPolicy] = {}
+
+
+def eval_dir(cfg: Mapping[str, Any], variant: str | None = None) -> Path:
+    root = resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"] / STAGE
+    return root / variant if variant else root
+
+
+def _cfg_key(cfg: Mapping[str, Any]) -> str:
+    return hashlib.blake2b(json.dumps(cfg, sort_keys=True, default=str).encode(), digest_size=8).hexdigest()
+
+
+def policy_for(cfg: Mapping[str, Any], variant: str) -> EvalPolicy:
+    key = (variant, _cfg_key(cfg))
+    if key not in _POLICIES:
+        _POLICIES[key] = make_policy(cfg, variant)
+    return _POLICIES[key]
+
+
+def all_trials(cfg: Mapping[str, Any], variants: Sequence[str] | None = None) -> list[TrialSpec]:
+    out = []
+    for v in variants or cfg["eval"]["variants"]:
+        get_variant(v)
+        out.extend(trial_plan(cfg, v))
+    return out
+
+
+def run_trial(cfg: Mapping[str, Any], trial: TrialSpec) -> dict[str, Any]:
+    """One trial in this process: its outcome, its high-level trace and, when filmed, the video and plot."""
+    from bihil.eval.media import VideoWriter, plot_trace
+
+    policy = policy_for(cfg, trial.variant)
+    ev = cfg["eval"]
+    out = eval_dir(cfg, trial.variant)
+    stem = f"{trial.configuration}_{trial.trial:03d}"
+    writer = None
+    if trial.film:
+        writer = VideoWriter(out / "videos" / f"{stem}.mp4", float(ev["video"]["fps"]), int(ev["video"]["quality"]))
+    try:
+        r = run_rollout(cfg, policy, trial, on_frame=writer)
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    video = writer.close() if writer is not None else None
+    plot = None
+    if trial.film and r.trace:
+        names = [s["name"] for s in cfg["task"]["subtasks"]]
+        plot = plot_trace(
+            r.trace, names, r.completed_at, float(cfg["sim"]["camera"]["rate_hz"]),
+            out / "plots" / f"{stem}.png",
+            f"{get_variant(trial.variant).label}: {trial.configuration} trial {trial.trial} (seed {trial.seed}), "
+            f"{r.n_completed}/{r.n_subtasks} subtasks, {r.end}",
+        )  # fmt: skip
+    return {
+        "trial": asdict(trial),
+        "summary": r.summary(),
+        "trace": r.trace,
+        "video": str(video) if video else None,
+        "plot": str(plot) if plot else None,
+    }
+
+
+def _order(cfg: Mapping[str, Any], results: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    confs = list(cfg["task"]["configurations"])
+    return sorted(results, key=lambda r: (confs.index(r["summary"]["configuration"]), r["summary"]["trial"]))
+
+
+def labels() -> dict[str, str]:
+    return {k: v.label for k, v in VARIANTS.items()}
+
+
+def write_variant_report(cfg: Mapping[str, Any], variant: str, results: Sequence[Mapping[str, Any]]) -> dict:
+    """Table and raw outcomes of one variant's trials, written into its eval directory."""
+    mine = [r for r in _order(cfg, results) if r["summary"]["variant"] == variant]
+    if not mine:
+        raise ValueError(f"eval: no trial results for variant {variant}")
+    names = [s["name"] for s in cfg["task"]["subtasks"]]
+    outcomes = [dict(r["summary"]) for r in mine]
+    table = result_table(outcomes, names, labels(), configurations=list(cfg["task"]["configurations"]))
+    out = eval_dir(cfg, variant)
+    title = f"{cfg['task']['name']}: {get_variant(variant).label} ({len(outcomes)} trials, profile {cfg['profile']})"
+    files = {
+        "report.md": table.markdown(title),
+        "report.csv": table.csv(),
+        OUTCOMES_FILE: outcomes_csv(outcomes),
+        "traces.json": json.dumps([{"trial": r["trial"], "trace": r["trace"]} for r in mine], default=float),
+    }
+    paths = {}
+    for name, text in files.items():
+        atomic_write_text(out / name, text)
+        paths[name] = str(out / name)
+    media = [p for r in mine for p in (r.get("video"), r.get("plot")) if p]
+    return {"variant": variant, "table": table, "outcomes": outcomes, "files": paths, "media": media}
+
+
+def log_variant_report(cfg: Mapping[str, Any], variant: str, report: Mapping[str, Any]) -> str:
+    """One MLflow run `eval-<variant>` (tags stage=eval, variant) with the table's figures as metrics and
+    the report, the outcomes, the video and the plot as artifacts. Returns the run id."""
+    import mlflow
+
+    from bihil.tracking import start_run
+
+    table: ResultTable = report["table"]
+    tags = {"stage": STAGE, "variant": variant, "profile": cfg.get("profile", "")}
+    with start_run(cfg, f"eval-{variant}", tags=tags) as run:
+        metrics: dict[str, float] = {}
+        for row in table.rows:
+            c = row.configuration
+            metrics[f"success_pct/{c}"] = row.success_pct
+            metrics[f"success_ci_low_pct/{c}"] = row.ci_low_pct
+            metrics[f"success_ci_high_pct/{c}"] = row.ci_high_pct
+            metrics[f"mean_completed/{c}"] = row.mean_completed
+            metrics[f"n_trials/{c}"] = row.n_trials
+            for k, v in enumerate(row.completed_pct):
+                metrics[f"completed_pct/{c}/{k + 1:02d}"] = v
+        outs = report["outcomes"]
+        metrics["wall_s_per_trial"] = sum(float(o["wall_s"]) for o in outs) / len(outs)
+        metrics["sim_s_per_wall_s"] = sum(float(o["sim_s"]) for o in outs) / max(
+            sum(float(o["wall_s"]) - float(o.get("reset_s", 0.0)) for o in outs), 1e-9
+        )
+        mlflow.log_metrics(metrics)
+        for path in report["files"].values():
+            mlflow.log_artifact(path)
+        for path in report["media"]:
+            mlflow.log_artifact(path, artifact_path="media")
+        return run.info.run_id
+
+
+def comparison_from_mlflow(cfg: Mapping[str, Any], variants: Sequence[str] | None = None) -> ResultTable:
+    """The latest finished eval run of each variant in the task's experiment, their outcomes in one table
+    (variants in `variants` order; those never evaluated are left out)."""
+    import mlflow
+
+    from bihil.tracking import setup
+
+    exp_id = setup(cfg)
+    variants = list(variants or cfg["eval"]["variants"])
+    outcomes: list[dict[str, Any]] = []
+    for v in variants:
+        runs = mlflow.search_runs(
+            [exp_id],
+            filter_string=f"tags.stage = '{STAGE}' and tags.variant = '{v}' and attributes.status = 'FINISHED'",
+            order_by=["attributes.start_time DESC"],
+            max_results=1,
+            output_format="list",
+        )
+        if not runs:
+            continue
+        run_id = runs[0].info.run_id
+        path = mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path=OUTCOMES_FILE)
+        outcomes.extend(read_outcomes_csv(Path(path).read_text(), f"MLflow run {run_id}: {OUTCOMES_FILE}"))
+    names = [s["name"] for s in cfg["task"]["subtasks"]]
+    return result_table(outcomes, names, labels(), configurations=list(cfg["task"]["configurations"]))
+
+
+def write_comparison(cfg: Mapping[str, Any], table: ResultTable) -> dict[str, str]:
+    out = eval_dir(cfg)
+    title = f"{cfg['task']['name']}: closed-loop comparison (profile {cfg['profile']})"
+    atomic_write_text(out / "comparison.md", table.markdown(title))
+    atomic_write_text(out / "comparison.csv", table.csv())
+    return {"markdown": str(out / "comparison.md"), "csv": str(out / "comparison.csv")}
+
+
+def success_summary(table: ResultTable) -> dict[str, dict[str, float]]:
+    """variant -> pooled success % and interval (what a flow logs in one line per variant)."""
+    return {
+        r.variant: {"success_pct": r.success_pct, "ci_low_pct": r.ci_low_pct, "ci_high_pct": r.ci_high_pct}
+        for r in table.rows
+        if r.configuration == ALL
+    }
