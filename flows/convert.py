@@ -11,7 +11,6 @@ import sys
 from typing import Any
 
 from prefect import flow, task, unmapped
-from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
 
 
 @task(name="plan-conversion")
@@ -82,24 +81,9 @@ def _summary(report: dict[str, Any]) -> None:
         logger.error("%s: %s", name, error)
 
 
-def task_runner(cfg: dict[str, Any]) -> TaskRunner:
-    """The runner `cfg.runner` names (`dask` needs prefect-dask; empty address: a local cluster)."""
-    kind, workers = cfg["runner"]["kind"], int(cfg["runner"]["max_workers"])
-    if kind == "process":
-        return ProcessPoolTaskRunner(max_workers=workers)
-    if kind == "thread":
-        return ThreadPoolTaskRunner(max_workers=workers)
-    if kind == "sequential":
-        return ThreadPoolTaskRunner(max_workers=1)
-    if kind == "dask":
-        from prefect_dask import DaskTaskRunner
-
-        address = cfg["runner"]["dask_address"]
-        return DaskTaskRunner(address=address) if address else DaskTaskRunner()
-    raise ValueError(f"runner.kind {kind!r}: expected process | thread | sequential | dask")
-
-
 def run(cfg: dict[str, Any]) -> dict[str, Any]:
+    from bihil.runners import task_runner
+
     return convert_flow.with_options(task_runner=task_runner(cfg))(cfg)
 
 
