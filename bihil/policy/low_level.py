@@ -225,7 +225,8 @@ class LowLevelPolicy(nn.Module):
         x = images.flatten(0, 1)
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
         if tuple(x.shape[-2:]) != self.image_hw:
-            x = F.interpolate(x, size=self.image_hw, mode="bilinear", align_corners=False, antialias=True)
+            # Area averaging: alias-free when shrinking and ~10x cheaper than antialiased bilinear at batch 1.
+            x = F.interpolate(x, size=self.image_hw, mode="area")
         x = (x - self.pixel_mean) / self.pixel_std
         cond = instruction.repeat_interleave(c, dim=0) if instruction is not None else None
         feats = self.input_proj(self.backbone(x, cond))  # (B*C, d, h, w)

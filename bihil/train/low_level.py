@@ -145,6 +145,7 @@ def train_low_level(
     config, every metric and the model."""
     low = dict(cfg["low"])
     low["variant"] = variant = variant or low["variant"]
+    cfg = {**cfg, "low": low}  # what MLflow records is what was trained
     v = get_variant(variant)
     typed = low_config(low)  # schema check before any data is read
     layout = DatasetLayout.from_config(cfg)

@@ -19,3 +19,15 @@ high:  # the paper's constants: N = 5 at 1 Hz, K_max = 8, loss weights 1, Adam l
   n_heads: 8
   ff_dim: 1024
   schedule: {steps: 20000, batch_size: 128, log_interval: 50, val_interval: 1000, checkpoint_interval: 1000, grad_clip_norm: 1.0, val_metric: val/cmd_err}
+low:  # the paper's low-level constants (4/7 layers, 8 heads, 512, 3200, lr 1e-5, beta 10); chunk and ensembling: ACT's
+  hidden_dim: 512
+  n_heads: 8
+  enc_layers: 4
+  dec_layers: 7
+  ff_dim: 3200
+  lr: 1.0e-5
+  beta: 10.0
+  chunk_size: 100
+  execute_horizon: 1
+  temporal_ensemble: true
+  schedule: {steps: 50000, batch_size: 32, log_interval: 50, val_interval: 2000, checkpoint_interval: 2000, val_metric: val/l1_prior}
