@@ -24,19 +24,21 @@ def record_episode_task(cfg: dict[str, Any], index: int) -> dict[str, Any]:
 
 @flow(name="bihil-record")
 def record_flow(cfg: dict[str, Any]) -> dict[str, Any]:
+    from rich.progress import track
+
     from bihil.record.recorder import EpisodeSummary, summary_table
 
     futures = record_episode_task.map(cfg=unmapped(cfg), index=list(range(int(cfg["n_episodes"]))))
     rows = []
-    for fut in futures:  # in order, so progress shows as episodes finish
+    for fut in track(futures, description="recording", total=len(futures)):  # in order, as they finish
         rows.append(EpisodeSummary(**fut.result()))
-        _log_episode(rows[-1], len(futures))
+        _log_episode(rows[-1])
     report = summary_table(rows)
     _log_summary(report)
     return report
 
 
-def _log_episode(s, total: int) -> None:
+def _log_episode(s) -> None:
     from prefect import get_run_logger
 
     state = "unchanged" if s.skipped else f"{s.wall_s:.1f} s wall"
