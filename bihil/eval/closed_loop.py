@@ -242,7 +242,7 @@ def run_rollout(
             completed_at=list(tracker.completed_at),
             end=end,
             failure=failure,
-            sim_s=k * world.dt,
+            sim_s=(k + 1 if end == END_TIME_LIMIT else k) * world.dt,  # a check stops before step k runs
             wall_s=time.perf_counter() - wall0,
             policy_s=policy_s,
             render_s=frames.render_s,

@@ -1,0 +1,346 @@
+"""Closed-loop evaluation: the hierarchy's scheduling (1 Hz / 100 Hz / 1 kHz) and command interpolation in
+the real loop, eval seeds, the report on synthetic outcomes (hand-computed), the Wilson interval (known
+values), the trained-policy adapters on tiny models, and the flow through Prefect with the hold and
+oracle policies (known outcomes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bihil.eval.closed_loop import TrialSpec, eval_seed, run_rollout, training_seeds, trial_plan
+from bihil.eval.policies import EvalPolicy, HighState, LeaderCommand
+from bihil.eval.report import ALL, outcomes_csv, read_outcomes_csv, result_table, wilson_interval
+from bihil.eval.schedule import CommandInterpolator, HierarchySchedule, steps_per_tick
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# --- schedule ---
+
+
+def test_schedule_periods_and_ticks():
+    s = HierarchySchedule.from_rates(0.001, 1.0, 100.0, 100.0)
+    assert (s.high_every, s.low_every, s.camera_every) == (1000, 10, 10)
+    steps = range(3000)
+    assert [k for k in steps if s.is_high(k)] == [0, 1000, 2000]
+    assert sum(s.is_low(k) for k in steps) == 300
+    assert all(s.is_low(k) for k in steps if s.is_high(k))  # every high tick is also a low tick
+    assert s.frame_index(1234) == 123 and s.low_tick_index(1239) == 123
+    assert HierarchySchedule.from_rates(0.001, 2.0, 50.0, 100.0).low_every == 20
+
+
+@pytest.mark.parametrize(
+    ("high", "low", "cam", "match"),
+    [
+        (1.0, 30.0, 100.0, "low-level rate 30.0 Hz is not a whole divisor"),
+        (40.0, 100.0, 100.0, "multiple of the low-level"),  # 25 steps vs 10
+        (1.0, 200.0, 100.0, "multiple of the camera period"),  # a low tick between frames
+        (0.0, 100.0, 100.0, "must be positive"),
+        (1.0, 2000.0, 2000.0, "not a whole divisor"),  # faster than the control loop
+    ],
+)
+def test_schedule_refuses_rates_it_cannot_keep(high, low, cam, match):
+    with pytest.raises(ValueError, match=match):
+        HierarchySchedule.from_rates(0.001, high, low, cam)
+
+
+def test_steps_per_tick_tolerates_float_rounding():
+    assert steps_per_tick(100.0, 0.001, "x") == 10 and steps_per_tick(1 / 3, 0.001, "x") == 3000
+
+
+def test_interpolator_hold_and_linear():
+    start = np.array([0.0, 1.0])
+    hold = CommandInterpolator("hold", 4, start)
+    lin = CommandInterpolator("linear", 4, start)
+    for it in (hold, lin):
+        it.set(np.array([4.0, 1.0]))
+    assert [hold.value()[0] for _ in range(4)] == [4.0] * 4
+    assert [lin.value()[0] for _ in range(4)] == [0.0, 1.0, 2.0, 3.0]  # from the start pose toward 4
+    lin.set(np.array([0.0, 5.0]))
+    assert [tuple(lin.value()) for _ in range(4)] == [(4.0, 1.0), (3.0, 2.0), (2.0, 3.0), (1.0, 4.0)]
+    with pytest.raises(ValueError, match="interpolation='cubic'"):
+        CommandInterpolator("cubic", 4, start)
+
+
+# --- the real loop: who runs when, what the controller tracks ---
+
+
+class RampPolicy(EvalPolicy):
+    """Records every call; low tick i commands the start pose + i * STEP on every joint."""
+
+    STEP = 1e-4
+
+    def __init__(self, force: bool):
+        self.force = force
+        self.calls: list[tuple[str, int]] = []
+        self.q0 = None
+
+    def reset(self, configuration, seed):
+        self.calls.clear()
+        self.q0 = None
+
+    def high_tick(self, obs):
+        self.calls.append(("high", obs.step))
+        return HighState(subtask_index=0, spr=obs.t / 10)
+
+    def low_tick(self, obs):
+        self.calls.append(("low", obs.step))
+        if self.q0 is None:
+            self.q0 = obs.follower["position"].copy()
+        assert obs.low_tick == obs.step // 10 and obs.frame_index == obs.step // 10
+        z = np.zeros_like(self.q0)
+        return LeaderCommand(self.q0 + obs.low_tick * self.STEP, z, z)
+
+
+@pytest.mark.parametrize(("mode", "force"), [("linear", True), ("hold", False)])
+def test_rollout_runs_each_level_at_its_rate_and_the_controller_tracks_the_interpolated_command(
+    make_cfg, monkeypatch, mode, force
+):
+    from bihil.sim import controller
+
+    cfg = make_cfg("task.time_limit_s=2.5", f"eval.interpolation={mode}")
+    seen: list[tuple[np.ndarray, bool]] = []
+    step = controller.AutonomousController.step
+
+    def spy(self, theta_f, tau_model, theta_cmd, w_cmd, tau_cmd):
+        seen.append((theta_cmd.copy(), tau_cmd is None))
+        return step(self, theta_f, tau_model, theta_cmd, w_cmd, tau_cmd)
+
+    monkeypatch.setattr(controller.AutonomousController, "step", spy)
+    policy = RampPolicy(force)
+    r = run_rollout(cfg, policy, TrialSpec("ramp", "left", 0, 123))
+
+    assert r.end == "time_limit" and r.n_completed == 0 and r.sim_s == pytest.approx(2.5)
+    assert [k for kind, k in policy.calls if kind == "high"] == [0, 1000, 2000]
+    assert [k for kind, k in policy.calls if kind == "low"] == list(range(0, 2500, 10))
+    for i, (kind, k) in enumerate(policy.calls):  # the high level runs first at a shared step
+        if kind == "high":
+            assert policy.calls[i + 1] == ("low", k)
+    assert len(seen) == 2500 and r.n_high_ticks == 3 and r.n_low_ticks == 250
+    assert all(none is (not force) for _, none in seen)  # position only without force
+    assert [t["spr"] for t in r.trace] == pytest.approx([0.0, 0.1, 0.2])
+    q0 = policy.q0
+    for k in (0, 5, 9, 10, 13, 1237, 2499):
+        i, j = divmod(k, 10)
+        if mode == "hold":
+            expected = q0 + i * RampPolicy.STEP
+        else:  # from the previous tick's action (the start pose before the first) to this tick's
+            prev = q0 + (i - 1) * RampPolicy.STEP if i else q0
+            expected = prev + (q0 + i * RampPolicy.STEP - prev) * j / 10
+        np.testing.assert_allclose(seen[k][0], expected, atol=1e-12, err_msg=f"step {k}")
+    # The follower tracks a slow ramp of 10 mrad/s closely (the controller is the recording's).
+    reached = q0 + 249 * RampPolicy.STEP
+    assert r.policy_s < r.wall_s and np.abs(seen[-1][0] - reached).max() < 1e-3
+
+
+# --- seeds ---
+
+
+def test_eval_seeds_are_reproducible_distinct_and_never_training_seeds(make_cfg):
+    cfg = make_cfg("n_episodes=50", "eval.trials_per_configuration=20")
+    plan = trial_plan(cfg, "hold")
+    seeds = [t.seed for t in plan]
+    assert len(plan) == 40 and len(set(seeds)) == 40
+    assert not set(seeds) & training_seeds(cfg)
+    assert seeds == [t.seed for t in trial_plan(cfg, "oracle")]  # every variant meets the same worlds
+    assert eval_seed(cfg, 1, 3) == plan[23].seed and plan[23].configuration == "right"
+    assert [t.trial for t in plan if t.film] == [0, 0]  # eval.video.trial of each configuration
+    other = make_cfg("eval.seed_stream=1")
+    assert eval_seed(other, 0, 0) != eval_seed(cfg, 0, 0)
+    with pytest.raises(ValueError, match="eval.configurations"):
+        trial_plan(make_cfg("eval.configurations=[middle]"), "hold")
+
+
+# --- report ---
+
+
+def test_wilson_interval_known_values():
+    # Wilson score intervals at 95% (z = 1.95996), as tabulated (e.g. Newcombe 1998; statsmodels "wilson").
+    cases = {(0, 10): (0.0, 0.27753), (10, 10): (0.72247, 1.0), (5, 10): (0.23659, 0.76341),
+             (8, 10): (0.49016, 0.94331), (16, 20): (0.58398, 0.91931), (1, 1): (0.20654, 1.0)}  # fmt: skip
+    for (k, n), (lo, hi) in cases.items():
+        assert wilson_interval(k, n) == pytest.approx((lo, hi), abs=5e-5), (k, n)
+    lo90, hi90 = wilson_interval(8, 10, 0.90)
+    assert 0.49016 < lo90 and hi90 < 0.94331  # narrower at lower confidence
+    for bad in ((1, 0), (3, 2), (-1, 5)):
+        with pytest.raises(ValueError):
+            wilson_interval(*bad)
+
+
+def _outcome(variant, conf, trial, n_completed, n_subtasks=3):
+    return {"variant": variant, "configuration": conf, "trial": trial, "n_completed": n_completed,
+            "n_subtasks": n_subtasks, "success": n_completed == n_subtasks, "wall_s": 1.0}  # fmt: skip
+
+
+def test_report_on_synthetic_outcomes_matches_the_hand_computed_table():
+    # Variant A: left reached 3 (success), 1, 0 subtasks; right 3, 3. Variant B: left 2, 2.
+    outcomes = [_outcome("a", "left", 0, 3), _outcome("a", "left", 1, 1), _outcome("a", "left", 2, 0),
+                _outcome("a", "right", 0, 3), _outcome("a", "right", 1, 3),
+                _outcome("b", "left", 0, 2), _outcome("b", "left", 1, 2)]  # fmt: skip
+    t = result_table(outcomes, ["s1", "s2", "s3"], {"a": "Model A"}, configurations=["left", "right"])
+    assert [(r.variant, r.configuration) for r in t.rows] == [
+        ("a", "left"), ("a", "right"), ("a", ALL), ("b", "left"), ("b", ALL)
+    ]  # fmt: skip
+    al, ar, aa, bl = t.row("a", "left"), t.row("a", "right"), t.row("a", ALL), t.row("b", "left")
+    assert al.completed_pct == pytest.approx([200 / 3, 100 / 3, 100 / 3]) and al.success_pct == pytest.approx(100 / 3)
+    assert ar.completed_pct == [100.0, 100.0, 100.0] and ar.success_pct == 100.0
+    assert aa.completed_pct == [80.0, 60.0, 60.0] and (aa.successes, aa.n_trials) == (3, 5)
+    assert aa.mean_completed == pytest.approx(2.0)
+    assert (aa.ci_low_pct, aa.ci_high_pct) == pytest.approx(tuple(100 * x for x in wilson_interval(3, 5)))
+    assert bl.completed_pct == [100.0, 100.0, 0.0] and bl.success_pct == 0.0
+    md = t.markdown("t").splitlines()
+    assert md[2] == "| Model | Type | #1 | #2 | #3 | Success % | 95% CI | Trials |"
+    assert md[4] == "| Model A | Left | 67 | 33 | 33 | 33 | 6-79 | 3 |"
+    assert md[6] == "|  | All | 80 | 60 | 60 | **60** | 23-88 | 5 |"
+    csv_lines = t.csv().splitlines()
+    assert csv_lines[0].startswith("variant,label,configuration,n_trials,completed_01,completed_02,completed_03")
+    assert csv_lines[3].startswith("a,Model A,all,5,80.00,60.00,60.00,3,60.00,")
+    back = read_outcomes_csv(outcomes_csv(outcomes))
+    assert result_table(back, ["s1", "s2", "s3"]).row("a", ALL).completed_pct == [80.0, 60.0, 60.0]
+
+
+def test_report_refuses_inconsistent_outcomes():
+    bad = dict(_outcome("a", "left", 0, 2), success=True)
+    with pytest.raises(ValueError, match="success with 2/3"):
+        result_table([bad], ["s1", "s2", "s3"])
+    with pytest.raises(ValueError, match="4 subtasks"):
+        result_table([_outcome("a", "left", 0, 1, n_subtasks=4)], ["s1", "s2", "s3"])
+    with pytest.raises(ValueError, match="row 2 lacks"):
+        read_outcomes_csv("variant,configuration\na,left\n")
+
+
+# --- trained-policy adapters on tiny models ---
+
+
+def _tiny_low(cfg, variant, instruction_dim=8):
+    from bihil.policy.low_level import QUANTITIES_FORCE, QUANTITIES_NO_FORCE, LowLevelPolicy, NormStats, PolicySpec
+    from bihil.sim.episode import SimWorld
+
+    low = dict(cfg["low"], variant=variant)
+    force = variant != "bi_act_no_force"
+    q = list(QUANTITIES_FORCE if force else QUANTITIES_NO_FORCE)
+    dim = instruction_dim if variant in ("bihil", "command_only") else 0
+    cam = cfg["sim"]["camera"]
+    spec = PolicySpec(list(cfg["task"]["cameras"]), 5, dim, int(cam["height"]), int(cam["width"]), q)
+    torch.manual_seed(0)
+    policy = LowLevelPolicy(low, spec)
+    # Actions pinned to the start pose (tiny std): an untrained network then commands "stay home".
+    home = SimWorld(cfg, "left", 0, render=False).q_home
+    a_mean = torch.tensor(np.concatenate([home] + [np.zeros(5)] * (len(q) - 1)), dtype=torch.float32)
+    n = spec.state_dim
+    policy.set_normalization(NormStats(torch.zeros(n), torch.ones(n), a_mean, torch.full((n,), 1e-4)))
+    return policy.eval()
+
+
+@pytest.mark.parametrize("variant", ["bi_act", "bi_act_no_force"])
+def test_flat_variants_load_from_the_training_run_dir(make_cfg, variant):
+    from bihil.eval.policies import low_policy_path, make_policy
+    from bihil.policy.low_level import save_policy
+
+    cfg = make_cfg("task.time_limit_s=0.3")
+    with pytest.raises(FileNotFoundError, match=f"low/{variant}/policy.pt"):
+        make_policy(cfg, variant)
+    save_policy(low_policy_path(cfg, variant), _tiny_low(cfg, variant))
+    policy = make_policy(cfg, variant)
+    assert policy.stepper is None and policy.force is (variant == "bi_act")
+    r = run_rollout(cfg, policy, TrialSpec(variant, "left", 0, 5))
+    assert r.n_low_ticks == 30 and r.n_high_ticks == 1 and not r.trace  # no high level: no trace
+    assert r.extra["renders"] == 30 // cfg["low"]["execute_horizon"]  # frames only when the chunk is queried
+
+
+def test_hierarchy_runs_high_level_memory_and_low_level_on_live_frames(make_cfg):
+    from bihil.embed.stage import image_encoder
+    from bihil.eval.policies import HierarchicalPolicy, load_high_level
+    from bihil.policy.high_level import HighLevelPolicy, HighLevelStepper
+    from bihil.policy.low_level import LowLevelRunner
+    from bihil.train.loop import save_checkpoint
+
+    cfg = make_cfg("task.time_limit_s=2.1")
+    names = [s["name"] for s in cfg["task"]["subtasks"]]
+    encoder = image_encoder(cfg)
+    torch.manual_seed(0)
+    high = HighLevelPolicy.from_config(cfg["high"], emb_dim=encoder.dim, n_cameras=2, n_subtasks=len(names))
+    # The evaluator reads the high level from its training run dir, as `fit` leaves it.
+    from bihil.eval.policies import high_run_dir
+
+    with pytest.raises(FileNotFoundError, match="no high-level checkpoint"):
+        load_high_level(cfg, "bihil")
+    ckpt = high_run_dir(cfg, "bihil") / "checkpoints" / "best.pt"
+    save_checkpoint(ckpt, high, torch.optim.Adam(high.parameters()), 1, 0.5, {"subtask_names": names})
+    loaded, high_cfg = load_high_level(cfg, "bihil")
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), high.state_dict().values(), strict=True))
+    with pytest.raises(ValueError, match="trained on subtasks"):
+        save_checkpoint(ckpt, high, torch.optim.Adam(high.parameters()), 1, 0.5, {"subtask_names": names[::-1]})
+        load_high_level(cfg, "bihil")
+
+    instr = {
+        s["instruction"]: np.random.default_rng(i).normal(size=8).astype(np.float32)
+        for i, s in enumerate(cfg["task"]["subtasks"])
+    }
+    stepper = HighLevelStepper(loaded, high_cfg, float(cfg["sim"]["camera"]["rate_hz"]))
+    runner = LowLevelRunner(_tiny_low(cfg, "bihil"))
+    seen = []
+    step = runner.step
+
+    def spy(images, follower, instruction=None, spr=None):
+        seen.append((instruction, spr))
+        return step(images, follower, instruction, spr)
+
+    runner.step = spy
+    policy = HierarchicalPolicy("bihil", runner, stepper, encoder, list(instr), instr, list(cfg["task"]["cameras"]))
+    r = run_rollout(cfg, policy, TrialSpec("bihil", "left", 0, 5))
+    assert r.n_high_ticks == 3 and [t["frame_index"] for t in r.trace] == [0, 100, 200]
+    assert all(0 <= t["spr"] <= 1 and len(t["keyframe_probs"]) == cfg["high"]["window"] for t in r.trace)
+    assert r.trace[-1]["window_frames"] == [0, 0, 0, 100, 200]  # padded with the first frame, as in training
+    # The low level holds the tick's command and SPR until the next high tick.
+    first = r.trace[0]
+    assert np.array_equal(seen[0][0], instr[cfg["task"]["subtasks"][first["subtask_index"]]["instruction"]])
+    assert all(s == first["spr"] for _, s in seen[:100]) and seen[100][1] == r.trace[1]["spr"]
+    # Rendered on the 42 chunk queries (every 5th of 210 ticks); the high ticks reuse those frames.
+    assert r.extra["renders"] == 42 and r.end == "time_limit"
+
+
+# --- the flow through Prefect ---
+
+
+def test_evaluate_flow_with_hold_and_oracle(prefect_harness, make_cfg):
+    import imageio.v2 as imageio
+    import mlflow
+
+    from bihil.eval.stage import comparison_from_mlflow, eval_dir
+    from flows.evaluate import run
+
+    cfg = make_cfg(
+        "task.time_limit_s=5", "eval.trials_per_configuration=1", "eval.configurations=[left]",
+        "eval.variants=[hold,oracle]", "runner.kind=sequential",
+    )  # fmt: skip
+    out = run(cfg)
+    rows = {r["variant"]: r for r in out["reports"]}
+    assert rows["hold"]["success_pct"] == 0.0 and rows["oracle"]["success_pct"] == 0.0  # 5 s: not done
+    hold = read_outcomes_csv((eval_dir(cfg, "hold") / "outcomes.csv").read_text())[0]
+    oracle = read_outcomes_csv((eval_dir(cfg, "oracle") / "outcomes.csv").read_text())[0]
+    assert hold["n_completed"] == 0 and hold["end"] == "time_limit"
+    # The replayed demonstration gets exactly as far as the demonstration itself did (>= 1 subtask in 5 s).
+    assert int(oracle["demo_n_completed"]) >= 1 and oracle["n_completed"] == int(oracle["demo_n_completed"])
+    video = eval_dir(cfg, "oracle") / "videos" / "left_000.mp4"
+    assert len(list(imageio.get_reader(str(video)))) == pytest.approx(5 * cfg["eval"]["video"]["fps"], abs=2)
+    assert (eval_dir(cfg, "oracle") / "plots" / "left_000.png").stat().st_size > 0
+    assert "| Scripted operator (oracle) | Left | 100 | 0 |" in out["comparison"]
+    # Each variant has its MLflow run with the table's figures and the media.
+    client = mlflow.tracking.MlflowClient()
+    run_ = client.get_run(rows["oracle"]["run_id"])
+    assert run_.data.tags["stage"] == "eval" and run_.data.metrics["completed_pct/all/01"] == 100.0
+    arts = {a.path for a in client.list_artifacts(run_.info.run_id)} | {
+        a.path for a in client.list_artifacts(run_.info.run_id, "media")
+    }
+    assert {"report.md", "report.csv", "outcomes.csv", "media/left_000.mp4", "media/left_000.png"} <= arts
+    table = comparison_from_mlflow(cfg)
+    assert table.variants() == ["hold", "oracle"]
