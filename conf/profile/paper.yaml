@@ -31,3 +31,5 @@ low:  # the paper's low-level constants (4/7 layers, 8 heads, 512, 3200, lr 1e-5
   execute_horizon: 1
   temporal_ensemble: true
   schedule: {steps: 50000, batch_size: 32, log_interval: 50, val_interval: 2000, checkpoint_interval: 2000, val_metric: val/l1_prior}
+eval:  # closed loop: the paper ran 5 trials per configuration (Left / Right)
+  trials_per_configuration: 5

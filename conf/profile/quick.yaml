@@ -29,3 +29,5 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   lr: 1.0e-4  # 10x the paper's: a few thousand steps, not the paper's many epochs
   beta: 10.0
   schedule: {steps: 3000, batch_size: 32, log_interval: 20, val_interval: 250, checkpoint_interval: 250, grad_clip_norm: 10.0, val_metric: val/l1_prior}
+eval:  # closed loop: 10 trials per configuration (20 for balls: the issue's 80% target is out of 20)
+  trials_per_configuration: 10

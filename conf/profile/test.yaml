@@ -43,3 +43,5 @@ low:  # a tiny low-level CVAE: seconds of training in pytest (2 decoder layers, 
   schedule: {steps: 24, batch_size: 8, log_interval: 4, val_interval: 12, checkpoint_interval: 12, val_metric: val/l1_prior}
 train:  # one torch thread: pytest shares the cores with other work (OpenMP contention)
   num_threads: 1
+eval:  # one trial per configuration (tests shorten task.time_limit_s further)
+  trials_per_configuration: 1
