@@ -175,9 +175,7 @@ def test_tracking_uri_is_absolute(make_cfg):
 
     cfg = make_cfg()
     assert tracking_uri({"mlflow": {"tracking_uri": ""}}) == f"sqlite:///{PROJECT_ROOT / 'mlflow.db'}"
-    assert (
-        tracking_uri({"mlflow": {"tracking_uri": "sqlite:///x/m.db"}}) == f"sqlite:///{PROJECT_ROOT}/x/m.db"
-    )
+    assert tracking_uri({"mlflow": {"tracking_uri": "sqlite:///x/m.db"}}) == f"sqlite:///{PROJECT_ROOT}/x/m.db"
     assert tracking_uri(cfg) == cfg["mlflow"]["tracking_uri"]
     assert experiment_name(cfg) == "bihil-balls"
 

@@ -148,9 +148,7 @@ class LowLevelDataset(Dataset):
             raise LowLevelDataError(f"{where}: the rows of a copy are not contiguous")
         ends = np.r_[starts[1:], len(copies)]
         self.copy_end = np.repeat(ends, ends - starts)
-        self.parent = (
-            table["parent_episode"].combine_chunks().cast(pa.string()).to_numpy(zero_copy_only=False)
-        )
+        self.parent = table["parent_episode"].combine_chunks().cast(pa.string()).to_numpy(zero_copy_only=False)
         self.frame_index = table["frame_index"].to_numpy().astype(np.int64)
         self.spr_bin = table["spr_bin"].to_numpy().astype(np.int64)
         self.rows = np.flatnonzero(step % sample_stride == 0)
@@ -159,19 +157,13 @@ class LowLevelDataset(Dataset):
         self.instruction_dim = 0
         if v.instruction:
             if not instruction_embeddings:
-                raise LowLevelDataError(
-                    f"{where}: variant {variant} needs instruction embeddings; none given"
-                )
+                raise LowLevelDataError(f"{where}: variant {variant} needs instruction embeddings; none given")
             codes = table["instruction"].combine_chunks().cast(pa.string()).dictionary_encode()
             vocab = codes.dictionary.to_pylist()
             unknown = sorted(set(vocab) - set(instruction_embeddings))
             if unknown:
-                raise LowLevelDataError(
-                    f"{where}: no embedding for instruction(s) {unknown[:3]} (run the embed stage)"
-                )
-            self.instruction_table = np.stack(
-                [np.asarray(instruction_embeddings[n], np.float32) for n in vocab]
-            )
+                raise LowLevelDataError(f"{where}: no embedding for instruction(s) {unknown[:3]} (run the embed stage)")
+            self.instruction_table = np.stack([np.asarray(instruction_embeddings[n], np.float32) for n in vocab])
             self.instruction = codes.indices.to_numpy().astype(np.int64)
             self.instruction_dim = self.instruction_table.shape[1]
 

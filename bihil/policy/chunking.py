@@ -26,13 +26,9 @@ class ActionChunker:
         ensemble_k: float = 0.01,
     ):
         if chunk_size <= 0 or action_dim <= 0:
-            raise ValueError(
-                f"chunking: chunk_size {chunk_size} and action_dim {action_dim} must be positive"
-            )
+            raise ValueError(f"chunking: chunk_size {chunk_size} and action_dim {action_dim} must be positive")
         if not 1 <= execute_horizon <= chunk_size:
-            raise ValueError(
-                f"chunking: execute_horizon {execute_horizon} must lie in 1..chunk_size ({chunk_size})"
-            )
+            raise ValueError(f"chunking: execute_horizon {execute_horizon} must lie in 1..chunk_size ({chunk_size})")
         self.chunk_size = chunk_size
         self.action_dim = action_dim
         self.execute_horizon = execute_horizon
@@ -55,8 +51,7 @@ class ActionChunker:
             chunk = np.asarray(query(), dtype=np.float64)
             if chunk.shape != (self.chunk_size, self.action_dim):
                 raise ValueError(
-                    f"chunking: query returned shape {chunk.shape}, "
-                    f"expected ({self.chunk_size}, {self.action_dim})"
+                    f"chunking: query returned shape {chunk.shape}, expected ({self.chunk_size}, {self.action_dim})"
                 )
             if not np.all(np.isfinite(chunk)):
                 raise FloatingPointError(f"chunking: non-finite action in the chunk queried at tick {self.t}")

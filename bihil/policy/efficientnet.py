@@ -139,9 +139,7 @@ class EfficientNet(nn.Module):
             stage: list[nn.Module] = []
             for i in range(n):
                 sd = spec.stochastic_depth * block_id / total
-                stage.append(
-                    MBConv(expand, kernel, stride if i == 0 else 1, cin if i == 0 else cout, cout, sd)
-                )
+                stage.append(MBConv(expand, kernel, stride if i == 0 else 1, cin if i == 0 else cout, cout, sd))
                 self.block_channels.append(cout)
                 block_id += 1
             layers.append(nn.Sequential(*stage))
@@ -172,9 +170,7 @@ class FilmEfficientNet(nn.Module):
     def __init__(self, spec: BackboneSpec, film_dim: int = 0):
         super().__init__()
         self.backbone = EfficientNet(spec)
-        self.film = (
-            nn.ModuleList(FiLM(film_dim, c) for c in self.backbone.block_channels) if film_dim else None
-        )
+        self.film = nn.ModuleList(FiLM(film_dim, c) for c in self.backbone.block_channels) if film_dim else None
         self.out_channels = self.backbone.out_channels
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:

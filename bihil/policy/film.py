@@ -18,8 +18,6 @@ class FiLM(nn.Module):
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         if cond.shape[0] != x.shape[0]:
-            raise ValueError(
-                f"FiLM: {cond.shape[0]} conditioning vectors for a batch of {x.shape[0]} feature maps"
-            )
+            raise ValueError(f"FiLM: {cond.shape[0]} conditioning vectors for a batch of {x.shape[0]} feature maps")
         gamma, beta = self.proj(cond).chunk(2, dim=-1)
         return x * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]

@@ -151,9 +151,7 @@ class LowLevelPolicy(nn.Module):
         self.variant = get_variant(cfg.variant)
         expected = list(QUANTITIES_FORCE if self.variant.force else QUANTITIES_NO_FORCE)
         if list(spec.quantities) != expected:
-            raise ValueError(
-                f"low.variant {cfg.variant}: state quantities must be {expected}, got {spec.quantities}"
-            )
+            raise ValueError(f"low.variant {cfg.variant}: state quantities must be {expected}, got {spec.quantities}")
         if self.variant.instruction and spec.instruction_dim <= 0:
             raise ValueError(f"low.variant {cfg.variant} needs instruction embeddings (instruction_dim > 0)")
         if cfg.hidden_dim % cfg.n_heads:
@@ -276,9 +274,7 @@ class LowLevelPolicy(nn.Module):
             cond.append(self.instr_proj(instr))
         if self.spr_embed is not None:
             cond.append(self.spr_embed(spr_level.long()))
-        tokens = torch.cat(
-            [torch.stack(cond, dim=1), self.image_tokens(images, instr if self.cfg.film else None)], 1
-        )
+        tokens = torch.cat([torch.stack(cond, dim=1), self.image_tokens(images, instr if self.cfg.film else None)], 1)
         memory = self.encoder(tokens + self.pos_embed)
         hs = self.decoder(self.query_embed.expand(b, -1, -1), memory)
         return LowLevelOutput(self.action_head(hs), mu, logvar, target)
@@ -414,15 +410,11 @@ class LowLevelRunner:
         img = torch.from_numpy(np.stack([np.asarray(i, dtype=np.uint8) for i in images])).permute(0, 3, 1, 2)
         state = np.concatenate([np.asarray(follower[q], np.float32).reshape(-1) for q in spec.quantities])
         if state.shape != (spec.state_dim,):
-            raise ValueError(
-                f"low-level runner: follower state has {state.shape[0]} values, expected {spec.state_dim}"
-            )
+            raise ValueError(f"low-level runner: follower state has {state.shape[0]} values, expected {spec.state_dim}")
         instr = torch.zeros(1, max(spec.instruction_dim, 1))
         if v.instruction:
             if instruction is None:
-                raise ValueError(
-                    f"low-level runner: variant {self.policy.cfg.variant} needs the instruction embedding"
-                )
+                raise ValueError(f"low-level runner: variant {self.policy.cfg.variant} needs the instruction embedding")
             instr = torch.as_tensor(np.asarray(instruction, np.float32)).reshape(1, -1)
         level = torch.zeros(1, dtype=torch.long)
         if v.spr:

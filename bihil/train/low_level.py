@@ -118,9 +118,7 @@ def make_val_fn(val: LowLevelDataset, low: Mapping[str, Any]):
             j = model.spec.n_joints
             for q, name in enumerate(model.spec.quantities):
                 sl = slice(q * j, (q + 1) * j)
-                metrics[f"val/mae_{name}"] = masked_l1(
-                    phys[..., sl], batch["actions"][..., sl], batch["is_pad"]
-                )
+                metrics[f"val/mae_{name}"] = masked_l1(phys[..., sl], batch["actions"][..., sl], batch["is_pad"])
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * w
             count += w
