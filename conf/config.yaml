@@ -6,3 +6,12 @@ defaults:
   - encoder: offline  # frozen encoders (conf/encoder/): offline | clip
   - profile: quick
   - _self_
+  # Hydra's application (only `-m` / `--cfg` ... use it, bihil/cli.py): leave logging to Prefect, keep
+  # its run and sweep folders under runs/.
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
+
+hydra:
+  run: {dir: "runs/hydra/${now:%Y-%m-%d_%H-%M-%S}"}
+  sweep: {dir: "runs/hydra/multirun/${now:%Y-%m-%d_%H-%M-%S}", subdir: "${hydra.job.num}"}
+  job: {chdir: false}

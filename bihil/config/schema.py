@@ -11,6 +11,7 @@ from bihil.config.embed import EmbedConfig
 from bihil.config.eval import EvalConfig
 from bihil.config.high import HighLevelConfig
 from bihil.config.low import LowLevelConfig
+from bihil.config.pipeline import PipelineConfig
 from bihil.config.runtime import MlflowConfig, PathsConfig, RunnerConfig
 from bihil.config.sim import SimConfig, TaskConfig
 from bihil.config.train import TrainConfig
@@ -33,3 +34,4 @@ class Config:
     paths: PathsConfig = field(default_factory=PathsConfig)
     runner: RunnerConfig = field(default_factory=RunnerConfig)
     mlflow: MlflowConfig = field(default_factory=MlflowConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)

@@ -1,0 +1,494 @@
+"""The full pipeline's stage graph and its cache: which stages run, in which order, and which can be skipped.
+
+A stage's fingerprint is a hash of what decides its outputs: the config sections it reads, the content of
+the files it reads (its inputs) and the source of the code that computes it. After a stage completes, a
+*stage record* is written beside its outputs (`<pipeline.record_dir>/<stage id>.json`): the fingerprint,
+the digest of its outputs, its report and wall time. A later pipeline run skips a stage when the record's
+fingerprint equals the current one and its outputs still hash to what was recorded; anything else reruns
+it (and only then the stages whose inputs that changes). A failed stage writes no record, so a re-run
+retries it without redoing the stages before it.
+
+File content hashes are cached in the records by (size, mtime): an unchanged file is not read again.
+Pure library code: `flows/pipeline.py` drives it inside Prefect."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+from bihil.atomic import atomic_write_text
+from bihil.config.pipeline import STAGE_NAMES
+from bihil.data.layout import DatasetLayout
+from bihil.paths import PROJECT_ROOT, resolve
+
+RECORD_FORMAT = 1  # bump when the stage record's layout changes (old records then count as absent)
+RUN_DIR_MARKER = ".pipeline_fingerprint"  # in a training run dir: the fingerprint it was trained for
+HASH_BLOCK = 1 << 22
+
+# Config keys that never change a stage's outputs (display, where logs go, how work is spread).
+IGNORED_KEYS = ("train.progress",)
+
+
+class PipelineError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    name: str  # also the switch in `pipeline.stages`
+    flow_file: str  # flows/<name>.py, relative to the project root
+    sections: tuple[str, ...]  # dotted config keys the stage reads
+    code: tuple[str, ...]  # source paths (relative to the project root) whose edits change its outputs
+    inputs: Callable[[Mapping[str, Any], str | None], list[Path]]  # files / folders it reads
+    outputs: Callable[[Mapping[str, Any], str | None], list[Path]]  # files / folders it writes
+    record_root: Callable[[Mapping[str, Any]], Path]  # where its stage records go
+
+
+@dataclass(frozen=True)
+class Stage:
+    spec: StageSpec
+    variant: str | None = None
+
+    @property
+    def id(self) -> str:
+        return f"{self.spec.name}.{self.variant}" if self.variant else self.spec.name
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+
+# --- where each stage reads and writes (docs/contracts.md) ---
+
+
+def _layout(cfg: Mapping[str, Any]) -> DatasetLayout:
+    return DatasetLayout.from_config(cfg)
+
+
+def _runs_task_dir(cfg: Mapping[str, Any]) -> Path:
+    return resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"]
+
+
+def _encoders_dir(cfg: Mapping[str, Any]) -> Path:
+    model_dir = cfg["embed"].get("model_dir") or ""
+    return resolve(model_dir) if model_dir else resolve(cfg["paths"]["processed_dir"]) / "encoders"
+
+
+def _annotation_sources(cfg: Mapping[str, Any]) -> list[Path]:
+    from bihil.data.annotations import source_files
+
+    return source_files(_layout(cfg), list(cfg["data"]["annotate"]["sources"]))
+
+
+def _train_run_dir(cfg: Mapping[str, Any], level: str, variant: str) -> Path:
+    return _runs_task_dir(cfg) / level / variant
+
+
+def _eval_train_dirs(cfg: Mapping[str, Any]) -> list[Path]:
+    high, low = training_variants(cfg)
+    return [_train_run_dir(cfg, "high", v) for v in high] + [_train_run_dir(cfg, "low", v) for v in low]
+
+
+def _raw_root(cfg: Mapping[str, Any]) -> Path:
+    return _layout(cfg).raw_dir
+
+
+def _processed_root(cfg: Mapping[str, Any]) -> Path:
+    return _layout(cfg).processed_dir
+
+
+SPECS: dict[str, StageSpec] = {
+    s.name: s
+    for s in (
+        # The recorder keys each episode by task, sim config, seed and version (bihil.record.recorder), not
+        # by code: a re-run after a simulator edit keeps existing recordings, so code is not hashed here.
+        StageSpec(
+            "record", "flows/record.py", ("task", "sim", "seed", "n_episodes", "paths.raw_dir"), (),
+            lambda c, v: [], lambda c, v: [_layout(c).raw_dir], _raw_root,
+        ),
+        StageSpec(
+            "convert", "flows/convert.py", ("convert", "task.name", "paths.raw_dir", "paths.processed_dir"),
+            ("bihil/data", "bihil/record", "flows/convert.py"),
+            lambda c, v: _layout(c).mcap_files(),
+            lambda c, v: [_layout(c).episodes_path, _layout(c).joints_dir, _layout(c).frames_dir],
+            _processed_root,
+        ),
+        StageSpec(
+            "annotate", "flows/annotate.py", ("data.annotate", "data.labels", "task.subtasks", "task.name"),
+            ("bihil/data", "flows/annotate.py"),
+            lambda c, v: [_layout(c).episodes_path, _layout(c).frames_dir, *_annotation_sources(c)],
+            lambda c, v: [_layout(c).annotations_path, _layout(c).processed_dir / "labels.parquet"],
+            _processed_root,
+        ),
+        StageSpec(
+            "augment", "flows/augment.py", ("data.dabi", "data.split", "data.labels", "seed"),
+            ("bihil/data", "flows/augment.py"),
+            lambda c, v: [
+                _layout(c).episodes_path, _layout(c).joints_dir, _layout(c).frames_dir, _layout(c).annotations_path
+            ],
+            lambda c, v: [_layout(c).dabi_dir],
+            _processed_root,
+        ),
+        StageSpec(
+            "embed", "flows/embed.py", ("embed", "task.subtasks", "paths.processed_dir"),
+            ("bihil/embed", "flows/embed.py"),
+            lambda c, v: [_layout(c).frames_dir],
+            lambda c, v: [_layout(c).processed_dir / "embeddings", _encoders_dir(c)],
+            _processed_root,
+        ),
+        StageSpec(
+            "train_high", "flows/train.py",
+            ("high", "train", "seed", "task.subtasks", "embed.image", "embed.text", "embed.frame_stride",
+             "paths.runs_dir"),
+            ("bihil/train", "bihil/policy", "bihil/data", "bihil/eval/high_level_rollout.py", "flows/train.py"),
+            lambda c, v: [
+                _layout(c).episodes_path, _layout(c).processed_dir / "labels.parquet", _layout(c).dabi_dir,
+                _layout(c).processed_dir / "embeddings",
+            ],
+            lambda c, v: [_train_run_dir(c, "high", str(v))],
+            _runs_task_dir,
+        ),
+        StageSpec(
+            "train_low", "flows/train.py", ("low", "train", "seed", "embed.text", "data.labels", "paths.runs_dir"),
+            ("bihil/train", "bihil/policy", "bihil/data", "flows/train.py"),
+            lambda c, v: [
+                _layout(c).episodes_path, _layout(c).dabi_dir, _layout(c).frames_dir,
+                _layout(c).processed_dir / "embeddings",
+            ],
+            lambda c, v: [_train_run_dir(c, "low", str(v))],
+            _runs_task_dir,
+        ),
+        StageSpec(
+            "evaluate", "flows/evaluate.py", ("eval", "high", "low", "sim", "task", "embed", "seed"),
+            ("bihil/eval", "bihil/sim", "bihil/policy", "bihil/embed", "flows/evaluate.py"),
+            lambda c, v: [*_eval_train_dirs(c), _encoders_dir(c), _layout(c).processed_dir / "embeddings"],
+            lambda c, v: [_runs_task_dir(c) / "eval"],
+            _runs_task_dir,
+        ),
+    )
+}  # fmt: skip
+assert tuple(SPECS) == STAGE_NAMES, "bihil/config/pipeline.py STAGE_NAMES and SPECS disagree"
+
+
+def training_variants(cfg: Mapping[str, Any]) -> tuple[list[str], list[str]]:
+    """(high-level, low-level) variants the systems in `eval.variants` need, in first-use order: the
+    config's one list of what to compare decides what to train (bihil.eval.policies.VARIANTS)."""
+    from bihil.eval.policies import get_variant
+
+    high: list[str] = []
+    low: list[str] = []
+    for name in cfg["eval"]["variants"]:
+        spec = get_variant(name)
+        if spec.high and spec.high not in high:
+            high.append(spec.high)
+        if spec.low and spec.low not in low:
+            low.append(spec.low)
+    return high, low
+
+
+def plan(cfg: Mapping[str, Any]) -> list[Stage]:
+    """Every stage in pipeline order, training expanded to one stage per variant."""
+    high, low = training_variants(cfg)
+    out: list[Stage] = []
+    for name in STAGE_NAMES:
+        if name == "train_high":
+            out += [Stage(SPECS[name], v) for v in high]
+        elif name == "train_low":
+            out += [Stage(SPECS[name], v) for v in low]
+        else:
+            out.append(Stage(SPECS[name]))
+    return out
+
+
+def check_force(cfg: Mapping[str, Any], stages: Iterable[Stage]) -> set[str]:
+    """`pipeline.force` as a set of stage names / ids; an unknown one is an error naming it."""
+    known = {s.id for s in stages} | set(STAGE_NAMES)
+    force = set(cfg["pipeline"]["force"])
+    bad = sorted(force - known)
+    if bad:
+        raise PipelineError(f"pipeline.force: unknown stage(s) {bad}; known: {sorted(known)}")
+    return force
+
+
+def is_forced(stage: Stage, force: set[str]) -> bool:
+    return stage.id in force or stage.name in force
+
+
+# --- fingerprints ---
+
+
+def _get_dotted(cfg: Mapping[str, Any], dotted: str) -> Any:
+    node: Any = cfg
+    for part in dotted.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            raise PipelineError(f"stage config: the config has no key {dotted!r} (bihil/pipeline.py SPECS)")
+        node = node[part]
+    return node
+
+
+def _drop(tree: dict[str, Any], dotted: str) -> None:
+    head, _, rest = dotted.partition(".")
+    if head in tree:
+        if rest and isinstance(tree[head], dict):
+            _drop(tree[head], rest)
+        elif not rest:
+            del tree[head]
+
+
+def stage_config(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any]:
+    """The part of the config the stage reads, with its variant applied (and the keys that pick or list
+    other variants removed, so another variant's change does not rerun this one)."""
+    cfg = variant_config(cfg, stage)
+    out = {key: json.loads(json.dumps(_get_dotted(cfg, key), default=str)) for key in stage.spec.sections}
+    for key in IGNORED_KEYS:
+        head, _, rest = key.partition(".")
+        if head in out and rest:
+            _drop(out[head], rest)
+    if stage.name == "train_low":
+        _drop(out["low"], "variants")
+    if stage.name == "evaluate":  # the variant lists are what evaluate does; the per-level ones are not
+        _drop(out["low"], "variants")
+    return out
+
+
+def variant_config(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any]:
+    """The config a training stage runs with: its variant selected."""
+    if stage.name == "train_high" and stage.variant:
+        from bihil.policy.high_level import with_variant
+
+        return with_variant(dict(cfg), stage.variant)
+    if stage.name == "train_low" and stage.variant:
+        return {**cfg, "low": {**cfg["low"], "variant": stage.variant}}
+    return dict(cfg)
+
+
+_code_cache: dict[tuple[str, ...], str] = {}
+
+
+def code_digest(paths: tuple[str, ...]) -> str:
+    """sha256 over the Python sources under `paths` (relative to the project root), in name order."""
+    if paths not in _code_cache:
+        h = hashlib.sha256()
+        for rel in paths:
+            p = PROJECT_ROOT / rel
+            files = sorted(p.rglob("*.py")) if p.is_dir() else [p] if p.is_file() else []
+            for f in files:
+                h.update(str(f.relative_to(PROJECT_ROOT)).encode())
+                h.update(hashlib.sha256(f.read_bytes()).digest())
+        _code_cache[paths] = h.hexdigest()
+    return _code_cache[paths]
+
+
+def clear_code_cache() -> None:
+    _code_cache.clear()
+
+
+def _file_sha256(path: Path) -> str:
+    with path.open("rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _files_under(path: Path) -> list[Path]:
+    """A file, or every file below a folder; dot-names (temporaries, stage records) left out."""
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        return []
+    return sorted(
+        f for f in path.rglob("*") if f.is_file() and not any(p.startswith(".") for p in f.relative_to(path).parts)
+    )
+
+
+@dataclass
+class Digest:
+    value: str
+    files: dict[str, list[Any]]  # path -> [size, mtime_ns, sha256]: the hash cache for the next run
+
+
+def digest_paths(paths: Iterable[Path], cache: Mapping[str, list[Any]] | None = None) -> Digest:
+    """A digest of the content of `paths` (files or folders). A file whose size and mtime match `cache` is
+    not read again. A missing path is part of the digest (so creating it later changes the digest)."""
+    cache = cache or {}
+    files: dict[str, list[Any]] = {}
+    items: list[tuple[str, str]] = []
+    for root in paths:
+        root = Path(root)
+        if not root.exists():
+            items.append((str(root), "missing"))
+            continue
+        for f in _files_under(root):
+            st = f.stat()
+            key = str(f)
+            old = cache.get(key)
+            sha = old[2] if old and old[0] == st.st_size and old[1] == st.st_mtime_ns else _file_sha256(f)
+            files[key] = [st.st_size, st.st_mtime_ns, sha]
+            items.append((key, sha))
+    value = hashlib.sha256(json.dumps(sorted(items)).encode()).hexdigest()
+    return Digest(value, files)
+
+
+@dataclass
+class Fingerprint:
+    value: str
+    parts: dict[str, Any]  # what went into it (config sections, input digest, code digest, version)
+    inputs: Digest
+
+
+def fingerprint(cfg: Mapping[str, Any], stage: Stage, cache: Mapping[str, list[Any]] | None = None) -> Fingerprint:
+    inputs = digest_paths(stage.spec.inputs(cfg, stage.variant), cache)
+    parts = {
+        "stage": stage.id,
+        "config": stage_config(cfg, stage),
+        "inputs": inputs.value,
+        "code": code_digest(stage.spec.code),
+        "version": version("bihil"),
+    }
+    value = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+    return Fingerprint(value, parts, inputs)
+
+
+def explain(old: Mapping[str, Any] | None, new: Mapping[str, Any]) -> str:
+    """Why a stage reruns: the changed config keys, or 'inputs changed', 'code changed', 'no record'."""
+    if not old:
+        return "no earlier record"
+    from bihil.tracking import flatten
+
+    reasons = []
+    a, b = flatten(old.get("config", {})), flatten(new.get("config", {}))
+    changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if changed:
+        shown = ", ".join(changed[:5]) + (f" (+{len(changed) - 5} more)" if len(changed) > 5 else "")
+        reasons.append(f"config changed: {shown}")
+    for what in ("inputs", "code", "version"):
+        if old.get(what) != new.get(what):
+            reasons.append(f"{what} changed")
+    return "; ".join(reasons) or "fingerprint changed"
+
+
+# --- stage records ---
+
+
+def record_path(cfg: Mapping[str, Any], stage: Stage) -> Path:
+    return stage.spec.record_root(cfg) / cfg["pipeline"]["record_dir"] / f"{stage.id}.json"
+
+
+def read_record(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any] | None:
+    """The stage's record, or None when there is none (or it is unreadable / of an older format: a
+    record that cannot be trusted means the stage reruns, it never fails the pipeline)."""
+    path = record_path(cfg, stage)
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) and rec.get("format") == RECORD_FORMAT else None
+
+
+def outputs_digest(cfg: Mapping[str, Any], stage: Stage, cache: Mapping[str, list[Any]] | None = None) -> Digest:
+    return digest_paths(stage.spec.outputs(cfg, stage.variant), cache)
+
+
+@dataclass
+class CacheCheck:
+    cached: bool
+    fingerprint: Fingerprint
+    record: dict[str, Any] | None
+    reason: str  # why it reruns, or "unchanged"
+    outputs: Digest | None = None  # the current outputs' digest when they were checked
+
+
+def check(
+    cfg: Mapping[str, Any], stage: Stage, force: set[str], hashes: dict[str, list[Any]] | None = None
+) -> CacheCheck:
+    """Whether the stage can be skipped: same fingerprint as its record and outputs as recorded.
+    `hashes` is the pipeline run's shared hash cache (updated here), so a file read by several stages is
+    hashed once."""
+    hashes = {} if hashes is None else hashes
+    rec = read_record(cfg, stage)
+    fp = fingerprint(cfg, stage, {**(rec or {}).get("input_files", {}), **hashes})
+    hashes.update(fp.inputs.files)
+    if not cfg["pipeline"]["cache"]:
+        return CacheCheck(False, fp, rec, "pipeline.cache=false")
+    if is_forced(stage, force):
+        return CacheCheck(False, fp, rec, "in pipeline.force")
+    if rec is None:
+        return CacheCheck(False, fp, rec, "no earlier record")
+    if rec["fingerprint"] != fp.value:
+        return CacheCheck(False, fp, rec, explain(rec.get("parts"), fp.parts))
+    out = outputs_digest(cfg, stage, {**rec.get("output_files", {}), **hashes})
+    hashes.update(out.files)
+    if out.value != rec["output_digest"]:
+        return CacheCheck(False, fp, rec, "outputs changed or missing since the last run", out)
+    return CacheCheck(True, fp, rec, "unchanged", out)
+
+
+def write_record(
+    cfg: Mapping[str, Any],
+    stage: Stage,
+    fp: Fingerprint,
+    report: Any,
+    wall_s: float,
+    extra: Mapping[str, Any] | None = None,
+    hashes: dict[str, list[Any]] | None = None,
+) -> dict[str, Any]:
+    """After the stage completed: its outputs' digest, fingerprint and report, written atomically."""
+    out = outputs_digest(cfg, stage)  # freshly hashed: the stage just wrote these files
+    if hashes is not None:
+        hashes.update(out.files)
+    rec = {
+        "format": RECORD_FORMAT,
+        "stage": stage.id,
+        "fingerprint": fp.value,
+        "parts": fp.parts,
+        "output_digest": out.value,
+        "input_files": fp.inputs.files,
+        "output_files": out.files,
+        "wall_s": round(wall_s, 3),
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "report": json.loads(json.dumps(report, default=str)),
+        **(extra or {}),
+    }
+    atomic_write_text(record_path(cfg, stage), json.dumps(rec, indent=1))
+    return rec
+
+
+def prepare_run_dir(cfg: Mapping[str, Any], stage: Stage, fp: Fingerprint) -> str | None:
+    """Before a training stage runs: a run dir trained for another fingerprint is removed (training would
+    otherwise resume it with the old config); one for this fingerprint is kept, so a retried stage resumes
+    from its last checkpoint. Returns what was done, for the log (None: nothing)."""
+    if stage.name not in ("train_high", "train_low"):
+        return None
+    (run_dir,) = stage.spec.outputs(cfg, stage.variant)
+    marker = run_dir / RUN_DIR_MARKER
+    note = None
+    if run_dir.exists():
+        old = marker.read_text().strip() if marker.is_file() else ""
+        if old != fp.value:
+            shutil.rmtree(run_dir)
+            note = f"removed {run_dir}: trained for {'another config' if old else 'an unknown config'}"
+        else:
+            note = f"resuming {run_dir} (same fingerprint)"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(marker, fp.value)
+    return note
+
+
+@dataclass
+class StageOutcome:
+    """One stage's line in the pipeline's report."""
+
+    id: str
+    status: str  # ran | cached | disabled | failed
+    wall_s: float = 0.0
+    reason: str = ""
+    fingerprint: str = ""
+    report: Any = None
+    record: str = ""  # the stage record's path
+    mlflow_run_id: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
