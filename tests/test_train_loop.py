@@ -211,3 +211,23 @@ def test_ddp_two_process_gloo(tmp_path):
     assert r0["history"] and not r1["history"]
     assert r0["history"][-1] < 0.5 * r0["history"][0]
     assert load_checkpoint(checkpoint_dir(tmp_path / "run") / LAST)["step"] == 30
+
+
+def test_failed_model_logging_keeps_the_run(tmp_path, make_cfg):
+    import mlflow
+
+    from bihil.tracking import start_run
+
+    def broken_export(model):
+        raise RuntimeError("cannot trace this")
+
+    model = _model()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    with start_run(make_cfg(), "loop-export-fails") as run:
+        res = fit(
+            model, _loss, _data(), opt, {**SCHED, "steps": 10}, {**TRAIN, "log_model": True}, tmp_path,
+            export=broken_export,
+        )  # fmt: skip
+    assert res.model_uri is None and res.last_checkpoint.exists()
+    tags = mlflow.tracking.MlflowClient().get_run(run.info.run_id).data.tags
+    assert "cannot trace this" in tags["model_log_error"]

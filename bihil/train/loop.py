@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import logging
 import math
 import os
 import random
@@ -56,6 +57,8 @@ CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
 BEST = "best.pt"
 CHECKPOINT_FORMAT = 1  # bump when the checkpoint layout changes
+MAX_TAG_CHARS = 5000  # MLflow tag values are limited (8000); keep the message short of it
+_log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -419,7 +422,12 @@ def _fit(
         result.best_checkpoint = ckpt_dir / BEST
 
     if tracking and tcfg.log_model:
-        result.model_uri = log_model(model, export, model_name)
+        try:
+            result.model_uri = log_model(model, export, model_name)
+        except Exception as err:  # the trained weights are in the checkpoint: do not lose the run over this
+            msg = f"{model_name}: logging the MLflow model failed ({type(err).__name__}: {err})"
+            _log.warning("%s; the weights are in %s", msg, result.last_checkpoint)
+            mlflow.set_tag("model_log_error", msg[:MAX_TAG_CHARS])
     return result
 
 
