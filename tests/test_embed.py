@@ -129,6 +129,11 @@ def test_changed_encoder_recomputes_everything(make_cfg):
     assert pooled["computed"] == 2 * N_FRAMES and pooled["reused"] == 0
     emb = load_frame_embeddings(processed_task(cfg), base["encoder_id"], "balls_000")
     assert emb["top"][1].shape[1] == cfg["embed"]["image"]["seeded"]["projection_dim"]
+    # A grid of mean-pooled cells: D = hidden * rows * cols, a new key again.
+    grid = embed_frames_for_config(make_cfg("embed.image.grid=[2,3]"), show_progress=False)
+    assert grid["key"] not in (base["key"], pooled["key"]) and grid["computed"] == 2 * N_FRAMES
+    emb = load_frame_embeddings(processed_task(cfg), base["encoder_id"], "balls_000")
+    assert emb["gripper"][1].shape == (N_FRAMES, 6 * cfg["embed"]["image"]["seeded"]["hidden_size"])
     # Other weights (another seed): another encoder id and folder, computed in full.
     reseeded = embed_frames_for_config(make_cfg("embed.image.seeded.seed=1"), show_progress=False)
     assert reseeded["encoder_id"] != base["encoder_id"] and reseeded["computed"] == 2 * N_FRAMES

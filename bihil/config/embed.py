@@ -38,6 +38,9 @@ class ImageEncoderConfig:
     # `projection`: CLIP's image embedding (projected CLS); `mean_patch`: the final layer norm of the mean
     # patch token (keeps more of the layout; what the seeded model uses).
     pooling: str = "projection"
+    # mean_patch only: average the patch tokens over each cell of a rows x cols grid (each cell layer-normed,
+    # concatenated: D = hidden_size * rows * cols), so where things are in the frame survives the pooling.
+    grid: list[int] = field(default_factory=lambda: [1, 1])
     # `processor`: the model's own preprocessing as it is (CLIP: shortest edge + centre crop, which cuts
     # the sides of a 4:3 frame); `squash`: resize the whole frame to the crop size, nothing cut.
     resize: str = "processor"

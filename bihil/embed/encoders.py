@@ -29,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
+import math
 import os
 import shutil
 from dataclasses import asdict, dataclass
@@ -391,6 +392,10 @@ class ImageEncoder:
         if img["pooling"] not in ("projection", "mean_patch"):
             raise ValueError(f"embed.image.pooling={img['pooling']!r}: expected projection | mean_patch")
         self.location, self.preprocess, self.pooling = Path(location), preprocess, img["pooling"]
+        grid = [int(v) for v in img.get("grid", [1, 1])]
+        if len(grid) != 2 or min(grid) < 1:
+            raise ValueError(f"embed.image.grid={grid}: expected [rows, cols], both >= 1")
+        self.grid = (grid[0], grid[1]) if self.pooling == "mean_patch" else (1, 1)
         self.device = resolve_device(embed_cfg["device"])
         self.dtype = resolve_dtype(embed_cfg["dtype"], self.device)
         self.batch_size = int(embed_cfg["batch_size"])
@@ -406,6 +411,7 @@ class ImageEncoder:
             "weights": weights,
             "preprocess": asdict(preprocess),
             "pooling": self.pooling,
+            "grid": list(self.grid),
             "dtype": str(self.dtype),
         }
         self.key = _short_hash(self.spec, 32)
@@ -454,7 +460,9 @@ class ImageEncoder:
     def dim(self) -> int:
         cfg = json.loads((self.location / "config.json").read_text())
         vision = cfg.get("vision_config", cfg)  # a full CLIP checkpoint nests the vision tower's config
-        return int(cfg.get("projection_dim", 512) if self.pooling == "projection" else vision["hidden_size"])
+        if self.pooling == "projection":
+            return int(cfg.get("projection_dim", 512))
+        return int(vision["hidden_size"]) * self.grid[0] * self.grid[1]
 
     def pixel_values(self, images: np.ndarray) -> torch.Tensor:
         """(n, H, W, 3) uint8 RGB -> the model's input on its device and dtype."""
@@ -468,8 +476,11 @@ class ImageEncoder:
         if self.pooling == "projection":
             out = model(pixel_values=pixel_values).image_embeds
         else:
-            hidden = model.vision_model(pixel_values=pixel_values).last_hidden_state
-            out = model.vision_model.post_layernorm(hidden[:, 1:].mean(dim=1))  # patch tokens, not CLS
+            patches = model.vision_model(pixel_values=pixel_values).last_hidden_state[:, 1:]  # not CLS
+            n, side = len(patches), math.isqrt(patches.shape[1])  # a square grid of patch tokens
+            tokens = patches.transpose(1, 2).reshape(n, -1, side, side)
+            cells = F.adaptive_avg_pool2d(tokens, self.grid).flatten(2).transpose(1, 2)  # (n, cells, hidden)
+            out = model.vision_model.post_layernorm(cells).flatten(1)
         return out.float()
 
     def embed_images(self, images: np.ndarray | list[np.ndarray]) -> np.ndarray:
