@@ -12,6 +12,7 @@ from one run on this machine; compare ratios, not absolute times, across machine
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -94,15 +95,16 @@ def bench_profile(profile: str, steps: int, threads: int, ticks: int, batch: int
         j = policy.spec.n_joints
         follower = {q: item["state"][k * j : (k + 1) * j].numpy() for k, q in enumerate(policy.spec.quantities)}
         instr = item["instruction"].numpy()
-        tick_ms, query_ms = [], []
+        tick_ms, query_ms, query_cpu_ms = [], [], []
         for _ in range(ticks):
             n0 = runner.chunker.queries
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             runner.step(imgs, follower, instr, 0.5)
-            dt = (time.perf_counter() - t0) * 1e3
+            dt, dc = (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
             tick_ms.append(dt)
             if runner.chunker.queries > n0:
                 query_ms.append(dt)
+                query_cpu_ms.append(dc)
     n_params = sum(p.numel() for p in policy.parameters())
     return {
         "params_M": n_params / 1e6,
@@ -116,6 +118,9 @@ def bench_profile(profile: str, steps: int, threads: int, ticks: int, batch: int
         "tick_p99_ms": _pct(tick_ms[1:], 99),
         "query_p50_ms": _pct(query_ms[1:] or query_ms, 50),
         "query_p99_ms": _pct(query_ms[1:] or query_ms, 99),
+        # CPU seconds of this process per query: with 1 thread, close to the wall time on an idle machine
+        # (wall time on a shared one includes waiting for a core).
+        "query_cpu_p50_ms": _pct(query_cpu_ms[1:] or query_cpu_ms, 50),
         "horizon": low["execute_horizon"],
         "ensemble": low["temporal_ensemble"],
     }
@@ -142,7 +147,8 @@ def main() -> None:
             f"{r['bare_s_per_step']:.3f} s/step bare torch, ours/bare = {r['overhead_ratio']:.2f}); "
             f"100 Hz tick p50 {r['tick_p50_ms']:.3f} ms p99 {r['tick_p99_ms']:.2f} ms "
             f"(horizon {r['horizon']}, ensembling {r['ensemble']}); "
-            f"model query p50 {r['query_p50_ms']:.2f} ms p99 {r['query_p99_ms']:.2f} ms",
+            f"model query p50 {r['query_p50_ms']:.2f} ms p99 {r['query_p99_ms']:.2f} ms "
+            f"(CPU time p50 {r['query_cpu_p50_ms']:.2f} ms); load average {os.getloadavg()[0]:.1f}",
             flush=True,
         )
 

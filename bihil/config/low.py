@@ -3,7 +3,16 @@
 The paper's constants (Bi-HIL, "Training Setting"): 4 encoder / 7 decoder layers, 8 heads, hidden 512,
 feed-forward 3200, SPR in 10 uniform levels, Adam lr 1e-5, KL weight beta = 10, 100 Hz. Not in the paper
 (ACT's values unless said): chunk size, latent size, dropout, the CVAE encoder's depth, the execution
-horizon, the ensembling constant. `conf/profile/*.yaml` sets the sizes per profile."""
+horizon, the ensembling constant. `conf/profile/*.yaml` sets the sizes per profile.
+
+The quick profile (2 CPU cores, `bench/low_level.py`): the 96x128 frames resized to 72x96 in the model
+(3x3 feature tokens per camera), EfficientNet at width 0.5 / depth 0.25 (one MBConv block per stage, 7 of
+B0's 16), hidden 256, 8 heads, 2 encoder / 2 decoder layers, feed-forward 512, chunk 30 executed 10 at a
+time, lr 1e-4, 3000 steps of 32. Measured on the shared 2-core machine with 1 thread: ~0.8 s of CPU per
+training step (3000 steps: roughly 40 min on an idle core, less on two) and ~13 ms of CPU per batch-1
+query, of which the backbone is ~4.5 ms and the decoder most of the rest (hence the short chunk, 2
+decoder layers and the narrow feed-forward). A query comes once per 10 ticks; between queries a tick
+costs microseconds. The full B0 at 96x128 was ~2x the training cost and ~1.5x the query."""
 
 from __future__ import annotations
 

@@ -21,10 +21,10 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   hidden_dim: 256
   n_heads: 8
   enc_layers: 2
-  dec_layers: 3
+  dec_layers: 2
   cvae_enc_layers: 1
   ff_dim: 512  # with the chunk, the decoder's matmuls are most of a batch-1 query on CPU
-  chunk_size: 40  # 0.4 s at 100 Hz
+  chunk_size: 30  # 0.3 s at 100 Hz
   execute_horizon: 10
   lr: 1.0e-4  # 10x the paper's: a few thousand steps, not the paper's many epochs
   beta: 10.0
