@@ -312,7 +312,7 @@ def test_hierarchy_runs_high_level_memory_and_low_level_on_live_frames(make_cfg)
 
 
 def test_evaluate_flow_with_hold_and_oracle(prefect_harness, make_cfg):
-    import imageio.v2 as imageio
+    import imageio_ffmpeg
     import mlflow
 
     from bihil.eval.stage import comparison_from_mlflow, eval_dir
@@ -331,7 +331,8 @@ def test_evaluate_flow_with_hold_and_oracle(prefect_harness, make_cfg):
     # The replayed demonstration gets exactly as far as the demonstration itself did (>= 1 subtask in 5 s).
     assert int(oracle["demo_n_completed"]) >= 1 and oracle["n_completed"] == int(oracle["demo_n_completed"])
     video = eval_dir(cfg, "oracle") / "videos" / "left_000.mp4"
-    assert len(list(imageio.get_reader(str(video)))) == pytest.approx(5 * cfg["eval"]["video"]["fps"], abs=2)
+    n_frames, seconds = imageio_ffmpeg.count_frames_and_secs(str(video))
+    assert n_frames == pytest.approx(5 * cfg["eval"]["video"]["fps"], abs=2) and seconds == pytest.approx(5, abs=0.1)
     assert (eval_dir(cfg, "oracle") / "plots" / "left_000.png").stat().st_size > 0
     assert "| Scripted operator (oracle) | Left | 100 | 0 |" in out["comparison"]
     # Each variant has its MLflow run with the table's figures and the media.

@@ -75,8 +75,10 @@ class ResultTable:
         head = ["Model", "Type", *[f"#{k + 1}" for k in range(n)], "Success %", ci, "Trials"]
         lines = [f"### {title}", ""] if title else []
         lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        shown: set[str] = set()
         for r in self.rows:
-            cells = [r.label if r.configuration != ALL else "", r.configuration.capitalize()]
+            cells = ["" if r.variant in shown else r.label, r.configuration.capitalize()]  # label once per variant
+            shown.add(r.variant)
             cells += [f"{v:.0f}" for v in r.completed_pct]
             success = f"**{r.success_pct:.0f}**" if r.configuration == ALL else f"{r.success_pct:.0f}"
             cells += [success, f"{r.ci_low_pct:.0f}-{r.ci_high_pct:.0f}", str(r.n_trials)]
