@@ -12,7 +12,7 @@ time, lr 1e-4, 3000 steps of 32. Measured on the shared 2-core machine with 1 th
 training step (3000 steps: roughly 40 min on an idle core, less on two) and ~13 ms of CPU per batch-1
 query, of which the backbone is ~4.5 ms and the decoder most of the rest (hence the short chunk, 2
 decoder layers and the narrow feed-forward). A query comes once per 10 ticks; between queries a tick
-costs microseconds. The full B0 at 96x128 was ~2x the training cost and ~1.5x the query."""
+costs microseconds. The full B0 at the full 96x128 measured ~3.2 s of CPU a step and ~33 ms a query."""
 
 from __future__ import annotations
 
