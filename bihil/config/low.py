@@ -33,7 +33,6 @@ class LowLevelConfig:
     # bihil (instruction + SPR) | command_only (instruction: the w/o SPR and w/o KF&SPR ablations) |
     # bi_act (no high-level input) | bi_act_no_force (no torque in or out: the follower runs by position)
     variant: str = "bihil"
-    variants: list[str] = field(default_factory=lambda: ["bihil", "command_only", "bi_act", "bi_act_no_force"])
     # Action chunk: leader (angle, velocity[, torque]) at steps t + action_offset ... + chunk_size - 1.
     chunk_size: int = 100
     action_offset: int = 1  # the paper predicts the *next* leader state
