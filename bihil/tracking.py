@@ -91,13 +91,18 @@ def start_run(
     nested: bool = False,
     run_dir: str | Path | None = None,
     log_config: bool = True,
-) -> Iterator[mlflow.ActiveRun]:
+) -> Iterator[mlflow.ActiveRun | None]:
     """A run in the task's experiment with the flattened config as params and `tags` (e.g. the variant).
 
     It opens under the active run when there is one (a pipeline's parent run), whatever `nested` says;
     `nested=True` states that intent where no parent is active yet. With `run_dir`, the run id is
     stored there and a later call with the same directory (a resumed training, `train.resume`) continues
-    that run instead of starting another."""
+    that run instead of starting another. Under torchrun only rank 0 tracks: other ranks get None."""
+    from bihil.train.distributed import is_main_process
+
+    if not is_main_process():
+        yield None
+        return
     setup(cfg, task)
     run_id = None
     id_file = Path(run_dir) / RUN_ID_FILE if run_dir is not None else None

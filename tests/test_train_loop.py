@@ -231,3 +231,13 @@ def test_failed_model_logging_keeps_the_run(tmp_path, make_cfg):
     assert res.model_uri is None and res.last_checkpoint.exists()
     tags = mlflow.tracking.MlflowClient().get_run(run.info.run_id).data.tags
     assert "cannot trace this" in tags["model_log_error"]
+
+
+def test_only_rank_zero_tracks(make_cfg, monkeypatch):
+    import mlflow
+
+    from bihil.tracking import start_run
+
+    monkeypatch.setenv("RANK", "1")
+    with start_run(make_cfg(), "not-rank-0") as run:
+        assert run is None and mlflow.active_run() is None

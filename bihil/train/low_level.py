@@ -33,6 +33,7 @@ from bihil.policy.low_level import (
     masked_l1,
     save_policy,
 )
+from bihil.train.distributed import is_main_process
 from bihil.train.loop import FitResult, fit
 
 STAGE = "low"
@@ -186,7 +187,9 @@ def train_low_level(
             export=lambda m: (LowLevelExport(m), example_inputs(m)),
             model_name=f"low_{variant}",
         )
-        policy_path = save_policy(run_dir / POLICY_FILE, policy, {"step": result.step})
+        policy_path = run_dir / POLICY_FILE
+        if is_main_process():  # under torchrun every rank holds the same weights; one writes them
+            save_policy(policy_path, policy, {"step": result.step})
         if run is not None:
             mlflow.log_artifact(str(policy_path))
     return LowLevelResult(policy, variant, policy_path, result, run.info.run_id if run is not None else None)
