@@ -47,10 +47,13 @@ def eval_report_task(cfg: dict[str, Any], variant: str, results: list[dict[str, 
 def evaluate_flow(cfg: dict[str, Any]) -> dict[str, Any]:
     from prefect import get_run_logger
 
-    from bihil.eval.stage import all_trials, comparison_from_mlflow, write_comparison
+    from bihil.eval.stage import all_trials, comparison_from_mlflow, missing_models, write_comparison
 
     log = get_run_logger()
     variants = list(cfg["eval"]["variants"])
+    missing = missing_models(cfg, variants)
+    if missing:  # fail before hours of trials, naming every model that is not trained yet
+        raise FileNotFoundError("eval: trained models missing (run the train stages first):\n  " + "\n  ".join(missing))
     trials = all_trials(cfg, variants)
     futures = eval_trial_task.map(cfg=unmapped(cfg), trial=trials)
     results = []

@@ -243,13 +243,16 @@ def _tiny_low(cfg, variant, instruction_dim=8):
 @pytest.mark.parametrize("variant", ["bi_act", "bi_act_no_force"])
 def test_flat_variants_load_from_the_training_run_dir(make_cfg, variant):
     from bihil.eval.policies import low_policy_path, make_policy
+    from bihil.eval.stage import missing_models
     from bihil.policy.low_level import save_policy
 
     cfg = make_cfg("task.time_limit_s=0.3")
     with pytest.raises(FileNotFoundError, match=f"low/{variant}/policy.pt"):
         make_policy(cfg, variant)
+    assert [m.split(":")[0] for m in missing_models(cfg, [variant, "bihil", "oracle"])] == [variant, "bihil", "bihil"]
     save_policy(low_policy_path(cfg, variant), _tiny_low(cfg, variant))
     policy = make_policy(cfg, variant)
+    assert missing_models(cfg, [variant]) == []
     assert policy.stepper is None and policy.force is (variant == "bi_act")
     r = run_rollout(cfg, policy, TrialSpec(variant, "left", 0, 5))
     assert r.n_low_ticks == 30 and r.n_high_ticks == 1 and not r.trace  # no high level: no trace

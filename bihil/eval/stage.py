@@ -47,6 +47,26 @@ def policy_for(cfg: Mapping[str, Any], variant: str) -> EvalPolicy:
     return _POLICIES[key]
 
 
+def missing_models(cfg: Mapping[str, Any], variants: Sequence[str]) -> list[str]:
+    """The model files the trained variants need that are not there (checked before any trial runs)."""
+    from bihil.eval.policies import high_run_dir, low_policy_path
+    from bihil.train.loop import LAST, checkpoint_dir
+
+    missing = []
+    for v in variants:
+        spec = get_variant(v)
+        if spec.kind != "trained":
+            continue
+        low = low_policy_path(cfg, spec.low)
+        if not low.exists():
+            missing.append(f"{v}: {low}")
+        if spec.high is not None:
+            ckpts = checkpoint_dir(high_run_dir(cfg, spec.high))
+            if not any((ckpts / n).exists() for n in (cfg["eval"]["high_checkpoint"], LAST)):
+                missing.append(f"{v}: {ckpts}/{cfg['eval']['high_checkpoint']} (or {LAST})")
+    return missing
+
+
 def all_trials(cfg: Mapping[str, Any], variants: Sequence[str] | None = None) -> list[TrialSpec]:
     out = []
     for v in variants or cfg["eval"]["variants"]:
