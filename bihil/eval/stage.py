@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -27,8 +28,9 @@ from bihil.paths import resolve
 STAGE = "eval"
 OUTCOMES_FILE = "outcomes.csv"
 
-# Policies loaded in this process, by (variant, config hash): a worker runs many trials of one variant.
-_POLICIES: dict[tuple[str, str], EvalPolicy] = {}
+# Policies loaded in this process, by (variant, config hash, thread): a worker runs many trials of one
+# variant; a policy holds per-trial state, so threads of a thread runner each get their own.
+_POLICIES: dict[tuple[str, str, int], EvalPolicy] = {}
 
 
 def eval_dir(cfg: Mapping[str, Any], variant: str | None = None) -> Path:
@@ -41,7 +43,7 @@ def _cfg_key(cfg: Mapping[str, Any]) -> str:
 
 
 def policy_for(cfg: Mapping[str, Any], variant: str) -> EvalPolicy:
-    key = (variant, _cfg_key(cfg))
+    key = (variant, _cfg_key(cfg), threading.get_ident())
     if key not in _POLICIES:
         _POLICIES[key] = make_policy(cfg, variant)
     return _POLICIES[key]
