@@ -21,10 +21,11 @@ class VideoConfig:
 
 @dataclass
 class EvalConfig:
-    # What to evaluate (bihil.eval.policies.VARIANTS): the paper's models, `oracle` (the scripted operator
-    # replayed through the autonomous path), `hold` (holds the start pose: a known failure).
+    # What to evaluate (bihil.eval.policies.VARIANTS; the pipeline trains what these need): the paper's
+    # models, `oracle` (the scripted operator replayed through the autonomous path: the evaluation's own
+    # soundness check, reported beside them), `hold` (holds the start pose: a known failure).
     variants: list[str] = field(
-        default_factory=lambda: ["bi_act", "bi_act_no_force", "wo_kf_spr", "wo_spr", "wo_kf", "bihil"]
+        default_factory=lambda: ["bi_act", "bi_act_no_force", "wo_kf_spr", "wo_spr", "wo_kf", "bihil", "oracle"]
     )
     trials_per_configuration: int = 10
     configurations: list[str] = field(default_factory=list)  # empty: every configuration of the task
