@@ -90,6 +90,27 @@ def test_total_loss_is_the_weighted_sum_and_absent_heads_add_nothing():
     assert torch.isclose(total_cmd, 0.5 * ce) and set(parts_cmd) == {"loss", "loss_cmd"}
 
 
+def test_input_noise_only_while_training(make_cfg):
+    from bihil.train.high_level import embedding_scale, make_loss_fn
+
+    high = _high(make_cfg)
+    eps = synthetic_episodes(1, SPEC)
+    scale = embedding_scale(eps)
+    assert torch.allclose(scale, torch.from_numpy(eps[0].embeddings.reshape(-1, 8).std(0)))
+    batch = HighLevelWindowDataset(eps, high, noise=False)
+    batch = {k: torch.stack([batch[i][k] for i in range(8)]) for k in batch[0]}
+    model = _policy(high)
+    noisy, clean = make_loss_fn(LossWeights(), scale), make_loss_fn(LossWeights())
+    model.train()
+    torch.manual_seed(0)
+    a = noisy(model, batch)[0]
+    torch.manual_seed(0)
+    b = clean(model, batch)[0]
+    assert not torch.isclose(a, b)  # the test profile has no dropout: only the inputs differ
+    model.eval()
+    assert torch.equal(noisy(model, batch)[0], clean(model, batch)[0])
+
+
 # --- model shapes per ablation ---
 
 

@@ -55,9 +55,25 @@ def build_model(high: Mapping[str, Any], example: EpisodeSeries, n_subtasks: int
     return HighLevelPolicy.from_config(high, emb_dim=emb_dim, n_cameras=n_cameras, n_subtasks=n_subtasks)
 
 
-def make_loss_fn(weights: LossWeights):
+def embedding_scale(episodes: Sequence[EpisodeSeries]) -> torch.Tensor:
+    """Per-dimension std of the training embeddings (D,): the unit of `high.emb_noise`."""
+    flat = np.concatenate([ep.embeddings.reshape(-1, ep.embeddings.shape[-1]) for ep in episodes])
+    return torch.from_numpy(flat.std(0).astype(np.float32))
+
+
+def make_loss_fn(weights: LossWeights, noise_std: torch.Tensor | None = None):
+    """The shared loop's loss. With `noise_std` (D,), training batches get fresh Gaussian noise on every
+    input embedding: frames recur in many windows, and without it the model can learn a frame's fixed
+    details by heart (seen on synthetic data: held-out keyframes missed that training ones were not)."""
+
     def loss_fn(model: torch.nn.Module, batch: dict[str, torch.Tensor]):
-        out = model(batch["window"], batch.get("memory"), batch.get("memory_mask"))
+        window, memory = batch["window"], batch.get("memory")
+        if noise_std is not None and model.training:
+            std = noise_std.to(window.device)
+            window = window + torch.randn_like(window) * std
+            if memory is not None:
+                memory = memory + torch.randn_like(memory) * std
+        out = model(window, memory, batch.get("memory_mask"))
         total, parts = high_level_loss(out, batch, weights)
         parts.pop("loss")  # fit logs the total as train/loss
         return total, parts
@@ -138,6 +154,7 @@ def train_high_level(
     model = build_model(high, train_episodes[0], len(names))
     pos_weight = float(high["kf_pos_weight"]) if high["kf_pos_weight"] is not None else data.kf_pos_weight()
     weights = LossWeights.from_config(high, pos_weight)
+    noise_std = embedding_scale(train_episodes) * float(high["emb_noise"]) if high["emb_noise"] > 0 else None
     optimizer = torch.optim.Adam(model.parameters(), lr=float(high["lr"]))
     params = {
         "high.variant": variant,
@@ -154,7 +171,7 @@ def train_high_level(
             mlflow.log_params({k: str(v) for k, v in params.items()})
         res = fit(
             model,
-            make_loss_fn(weights),
+            make_loss_fn(weights, noise_std),
             data,
             optimizer,
             high["schedule"],
