@@ -78,15 +78,20 @@ def one_trial(cfg, kind: str, index: int) -> dict:
     return dict(r.summary(), start=start, stop=time.time())
 
 
-def _warm(cfg, kind: str) -> None:
-    get_policy(cfg, kind)  # load the model before the clock starts (a worker loads it once)
+def _warm(cfg, kind: str, barrier) -> None:
+    """Worker initializer: load the policy once, then wait for every worker, so no trial shares the CPU
+    with another worker's start-up (imports and model loads take seconds)."""
+    get_policy(cfg, kind)
+    barrier.wait()
 
 
 def rollouts_per_minute(cfg, kind: str, workers: int, trials: int) -> tuple[float, list[dict]]:
     """Trials per minute from the first trial's start to the last one's end (model loads excluded: each
     worker loads its policy once, in its initializer)."""
     ctx = get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_warm, initargs=(cfg, kind)) as pool:
+    barrier = ctx.Barrier(workers)
+    init = (cfg, kind, barrier)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_warm, initargs=init) as pool:
         rows = list(pool.map(one_trial, [cfg] * trials, [kind] * trials, range(trials)))
     span = max(r["stop"] for r in rows) - min(r["start"] for r in rows)
     return 60.0 * trials / span, rows
@@ -120,6 +125,8 @@ def main() -> None:
     ap.add_argument("--policy", default="auto", choices=["auto", "standin", "oracle", "hold", "bihil"])
     ap.add_argument("--repeats", type=int, default=20, help="forward passes per batch size")
     args, overrides = ap.parse_known_args()
+    if args.trials < 2:
+        ap.error("--trials must be >= 2 (the 2-worker pool starts both workers before timing)")
 
     from bihil.config import compose_config, to_dict
     from bihil.eval.policies import high_run_dir, low_policy_path
