@@ -38,6 +38,7 @@ from bihil.policy.efficientnet import (
 POLICY_FORMAT = 1  # bump when the saved policy file's layout changes
 QUANTITIES_FORCE = ("position", "velocity", "effort")
 QUANTITIES_NO_FORCE = ("position", "velocity")
+EMBED_INIT_STD = 0.02  # learned positional / query embeddings start small (BERT's and ViT's scale)
 
 
 @dataclass(frozen=True)
@@ -176,20 +177,20 @@ class LowLevelPolicy(nn.Module):
         self.instr_proj = nn.Linear(spec.instruction_dim, d) if self.variant.instruction else None
         self.spr_embed = nn.Embedding(cfg.n_spr_levels, d) if self.variant.spr else None
         n_cond = 2 + int(self.variant.instruction) + int(self.variant.spr)
-        self.pos_embed = nn.Parameter(torch.randn(1, n_cond + self.n_image_tokens, d) * 0.02)
+        self.pos_embed = nn.Parameter(torch.randn(1, n_cond + self.n_image_tokens, d) * EMBED_INIT_STD)
         self.encoder = _encoder(cfg, cfg.enc_layers)
         dec_layer = nn.TransformerDecoderLayer(
             d, cfg.n_heads, cfg.ff_dim, cfg.dropout, cfg.activation, batch_first=True, norm_first=cfg.pre_norm
         )
         self.decoder = nn.TransformerDecoder(dec_layer, cfg.dec_layers, norm=nn.LayerNorm(d))
-        self.query_embed = nn.Parameter(torch.randn(1, cfg.chunk_size, d) * 0.02)
+        self.query_embed = nn.Parameter(torch.randn(1, cfg.chunk_size, d) * EMBED_INIT_STD)
         self.action_head = nn.Linear(d, a_dim)
 
         # CVAE (style) encoder over [CLS, state, target chunk].
         self.cls_token = nn.Parameter(torch.zeros(1, 1, d))
         self.cvae_state_proj = nn.Linear(s_dim, d)
         self.cvae_action_proj = nn.Linear(a_dim, d)
-        self.cvae_pos = nn.Parameter(torch.randn(1, 2 + cfg.chunk_size, d) * 0.02)
+        self.cvae_pos = nn.Parameter(torch.randn(1, 2 + cfg.chunk_size, d) * EMBED_INIT_STD)
         self.cvae_encoder = _encoder(cfg, cfg.cvae_enc_layers)
         self.latent_head = nn.Linear(d, 2 * cfg.latent_dim)
 
