@@ -17,6 +17,7 @@ from mlflow.exceptions import MlflowException
 from bihil.paths import PROJECT_ROOT, resolve
 
 DEFAULT_DB_NAME = "mlflow.db"
+ARTIFACT_DIR = "mlartifacts"  # beside a sqlite store: the artifacts of its experiments
 RUN_ID_FILE = "mlflow_run_id"  # written into a run directory so a resumed training continues its run
 MAX_PARAM_CHARS = 6000  # MLflow's limit on a param value
 
@@ -48,9 +49,23 @@ def experiment_name(cfg: Mapping[str, Any], task: str | None = None) -> str:
 
 def setup(cfg: Mapping[str, Any], task: str | None = None) -> str:
     """Point MLflow at the config's store and experiment; returns the experiment id."""
-    mlflow.set_tracking_uri(tracking_uri(cfg))
-    exp = mlflow.set_experiment(experiment_name(cfg, task))
+    uri = tracking_uri(cfg)
+    mlflow.set_tracking_uri(uri)
+    name = experiment_name(cfg, task)
+    root = artifact_root(uri)
+    if root is not None and mlflow.get_experiment_by_name(name) is None:
+        # MLflow would put a new experiment's artifacts under ./mlruns of whatever the cwd is: keep them
+        # beside the database instead, so one store is one folder.
+        with contextlib.suppress(MlflowException):  # another process created it first
+            mlflow.create_experiment(name, artifact_location=(root / name).as_uri())
+    exp = mlflow.set_experiment(name)
     return exp.experiment_id
+
+
+def artifact_root(uri: str) -> Path | None:
+    """`<folder of the sqlite file>/mlartifacts` for a sqlite store; None for a server (it has its own)."""
+    prefix = "sqlite:///"
+    return Path(uri[len(prefix) :]).parent / ARTIFACT_DIR if uri.startswith(prefix) else None
 
 
 def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, str]:

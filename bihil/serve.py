@@ -1,0 +1,229 @@
+"""Run the full pipeline the way a deployment runs: a local Prefect server, the served deployment
+`bihil/full-pipeline`, one deployment run with the given Hydra overrides, then everything stopped.
+
+    .venv/bin/python -m bihil.serve [overrides...]     e.g. task=balls profile=quick (what scripts/pipeline.sh runs)
+    .venv/bin/python -m bihil.serve --ui               only the server (UI at http://127.0.0.1:4200) until Ctrl-C
+
+The server listens on `pipeline.server.host:port` (127.0.0.1:4200) with its SQLite database under the
+repository (`pipeline.server.home`, `.prefect/`), so the runs stay browsable: start `--ui` later and look.
+A server that already answers there (e.g. a `--ui` one in another terminal) is used and left running.
+Every process started here gets PREFECT_API_URL, so the flow's process-pool workers talk to this server
+instead of each starting a temporary one."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from bihil.paths import PROJECT_ROOT, resolve
+
+FLOW_FILE = PROJECT_ROOT / "flows" / "pipeline.py"
+DEPLOYMENT = "bihil/full-pipeline"
+SERVER_LOG = "server.log"
+
+
+class ServeError(RuntimeError):
+    pass
+
+
+def prefect_env(server: dict[str, Any]) -> dict[str, str]:
+    """The environment of every Prefect process here: the repo-local home and database, this server."""
+    home = resolve(server["home"])
+    url = f"http://{server['host']}:{server['port']}/api"
+    return {
+        "PREFECT_HOME": str(home),
+        "PREFECT_API_DATABASE_CONNECTION_URL": f"sqlite+aiosqlite:///{home / server['database']}",
+        "PREFECT_API_URL": url,
+        "PREFECT_UI_API_URL": url,
+        "PREFECT_SERVER_API_HOST": str(server["host"]),
+        "PREFECT_SERVER_API_PORT": str(server["port"]),
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",  # no network at run time
+        "PREFECT_RUNNER_POLL_FREQUENCY": str(max(1, int(server["poll_s"]))),
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+    }
+
+
+def _get_json(url: str, timeout: float = 5.0) -> Any:
+    with urllib.request.urlopen(url, timeout=timeout) as resp:  # noqa: S310 (a local http URL we built)
+        return json.loads(resp.read() or b"null")
+
+
+def healthy(api_url: str) -> bool:
+    try:
+        return _get_json(f"{api_url}/health", timeout=2.0) is True
+    except (OSError, ValueError):
+        return False
+
+
+def port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def _prefect_bin() -> str:
+    exe = Path(sys.executable).with_name("prefect")
+    return str(exe) if exe.exists() else "prefect"
+
+
+def _tail(path: Path, n: int = 20) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return "(no log)"
+
+
+def stop(proc: subprocess.Popen | None, timeout_s: float, first: int = signal.SIGTERM) -> None:
+    """Signal the process's group (it was started in a session of its own), escalate to SIGKILL."""
+    if proc is None or proc.poll() is not None:
+        return
+    for sig in (first, signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=timeout_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def start_server(server: dict[str, Any], env: dict[str, str]) -> subprocess.Popen | None:
+    """Start `prefect server start` and wait until it answers; None when one already answers there."""
+    url = env["PREFECT_API_URL"]
+    if healthy(url):
+        print(f"serve: using the Prefect server already running at {url}", flush=True)
+        return None
+    host, port = str(server["host"]), int(server["port"])
+    if not port_free(host, port):
+        raise ServeError(f"{host}:{port} is in use by something that is not a Prefect server; "
+                         "set pipeline.server.port=<free port>")  # fmt: skip
+    home = Path(env["PREFECT_HOME"])
+    home.mkdir(parents=True, exist_ok=True)
+    log_path = home / SERVER_LOG
+    cmd = [_prefect_bin(), "server", "start", "--host", host, "--port", str(port), "--analytics-off"]
+    with log_path.open("ab") as log:
+        proc = subprocess.Popen(cmd, env={**os.environ, **env}, stdout=log, stderr=subprocess.STDOUT,
+                                cwd=PROJECT_ROOT, start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + float(server["startup_timeout_s"])
+    while not healthy(url):
+        if proc.poll() is not None:
+            raise ServeError(f"prefect server exited with {proc.returncode}; {log_path}:\n{_tail(log_path)}")
+        if time.monotonic() > deadline:
+            stop(proc, float(server["stop_timeout_s"]))
+            raise ServeError(f"prefect server did not answer at {url} within "
+                             f"pipeline.server.startup_timeout_s={server['startup_timeout_s']}; {log_path}:\n"
+                             f"{_tail(log_path)}")  # fmt: skip
+        time.sleep(float(server["poll_s"]))
+    print(f"serve: Prefect server at {url} (UI http://{host}:{port}, log {log_path})", flush=True)
+    return proc
+
+
+def _deployment_updated(api_url: str) -> datetime | None:
+    """When the deployment was last written (a starting `serve` rewrites it); None when there is none."""
+    try:
+        dep = _get_json(f"{api_url}/deployments/name/{DEPLOYMENT}")
+    except (urllib.error.HTTPError, OSError, ValueError):
+        return None
+    stamp = (dep or {}).get("updated")
+    return datetime.fromisoformat(stamp.replace("Z", "+00:00")) if stamp else None
+
+
+def start_serving(server: dict[str, Any], env: dict[str, str]) -> subprocess.Popen:
+    """`python flows/pipeline.py --serve`, and wait until it has (re)registered the deployment."""
+    since = datetime.now().astimezone()
+    proc = subprocess.Popen([sys.executable, str(FLOW_FILE), "--serve"], env={**os.environ, **env},
+                            cwd=PROJECT_ROOT, start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + float(server["deployment_timeout_s"])
+    while True:
+        updated = _deployment_updated(env["PREFECT_API_URL"])
+        if updated is not None and updated >= since:
+            return proc
+        if proc.poll() is not None:
+            raise ServeError(f"{FLOW_FILE} --serve exited with {proc.returncode} before serving {DEPLOYMENT}")
+        if time.monotonic() > deadline:
+            stop(proc, float(server["stop_timeout_s"]), signal.SIGINT)
+            raise ServeError(f"{DEPLOYMENT} was not served within pipeline.server.deployment_timeout_s="
+                             f"{server['deployment_timeout_s']}")  # fmt: skip
+        time.sleep(float(server["poll_s"]))
+
+
+def run_deployment(overrides: list[str], server: dict[str, Any], env: dict[str, str], serving) -> int:
+    """`prefect deployment run bihil/full-pipeline --watch` with the overrides; its exit status."""
+    params = json.dumps({"overrides": list(overrides)})
+    cmd = [_prefect_bin(), "deployment", "run", DEPLOYMENT, "--params", params, "--watch"]
+    proc = subprocess.Popen(cmd, env={**os.environ, **env}, cwd=PROJECT_ROOT, start_new_session=True)
+    try:
+        while proc.poll() is None:
+            if serving.poll() is not None:
+                raise ServeError(f"the serving process exited with {serving.returncode} during the run")
+            time.sleep(float(server["poll_s"]))
+    finally:
+        stop(proc, float(server["stop_timeout_s"]))
+    return int(proc.returncode)
+
+
+def print_summary(cfg: dict[str, Any]) -> None:
+    path = resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"] / "pipeline" / "latest.json"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        print(f"serve: no pipeline summary at {path}", flush=True)
+        return
+    sys.path.insert(0, str(FLOW_FILE.parent))
+    from pipeline import print_summary as show  # flows/pipeline.py (flows/ is not a package)
+
+    show(doc)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from bihil.config import compose_config, to_dict
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    ui_only = "--ui" in args
+    overrides = [a for a in args if a != "--ui"]
+    cfg = to_dict(compose_config(overrides))  # here only for the server settings; the flow composes its own
+    server = cfg["pipeline"]["server"]
+    env = prefect_env(server)
+    srv = serving = None
+    try:
+        srv = start_server(server, env)
+        if ui_only:
+            print(f"serve: Prefect UI at http://{server['host']}:{server['port']}; Ctrl-C stops it", flush=True)
+            while srv is None or srv.poll() is None:
+                time.sleep(float(server["poll_s"]))
+            return int(srv.returncode or 0)
+        serving = start_serving(server, env)
+        t0 = time.monotonic()
+        code = run_deployment(overrides, server, env, serving)
+        print(f"serve: deployment run finished with status {code} after {time.monotonic() - t0:.0f} s", flush=True)
+        print_summary(cfg)
+        return code
+    except KeyboardInterrupt:
+        print("serve: interrupted; stopping", flush=True)
+        return 130
+    finally:
+        stop(serving, float(server["stop_timeout_s"]), signal.SIGINT)  # the runner shuts down on SIGINT
+        stop(srv, float(server["stop_timeout_s"]))
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except ServeError as err:
+        print(f"serve: {err}", file=sys.stderr)
+        sys.exit(1)
