@@ -85,7 +85,8 @@ def test_frames_and_instructions_shapes_and_reader(cfg):
     assert out["frames"] == 2 * N_FRAMES and out["computed"] == 2 * N_FRAMES and out["reused"] == 0
     emb = load_frame_embeddings(processed_task(cfg), out["encoder_id"], "balls_000")
     assert set(emb) == set(CAMERAS)
-    dim = cfg["embed"]["image"]["seeded"]["hidden_size"]  # mean_patch pooling: the width of the model
+    rows, cols = cfg["embed"]["image"]["grid"]  # mean_patch pooling: a width-sized vector per grid cell
+    dim = cfg["embed"]["image"]["seeded"]["hidden_size"] * rows * cols
     for idx, e in emb.values():
         assert idx.dtype == np.int64 and idx.tolist() == list(range(N_FRAMES))
         assert e.dtype == np.float32 and e.shape == (N_FRAMES, dim) and np.all(np.isfinite(e))

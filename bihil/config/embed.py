@@ -15,16 +15,16 @@ from dataclasses import dataclass, field
 class SeededClipConfig:
     """A CLIP vision model built from this config with random weights drawn from `seed` and saved once
     (`source: seeded`). Random, not trained: patch features mixed by a few random transformer layers and
-    mean-pooled act as a fixed random-feature map that keeps the scene's layout (drawer states, ball
-    positions) linearly separable; sizes chosen by a probe on cabinet-like frames (see encoders.py)."""
+    mean-pooled over a grid act as a fixed random-feature map that keeps the scene's layout (drawer
+    states, ball and arm positions); sizes chosen by a probe on recorded balls episodes (see encoders.py)."""
 
     seed: int = 0
     image_size: int = 96  # square model input; frames are resized to it (no crop: nothing is cut off)
     patch_size: int = 8  # small patches: a 2 cm ball is a few pixels at 96x128
-    hidden_size: int = 256
+    hidden_size: int = 128  # x the 4x4 pooling grid of conf/encoder/offline.yaml: D = 2048 per camera
     num_hidden_layers: int = 2
     num_attention_heads: int = 4
-    intermediate_size: int = 1024
+    intermediate_size: int = 512
     projection_dim: int = 256
 
 
