@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 _POLICY = None
+WARMUP_S = 0.5  # simulated seconds of the untimed warm-up trial in each worker
 
 
 def standin_policy(cfg):
@@ -73,15 +74,18 @@ def one_trial(cfg, kind: str, index: int) -> dict:
 
     policy = get_policy(cfg, kind)
     conf = cfg["task"]["configurations"][index % len(cfg["task"]["configurations"])]
-    start = time.time()  # wall clock, comparable across processes; after the (once per worker) model load
+    start, cpu0 = time.time(), time.process_time()  # wall clock comparable across processes
     r = run_rollout(cfg, policy, TrialSpec(kind, conf, index, eval_seed(cfg, 0, index)))
-    return dict(r.summary(), start=start, stop=time.time())
+    return dict(r.summary(), start=start, stop=time.time(), cpu_s=time.process_time() - cpu0)
 
 
 def _warm(cfg, kind: str, barrier) -> None:
-    """Worker initializer: load the policy once, then wait for every worker, so no trial shares the CPU
-    with another worker's start-up (imports and model loads take seconds)."""
-    get_policy(cfg, kind)
+    """Worker initializer: load the policy and run a short trial (first forwards, GL context, kernels
+    warm up), then wait for every worker, so no timed trial shares the CPU with another's start-up."""
+    from bihil.eval.closed_loop import TrialSpec, run_rollout
+
+    short = dict(cfg, eval=dict(cfg["eval"], time_limit_s=WARMUP_S))
+    run_rollout(short, get_policy(cfg, kind), TrialSpec(kind, cfg["task"]["configurations"][0], 0, 0))
     barrier.wait()
 
 
@@ -162,6 +166,11 @@ def main() -> None:
     r1, r2 = per_worker[1][0], per_worker[2][0]
     print(f"rollouts per minute ({args.trials} trials of {args.sim_s:g} s): 1 worker {r1:.2f}, 2 workers {r2:.2f} "
           f"(x{r2 / r1:.2f})")  # fmt: skip
+    for w, (_, rs) in per_worker.items():  # CPU time / wall per trial: below 1 = the process waited for a core
+        wall, cpu = sum(r["wall_s"] for r in rs), sum(r["cpu_s"] for r in rs)
+        n = len(rs)
+        print(f"  {w} worker(s): {wall / n:.1f} s wall, {cpu / n:.1f} s CPU per trial (CPU/wall {cpu / wall:.2f})")
+    print(f"  load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     if kind in ("standin", "bihil"):
         t = batched_inference(cfg, kind, args.repeats)
         saving = 1 - t[2] / (2 * t[1])
