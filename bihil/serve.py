@@ -86,20 +86,34 @@ def _tail(path: Path, n: int = 20) -> str:
         return "(no log)"
 
 
+def group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def stop(proc: subprocess.Popen | None, timeout_s: float, first: int = signal.SIGTERM) -> None:
-    """Signal the process's group (it was started in a session of its own), escalate to SIGKILL."""
-    if proc is None or proc.poll() is not None:
+    """Signal the process's group (it was started in a session of its own) until the leader and every
+    process left in its group are gone, escalating to SIGTERM and SIGKILL after `timeout_s` each."""
+    if proc is None:
         return
     for sig in (first, signal.SIGTERM, signal.SIGKILL):
+        if proc.poll() is not None and not group_alive(proc.pid):
+            return
         try:
             os.killpg(proc.pid, sig)
         except ProcessLookupError:
+            proc.poll()
             return
-        try:
-            proc.wait(timeout=timeout_s)
-            return
-        except subprocess.TimeoutExpired:
-            continue
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if proc.poll() is not None and not group_alive(proc.pid):
+                return
+            time.sleep(0.1)
 
 
 def start_server(server: dict[str, Any], env: dict[str, str]) -> subprocess.Popen | None:

@@ -6,7 +6,6 @@ Tasks are thin: the work is in `bihil.data.annotations` and `bihil.data.labels`.
 
 from __future__ import annotations
 
-import sys
 from typing import Any
 
 from prefect import flow, task
@@ -34,6 +33,6 @@ def annotate_flow(cfg: dict[str, Any]) -> dict[str, str]:
 
 
 if __name__ == "__main__":
-    from bihil.config import compose_config, to_dict
+    from bihil.cli import stage_main  # overrides composed once; `-m` sweeps through Hydra's multirun
 
-    print(annotate_flow(to_dict(compose_config(sys.argv[1:]))))
+    stage_main(annotate_flow, print)

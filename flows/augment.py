@@ -48,9 +48,8 @@ def export_lerobot_flow(cfg: dict[str, Any]) -> str:
 
 
 if __name__ == "__main__":
-    from bihil.config import compose_config, to_dict
+    from bihil.cli import stage_main  # overrides composed once; `-m` sweeps through Hydra's multirun
 
     args = sys.argv[1:]
     export = "--export-lerobot" in args
-    cfg = to_dict(compose_config([a for a in args if a != "--export-lerobot"]))
-    print(export_lerobot_flow(cfg) if export else augment_flow(cfg))
+    stage_main(export_lerobot_flow if export else augment_flow, print, [a for a in args if a != "--export-lerobot"])

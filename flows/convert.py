@@ -88,13 +88,15 @@ def run(cfg: dict[str, Any]) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    from bihil.config import compose_config, to_dict
+    from bihil.cli import stage_main  # overrides composed once; `-m` sweeps through Hydra's multirun
 
-    report = run(to_dict(compose_config(sys.argv[1:])))
-    print(
-        f"converted {len(report['converted'])}, unchanged {len(report['unchanged'])}, "
-        f"failed {len(report['failed'])} -> {report['episodes_path']}"
-    )
-    for name, error in report["failed"].items():
-        print(f"FAILED {name}: {error}", file=sys.stderr)
-    sys.exit(1 if report["failed"] else 0)
+    def print_report(report: dict[str, Any]) -> int:
+        print(
+            f"converted {len(report['converted'])}, unchanged {len(report['unchanged'])}, "
+            f"failed {len(report['failed'])} -> {report['episodes_path']}"
+        )
+        for name, error in report["failed"].items():
+            print(f"FAILED {name}: {error}", file=sys.stderr)
+        return 1 if report["failed"] else 0
+
+    stage_main(run, print_report)

@@ -8,7 +8,6 @@ A re-run with nothing changed computes nothing."""
 
 from __future__ import annotations
 
-import sys
 from typing import Any
 
 from prefect import flow, task
@@ -62,12 +61,14 @@ def embed_flow(cfg: dict[str, Any]) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    from bihil.config import compose_config, to_dict
+    from bihil.cli import stage_main  # overrides composed once; `-m` sweeps through Hydra's multirun
 
-    out = embed_flow(to_dict(compose_config(sys.argv[1:])))
-    f, i = out["frames"], out["instructions"]
-    print(
-        f"frames: {f['encoder_id']}: {f['frames']} in {len(f['episodes'])} episodes, "
-        f"{f['computed']} computed, {f['reused']} reused ({f['images_per_s']:.0f} images/s); "
-        f"instructions: {i['encoder_id']}: {i['n']} ({i['computed']} computed)"
-    )
+    def print_report(out: dict[str, Any]) -> None:
+        f, i = out["frames"], out["instructions"]
+        print(
+            f"frames: {f['encoder_id']}: {f['frames']} in {len(f['episodes'])} episodes, "
+            f"{f['computed']} computed, {f['reused']} reused ({f['images_per_s']:.0f} images/s); "
+            f"instructions: {i['encoder_id']}: {i['n']} ({i['computed']} computed)"
+        )
+
+    stage_main(embed_flow, print_report)

@@ -93,10 +93,10 @@ def compare(cfg: dict[str, Any]) -> str:
 
 
 if __name__ == "__main__":
-    from bihil.config import compose_config, to_dict
+    from bihil.cli import stage_main  # overrides composed once; `-m` sweeps through Hydra's multirun
 
     args = sys.argv[1:]
     if args and args[0] == "compare":
-        print(compare(to_dict(compose_config(args[1:]))))
+        stage_main(compare, print, args[1:])
     else:
-        print(run(to_dict(compose_config(args)))["comparison"])
+        stage_main(run, lambda out: print(out["comparison"]), args)

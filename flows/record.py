@@ -7,7 +7,6 @@ machine's cores); each task is one call into `bihil.record.recorder`."""
 
 from __future__ import annotations
 
-import sys
 from typing import Any
 
 from prefect import flow, task, unmapped
@@ -85,6 +84,6 @@ def print_report(report: dict[str, Any]) -> None:
 
 
 if __name__ == "__main__":
-    from bihil.config import compose_config, to_dict
+    from bihil.cli import stage_main  # overrides composed once; `-m` sweeps through Hydra's multirun
 
-    print_report(run(to_dict(compose_config(sys.argv[1:]))))
+    stage_main(run, print_report)

@@ -6,8 +6,9 @@
     .venv/bin/python flows/train.py low -m low.variant=bihil,bi_act        a Hydra multirun sweep
     .venv/bin/python flows/train.py -m 'eval.variants=[bihil],[bi_act]'    sweep systems (what each needs)
 
-Multi-GPU: `torchrun --nproc_per_node=N flows/train.py low ...` (the shared loop runs DDP under torchrun;
-bihil/train/distributed.py). Flows are thin: the work is in `bihil.train.high_level` / `bihil.train.low_level`.
+Multi-GPU: `torchrun --nproc_per_node=N flows/train.py low ...` (the shared loop runs DDP under torchrun,
+bihil/train/distributed.py; the ranks then skip Prefect, rank 0 logs to MLflow). Flows are thin: the work
+is in `bihil.train.high_level` / `bihil.train.low_level`.
 Each variant trains into `<runs_dir>/<task>/{high,low}/<variant>/` and resumes there (`train.resume`)."""
 
 from __future__ import annotations
@@ -76,12 +77,26 @@ def train_flow(cfg: dict[str, Any]) -> list[dict[str, Any]]:
     return [train_high_flow(cfg, v) for v in high] + [train_low_flow(cfg, v) for v in low]
 
 
+def under_torchrun() -> bool:
+    import os
+
+    return int(os.environ.get("WORLD_SIZE", "1")) > 1
+
+
 def run(cfg: dict[str, Any], level: str = "all") -> list[dict[str, Any]]:
+    # Under torchrun every rank runs this: call the flows' plain functions there, so N ranks make no N
+    # Prefect flow runs (nor N temporary servers); rank 0 alone tracks to MLflow (bihil/train/loop.py).
+    high, low = (train_high_flow.fn, train_low_flow.fn) if under_torchrun() else (train_high_flow, train_low_flow)
     if level == "high":
-        return [train_high_flow(cfg)]
+        return [high(cfg)]
     if level == "low":
-        return [train_low_flow(cfg)]
+        return [low(cfg)]
     if level == "all":
+        if under_torchrun():
+            from bihil.pipeline import training_variants
+
+            hv, lv = training_variants(cfg)
+            return [high(cfg, v) for v in hv] + [low(cfg, v) for v in lv]
         return train_flow(cfg)
     raise ValueError(f"flows/train.py: level {level!r}: expected one of {(*LEVELS, 'all')}")
 

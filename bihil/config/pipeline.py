@@ -21,7 +21,7 @@ class StageSwitches:
     embed: bool = True
     train_high: bool = True
     train_low: bool = True
-    evaluate: bool = False  # flows/evaluate.py is not in the tree yet (issue 7)
+    evaluate: bool = True
 
 
 @dataclass
