@@ -39,9 +39,7 @@ class EpisodeSeries:
         n = len(self.embeddings)
         where = f"episode {self.episode_id}"
         if self.embeddings.ndim != 3 or n == 0:
-            raise ValueError(
-                f"{where}: embeddings must be (n_frames > 0, cameras, dim), got {self.embeddings.shape}"
-            )
+            raise ValueError(f"{where}: embeddings must be (n_frames > 0, cameras, dim), got {self.embeddings.shape}")
         if self.subtask.shape != (n,) or self.spr.shape != (n,):
             raise ValueError(
                 f"{where}: {n} embedded frames but labels of shape {self.subtask.shape} / {self.spr.shape}"
@@ -148,9 +146,7 @@ class HighLevelWindowDataset(Dataset):
         rates = {ep.frame_rate_hz for ep in episodes}
         shapes = {ep.embeddings.shape[1:] for ep in episodes}
         if len(rates) != 1 or len(shapes) != 1:
-            raise ValueError(
-                f"high_level dataset: episodes differ in frame rate {rates} or embedding shape {shapes}"
-            )
+            raise ValueError(f"high_level dataset: episodes differ in frame rate {rates} or embedding shape {shapes}")
         self.episodes = list(episodes)
         self.frame_shape: tuple[int, int] = tuple(shapes.pop())  # type: ignore[assignment]
         self.frame_rate_hz = rates.pop()
@@ -263,8 +259,6 @@ def synthetic_episodes(n_episodes: int, spec: SyntheticSpec | None = None) -> li
             + spec.noise * rng.normal(size=(n, spec.n_cameras, spec.dim))
         ).astype(np.float32)
         episodes.append(
-            EpisodeSeries(
-                f"synthetic_{i:03d}", emb, subtask.astype(np.int64), spr, spec.frame_rate_hz, config
-            )
+            EpisodeSeries(f"synthetic_{i:03d}", emb, subtask.astype(np.int64), spr, spec.frame_rate_hz, config)
         )
     return episodes

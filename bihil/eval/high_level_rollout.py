@@ -57,9 +57,7 @@ def rollout_episode(
     """Run the policy at `high.rate_hz` along a recorded episode, starting at frame `phase`."""
     stride = stride_frames(episode.frame_rate_hz, high["rate_hz"])
     if not 0 <= phase < min(stride, episode.n_frames):
-        raise ValueError(
-            f"high_level rollout: phase {phase} outside [0, {stride}) for episode {episode.episode_id}"
-        )
+        raise ValueError(f"high_level rollout: phase {phase} outside [0, {stride}) for episode {episode.episode_id}")
     stepper = HighLevelStepper(model, high, episode.frame_rate_hz, device)
     frames = np.arange(phase, episode.n_frames, stride)
     pred, spr = [], []
@@ -124,9 +122,7 @@ def rollout_metrics(rollouts: Sequence[EpisodeRollout], kf_tolerance_s: float) -
         "cmd_acc_first_half": float(correct[~late].mean()) if (~late).any() else float("nan"),
     }
     if all(r.pred_spr is not None for r in rollouts):
-        metrics["spr_mae"] = float(
-            np.mean(np.concatenate([np.abs(r.pred_spr - r.true_spr) for r in rollouts]))
-        )
+        metrics["spr_mae"] = float(np.mean(np.concatenate([np.abs(r.pred_spr - r.true_spr) for r in rollouts])))
     if all(r.uses_keyframes for r in rollouts):
         n_ends = n_pred = recalled = precise = 0
         for r in rollouts:
@@ -139,9 +135,7 @@ def rollout_metrics(rollouts: Sequence[EpisodeRollout], kf_tolerance_s: float) -
     return metrics
 
 
-def plot_rollout(
-    rollout: EpisodeRollout, subtask_names: Sequence[str], path: str | Path, title: str = ""
-) -> Path:
+def plot_rollout(rollout: EpisodeRollout, subtask_names: Sequence[str], path: str | Path, title: str = "") -> Path:
     """The paper's figure for one episode: predicted subtask and SPR over time against the labels, memory
     keyframes as red lines. Written atomically as PNG."""
     import matplotlib

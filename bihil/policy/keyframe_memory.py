@@ -99,9 +99,7 @@ class KeyframeMemory:
         if not np.all(np.isfinite(probs)):
             raise ValueError(f"keyframe_memory: non-finite keyframe probabilities at tick {tick_index}")
         if self._last_tick is not None and tick_index <= self._last_tick:
-            raise ValueError(
-                f"keyframe_memory: ticks must increase, got {tick_index} after {self._last_tick}"
-            )
+            raise ValueError(f"keyframe_memory: ticks must increase, got {tick_index} after {self._last_tick}")
         if frames.size and self._last_frame is not None and frames.max() < self._last_frame:
             raise ValueError("keyframe_memory: the window moved back in time (a new episode needs reset())")
         best: dict[int, float] = {}
