@@ -419,7 +419,19 @@ class ImageEncoder:
             "dtype": str(self.dtype),
         }
         self.key = _short_hash(self.spec, 32)
+        self.dim = self._output_dim()
         self._model: torch.nn.Module | None = None
+
+    def _output_dim(self) -> int:
+        path = self.location / "config.json"
+        try:
+            cfg = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise EncoderUnavailable(f"{path}: the image encoder's config is unreadable ({err})") from err
+        vision = cfg.get("vision_config", cfg)  # a full CLIP checkpoint nests the vision tower's config
+        if self.pooling == "projection":
+            return int(cfg.get("projection_dim", vision.get("projection_dim", 512)))
+        return int(vision["hidden_size"]) * self.grid[0] * self.grid[1]
 
     @classmethod
     def from_config(cls, embed_cfg: dict[str, Any], processed_root: str | Path) -> ImageEncoder:
@@ -459,14 +471,6 @@ class ImageEncoder:
                 ) from err
             self._model = model.to(device=self.device, dtype=self.dtype).eval().requires_grad_(False)
         return self._model
-
-    @property
-    def dim(self) -> int:
-        cfg = json.loads((self.location / "config.json").read_text())
-        vision = cfg.get("vision_config", cfg)  # a full CLIP checkpoint nests the vision tower's config
-        if self.pooling == "projection":
-            return int(cfg.get("projection_dim", 512))
-        return int(vision["hidden_size"]) * self.grid[0] * self.grid[1]
 
     def pixel_values(self, images: np.ndarray) -> torch.Tensor:
         """(n, H, W, 3) uint8 RGB -> the model's input on its device and dtype."""
