@@ -66,7 +66,10 @@ def healthy(api_url: str) -> bool:
 
 
 def port_free(host: str, port: int) -> bool:
+    """Whether a server could listen there now (SO_REUSEADDR as servers set it: connections of an earlier
+    server still in TIME_WAIT do not count)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError:

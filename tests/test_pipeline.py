@@ -1,0 +1,355 @@
+"""The full pipeline: the stage cache (bihil/pipeline.py), the `bihil` flow end to end through Prefect's test
+harness on the `test` profile (first run, a re-run that recomputes nothing, a config change that reruns
+only what it affects, a failed stage retried), the deployment, the served path, Hydra multirun, Dask."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bihil import pipeline as pl
+
+FLOWS = Path(__file__).resolve().parents[1] / "flows"
+
+# Small but complete: embeddings of every 10th frame (the 1 Hz high level needs no more), one system to
+# train and evaluate (its high and low variant), short closed-loop trials.
+PIPELINE_OVERRIDES = ["embed.frame_stride=10", "eval.variants=[bihil]", "eval.time_limit_s=3.0"]
+
+
+def _flow_module(name: str):
+    if str(FLOWS) not in sys.path:
+        sys.path.insert(0, str(FLOWS))  # flows/ is not a package: the flows run as scripts
+    import importlib
+
+    return importlib.import_module(name)
+
+
+def _stage(name: str, variant: str | None = None) -> pl.Stage:
+    return pl.Stage(pl.SPECS[name], variant)
+
+
+# --- the cache, without Prefect ---
+
+
+def test_digest_follows_content_not_timestamps(tmp_path, monkeypatch):
+    a, b = tmp_path / "d" / "a.bin", tmp_path / "d" / "sub" / "b.bin"
+    b.parent.mkdir(parents=True)
+    a.write_bytes(b"one")
+    b.write_bytes(b"two")
+    (tmp_path / "d" / ".a.bin.123.tmp").write_bytes(b"half-written")  # temporaries are not outputs
+    first = pl.digest_paths([tmp_path / "d"])
+    assert sorted(Path(k).name for k in first.files) == ["a.bin", "b.bin"]
+
+    a.write_bytes(b"one")  # rewritten, same content: same digest
+    os.utime(a, ns=(time.time_ns(), time.time_ns() + 10**9))
+    assert pl.digest_paths([tmp_path / "d"], first.files).value == first.value
+    a.write_bytes(b"ONE")
+    os.utime(a, ns=(time.time_ns(), time.time_ns() + 2 * 10**9))
+    assert pl.digest_paths([tmp_path / "d"], first.files).value != first.value
+
+    calls = []
+    real = pl._file_sha256
+    monkeypatch.setattr(pl, "_file_sha256", lambda p: calls.append(p.name) or real(p))
+    again = pl.digest_paths([tmp_path / "d"])
+    calls.clear()
+    pl.digest_paths([tmp_path / "d"], again.files)
+    assert calls == []  # unchanged (size, mtime): nothing read again
+
+    missing = pl.digest_paths([tmp_path / "nothing"])
+    (tmp_path / "nothing").mkdir()
+    assert pl.digest_paths([tmp_path / "nothing"]).value != missing.value
+
+
+def test_fingerprints_follow_the_config_sections_each_stage_reads(make_cfg):
+    base = make_cfg(*PIPELINE_OVERRIDES)
+    fp = {s.id: pl.fingerprint(base, s).value for s in pl.plan(base)}
+    assert set(fp) == {"record", "convert", "annotate", "augment", "embed", "train_high.bihil",
+                       "train_low.bihil", "evaluate"}  # fmt: skip
+
+    def changed(*overrides: str) -> set[str]:
+        cfg = make_cfg(*PIPELINE_OVERRIDES, *overrides)
+        return {s.id for s in pl.plan(cfg) if pl.fingerprint(cfg, s).value != fp[s.id]}
+
+    # Fingerprints cover a stage's own config; what it reads from earlier stages enters as file content.
+    assert changed("low.lr=0.5") == {"train_low.bihil", "evaluate"}
+    assert changed("high.lr=0.5") == {"train_high.bihil", "evaluate"}
+    assert changed("data.dabi.n_copies=3") == {"augment"}
+    assert changed("sim.camera.jpeg_quality=50") == {"record", "evaluate"}
+    assert changed("train.progress=false", "runner.kind=thread", "mlflow.experiment_prefix=x") == set()
+
+
+def test_variants_to_train_come_from_the_systems_to_evaluate(make_cfg):
+    cfg = make_cfg("eval.variants=[bi_act,wo_spr,wo_kf,oracle]")
+    assert pl.training_variants(cfg) == (["wo_spr", "wo_kf"], ["bi_act", "command_only", "bihil"])
+    ids = [s.id for s in pl.plan(cfg)]
+    assert ids[5:10] == ["train_high.wo_spr", "train_high.wo_kf", "train_low.bi_act", "train_low.command_only",
+                         "train_low.bihil"]  # fmt: skip
+    # A variant's fingerprint sees its own switches only.
+    a, b = pl.stage_config(cfg, _stage("train_high", "wo_spr")), pl.stage_config(cfg, _stage("train_high", "wo_kf"))
+    assert (a["high"]["use_keyframes"], a["high"]["use_spr"]) == (True, False)
+    assert (b["high"]["use_keyframes"], b["high"]["use_spr"]) == (False, True)
+
+
+def test_unknown_forced_stage_is_refused_by_name(make_cfg):
+    cfg = make_cfg("pipeline.force=[embed,trian_low]")
+    with pytest.raises(pl.PipelineError, match="trian_low"):
+        pl.check_force(cfg, pl.plan(cfg))
+
+
+def test_explain_names_the_changed_keys():
+    old = {"config": {"data.dabi": {"n_copies": 10}}, "inputs": "a", "code": "c", "version": "1"}
+    new = {"config": {"data.dabi": {"n_copies": 3}}, "inputs": "b", "code": "c", "version": "1"}
+    assert pl.explain(old, new) == "config changed: data.dabi.n_copies; inputs changed"
+    assert pl.explain(None, new) == "no earlier record"
+
+
+def test_training_run_dir_is_reset_for_another_config_and_kept_for_a_retry(make_cfg):
+    cfg = make_cfg(*PIPELINE_OVERRIDES)
+    stage = _stage("train_low", "bihil")
+    fp1 = pl.fingerprint(cfg, stage)
+    (run_dir,) = stage.spec.outputs(cfg, stage.variant)
+    assert pl.prepare_run_dir(cfg, stage, fp1) is None  # nothing there yet
+    (run_dir / "checkpoints").mkdir()
+    (run_dir / "checkpoints" / "last.pt").write_bytes(b"x")
+    assert "resuming" in pl.prepare_run_dir(cfg, stage, fp1)
+    assert (run_dir / "checkpoints" / "last.pt").exists()  # a retry resumes
+    fp2 = pl.fingerprint(make_cfg(*PIPELINE_OVERRIDES, "low.lr=0.5"), stage)
+    assert "removed" in pl.prepare_run_dir(cfg, stage, fp2)
+    assert not (run_dir / "checkpoints").exists()  # another config trains from scratch
+    assert (run_dir / pl.RUN_DIR_MARKER).read_text() == fp2.value
+
+
+# --- the flow, end to end through Prefect's test harness ---
+
+
+def _mtimes(*roots: Path) -> dict[str, int]:
+    return {str(f): f.stat().st_mtime_ns for r in roots for f in r.rglob("*") if f.is_file()}
+
+
+def _status(doc) -> dict[str, str]:
+    return {s["id"]: s["status"] for s in doc["stages"]}
+
+
+@pytest.fixture(scope="module")
+def first_run(prefect_harness, tmp_path_factory):
+    """One full pipeline run into a fresh tree (the tests below continue from it, in order)."""
+    tmp = tmp_path_factory.mktemp("pipeline")
+    dirs = [f"paths.raw_dir={tmp / 'raw'}", f"paths.processed_dir={tmp / 'processed'}",
+            f"paths.runs_dir={tmp / 'runs'}", f"mlflow.tracking_uri=sqlite:///{tmp / 'mlflow.db'}"]  # fmt: skip
+    overrides = ["profile=test", *dirs, *PIPELINE_OVERRIDES]
+    t0 = time.perf_counter()
+    doc = _flow_module("pipeline").bihil(overrides)
+    return {"tmp": tmp, "overrides": overrides, "doc": doc, "wall_s": time.perf_counter() - t0}
+
+
+@pytest.mark.slow
+def test_first_run_runs_every_stage_and_tracks_it(first_run):
+    import mlflow
+
+    doc, tmp = first_run["doc"], first_run["tmp"]
+    assert doc["status"] == "completed"
+    assert _status(doc) == {s: "ran" for s in ("record", "convert", "annotate", "augment", "embed",
+                                                "train_high.bihil", "train_low.bihil", "evaluate")}  # fmt: skip
+    print("first run, wall s per stage:", {s["id"]: round(s["wall_s"], 1) for s in doc["stages"]})
+    stages = {s["id"]: s for s in doc["stages"]}
+    # The overrides reached the stages: the test profile's two episodes, in this test's tree.
+    assert stages["record"]["report"]["episodes"] == 2
+    assert sorted(p.name for p in (tmp / "raw" / "balls").glob("*.mcap")) == ["balls_000.mcap", "balls_001.mcap"]
+    assert (tmp / "runs" / "balls" / "low" / "bihil" / "policy.pt").is_file()
+    assert (tmp / "runs" / "balls" / "eval" / "bihil" / "report.md").is_file()
+    summary = json.loads(Path(doc["summary_path"]).read_text())
+    assert summary["overrides"] == first_run["overrides"] and _status(summary) == _status(doc)
+    for s in doc["stages"]:  # a record beside each stage's outputs
+        rec = json.loads(Path(s["record"]).read_text())
+        assert rec["fingerprint"] == s["fingerprint"] and rec["stage"] == s["id"]
+
+    # MLflow: one experiment for the task, the pipeline's parent run, a nested run per stage, and the
+    # stages' own runs (embed, training, evaluation) nested under those.
+    mlflow.set_tracking_uri(f"sqlite:///{tmp / 'mlflow.db'}")
+    exp = mlflow.get_experiment_by_name("bihil-balls")
+    runs = mlflow.search_runs([exp.experiment_id], output_format="list")
+    by_id = {r.info.run_id: r for r in runs}
+    (parent,) = [r for r in runs if r.data.tags.get("pipeline") == "true"]
+    assert json.loads(parent.data.params["overrides"]) == first_run["overrides"]
+    stage_runs = {r.data.tags["pipeline.stage_id"]: r for r in runs if "pipeline.stage_id" in r.data.tags}
+    assert set(stage_runs) == set(stages)
+    assert all(r.data.tags["mlflow.parentRunId"] == parent.info.run_id for r in stage_runs.values())
+    low = [r for r in runs if r.info.run_name == "low-bihil"]
+    assert low and by_id[low[0].data.tags["mlflow.parentRunId"]].info.run_name == "stage train_low.bihil"
+    assert stage_runs["train_low.bihil"].data.tags["variant"] == "bihil"
+
+
+@pytest.mark.slow
+def test_rerun_with_nothing_changed_recomputes_nothing(first_run):
+    tmp = first_run["tmp"]
+    roots = [tmp / "raw", tmp / "processed", tmp / "runs" / "balls" / "high", tmp / "runs" / "balls" / "low",
+             tmp / "runs" / "balls" / "eval"]  # fmt: skip
+    before = _mtimes(*roots)
+    t0 = time.perf_counter()
+    doc = _flow_module("pipeline").bihil(first_run["overrides"])
+    wall = time.perf_counter() - t0
+    assert set(_status(doc).values()) == {"cached"}, _status(doc)
+    assert _mtimes(*roots) == before  # not one output file rewritten
+    stages = {s["id"]: s for s in doc["stages"]}
+    first = {s["id"]: s for s in first_run["doc"]["stages"]}
+    assert stages["record"]["report"] == first["record"]["report"]  # the report of the run that made it
+    print(f"re-run: {wall:.1f} s (first run {first_run['wall_s']:.1f} s)")
+    assert wall < first_run["wall_s"] / 2
+
+
+@pytest.mark.slow
+def test_changed_config_reruns_only_the_stages_it_affects(first_run):
+    doc = _flow_module("pipeline").bihil([*first_run["overrides"], "data.dabi.n_copies=5"])
+    status = _status(doc)
+    assert {k for k, v in status.items() if v == "cached"} == {"record", "convert", "annotate", "embed"}
+    assert {k for k, v in status.items() if v == "ran"} == {"augment", "train_high.bihil", "train_low.bihil",
+                                                            "evaluate"}  # fmt: skip
+    augment = {s["id"]: s for s in doc["stages"]}["augment"]
+    assert augment["reason"] == "config changed: data.dabi.n_copies"
+    meta = json.loads((first_run["tmp"] / "processed" / "balls" / "dabi" / "meta.json").read_text())
+    assert meta["n_copies"] == 5
+
+
+@pytest.mark.slow
+def test_failed_stage_is_retried_without_redoing_the_ones_before(first_run, monkeypatch):
+    import bihil.data.labels as labels
+
+    overrides = [*first_run["overrides"], "data.dabi.n_copies=5", "data.annotate.boundary_tolerance_s=0.03"]
+    real = labels.write_labels
+
+    def broken(cfg):
+        raise OSError("disk full (simulated)")
+
+    monkeypatch.setattr(labels, "write_labels", broken)
+    with pytest.raises(OSError, match="simulated"):
+        _flow_module("pipeline").bihil(overrides)
+    summary_path = first_run["tmp"] / "runs" / "balls" / "pipeline" / "latest.json"
+    failed = json.loads(summary_path.read_text())
+    assert failed["status"] == "failed"
+    assert _status(failed) == {"record": "cached", "convert": "cached", "annotate": "failed"}
+    assert "disk full" in failed["stages"][-1]["reason"]
+
+    monkeypatch.setattr(labels, "write_labels", real)
+    doc = _flow_module("pipeline").bihil(overrides)
+    status = _status(doc)
+    assert status["annotate"] == "ran" and status["record"] == status["convert"] == "cached"
+    # Its outputs came out byte-identical (the tolerance changed nothing here), so nothing after it reruns.
+    assert {status[k] for k in ("augment", "embed", "train_high.bihil", "train_low.bihil", "evaluate")} == {"cached"}
+
+
+@pytest.mark.slow
+def test_switched_off_stage_is_skipped_with_a_reason(first_run):
+    doc = _flow_module("pipeline").bihil([*first_run["overrides"], "pipeline.stages.evaluate=false"])
+    (ev,) = [s for s in doc["stages"] if s["id"] == "evaluate"]
+    assert ev["status"] == "disabled" and ev["reason"] == "pipeline.stages.evaluate=false"
+
+
+def test_deployment_is_bihil_full_pipeline_with_an_overrides_parameter(prefect_harness):
+    mod = _flow_module("pipeline")
+    dep = mod.bihil.to_deployment(name=mod.DEPLOYMENT_NAME)
+    assert f"{mod.bihil.name}/{dep.name}" == "bihil/full-pipeline"
+    assert dep.entrypoint.endswith("flows/pipeline.py:bihil")
+    from prefect.utilities.callables import parameter_schema
+
+    schema = parameter_schema(mod.bihil).model_dump()["properties"]["overrides"]
+    assert any(t.get("type") == "array" and t["items"] == {"type": "string"} for t in schema["anyOf"])
+
+
+# --- the served path (what scripts/pipeline.sh runs) ---
+
+
+def test_prefect_env_keeps_the_database_under_the_given_home(make_cfg, tmp_path):
+    from bihil.serve import prefect_env
+
+    server = make_cfg(f"pipeline.server.home={tmp_path / 'pf'}", "pipeline.server.port=4321")["pipeline"]["server"]
+    env = prefect_env(server)
+    assert env["PREFECT_HOME"] == str(tmp_path / "pf")
+    assert env["PREFECT_API_DATABASE_CONNECTION_URL"] == f"sqlite+aiosqlite:///{tmp_path / 'pf' / 'prefect.db'}"
+    assert env["PREFECT_API_URL"] == "http://127.0.0.1:4321/api"
+
+
+def test_stop_ends_the_whole_process_group():
+    from bihil.serve import stop
+
+    # A parent that ignores SIGINT with a child: both must be gone afterwards.
+    code = "import signal, subprocess, time; signal.signal(signal.SIGINT, signal.SIG_IGN); " \
+           "subprocess.Popen(['sleep', '60']); time.sleep(60)"  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+    time.sleep(1.0)
+    stop(proc, timeout_s=2.0, first=signal.SIGINT)
+    assert proc.poll() is not None
+    with pytest.raises(ProcessLookupError):
+        os.killpg(proc.pid, 0)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_served_deployment_runs_and_everything_stops(tmp_path):
+    """bihil.serve end to end: own server (SQLite under the given home), the served deployment, one run
+    through `prefect deployment run --watch`, the summary, then server and runner gone. Every stage is
+    switched off here: the stages themselves are tested above."""
+    port = _free_port()
+    off = [f"pipeline.stages.{s}=false" for s in pl.STAGE_NAMES]
+    args = ["profile=test", f"paths.runs_dir={tmp_path / 'runs'}", f"mlflow.tracking_uri=sqlite:///{tmp_path / 'm.db'}",
+            f"pipeline.server.home={tmp_path / 'pf'}", f"pipeline.server.port={port}", "pipeline.server.poll_s=1",
+            *off]  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}  # not the test harness's server
+    out = subprocess.run([sys.executable, "-m", "bihil.serve", *args], env=env, capture_output=True, text=True,
+                         timeout=600, cwd=FLOWS.parent)  # fmt: skip
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "Flow run finished successfully" in out.stdout + out.stderr
+    doc = json.loads((tmp_path / "runs" / "balls" / "pipeline" / "latest.json").read_text())
+    assert doc["status"] == "completed" and set(_status(doc).values()) == {"disabled"}
+    assert (tmp_path / "pf" / "prefect.db").is_file()
+    from bihil.serve import healthy, port_free
+
+    assert not healthy(f"http://127.0.0.1:{port}/api") and port_free("127.0.0.1", port)
+
+
+# --- Hydra entry points ---
+
+
+def test_multirun_sweeps_and_plain_path_composes_once(tmp_path):
+    from bihil.cli import run_hydra_app, run_plain, wants_hydra_app
+
+    seen = []
+    assert run_plain(lambda cfg: seen.append(cfg["seed"]), ["profile=test", "seed=5"]) is None and seen == [5]
+    assert not wants_hydra_app(["task=balls", "seed=1"]) and wants_hydra_app(["-m", "seed=1,2"])
+    seen.clear()
+    status = run_hydra_app(
+        lambda cfg: seen.append((cfg["seed"], cfg["low"]["lr"])),
+        ["-m", "profile=test", "seed=1,2", "low.lr=0.1", f"hydra.sweep.dir={tmp_path / 'sweep'}"],
+    )
+    assert status == 0 and seen == [(1, 0.1), (2, 0.1)]
+    assert sorted(p.name for p in (tmp_path / "sweep").iterdir() if p.is_dir()) == ["0", "1"]
+
+
+# --- scale-out: the Dask task runner ---
+
+
+@pytest.mark.slow
+def test_record_maps_over_a_local_dask_cluster(prefect_harness, make_cfg):
+    from prefect_dask import DaskTaskRunner
+
+    from bihil.runners import task_runner
+
+    cfg = make_cfg("runner.kind=dask", "runner.max_workers=2")
+    runner = task_runner(cfg)
+    assert isinstance(runner, DaskTaskRunner) and runner.cluster_kwargs["n_workers"] == 2
+    report = _flow_module("record").run(cfg)
+    assert report["episodes"] == report["recorded"] == 2
+    assert [r["episode_id"] for r in report["rows"]] == ["balls_000", "balls_001"]
