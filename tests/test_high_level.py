@@ -276,7 +276,8 @@ def test_tiny_training_lowers_the_loss_tracks_and_resumes(make_cfg, tmp_path, mo
 
     import bihil.train.high_level as hl
 
-    cfg = make_cfg("train.progress=false", "train.device=cpu")
+    # Without input noise the loss falls clearly within 40 steps (the noise has its own test).
+    cfg = make_cfg("train.progress=false", "train.device=cpu", "high.emb_noise=0")
     eps = synthetic_episodes(3, SPEC)
     names = [f"s{i}" for i in range(6)]
     # First attempt dies in its second validation (step 40), after the step-20 checkpoint.
