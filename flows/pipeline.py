@@ -208,6 +208,13 @@ def bihil(overrides: list[str] | None = None) -> dict[str, Any]:
 bihil_config = flow(name=FLOW_NAME)(run_stages)
 
 
+def sweep_job(cfg: dict[str, Any]) -> dict[str, Any]:
+    """One job of `flows/pipeline.py -m ...`: the flow on the job's config, its overrides as the record."""
+    from hydra.core.hydra_config import HydraConfig
+
+    return bihil_config(cfg, list(HydraConfig.get().overrides.task))
+
+
 def print_summary(doc: dict[str, Any]) -> int:
     from rich.console import Console
     from rich.table import Table
@@ -240,11 +247,5 @@ if __name__ == "__main__":
 
         args = sys.argv[1:]
         if wants_hydra_app(args):  # a sweep: Hydra's app composes each job's config once
-
-            def job(cfg: dict[str, Any]) -> dict[str, Any]:
-                from hydra.core.hydra_config import HydraConfig
-
-                return bihil_config(cfg, list(HydraConfig.get().overrides.task))
-
-            sys.exit(run_hydra_app(job, args, print_summary))
+            sys.exit(run_hydra_app(sweep_job, args, print_summary))
         sys.exit(print_summary(bihil(args)))

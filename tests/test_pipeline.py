@@ -338,6 +338,22 @@ def test_multirun_sweeps_and_plain_path_composes_once(tmp_path):
     assert sorted(p.name for p in (tmp_path / "sweep").iterdir() if p.is_dir()) == ["0", "1"]
 
 
+def test_pipeline_multirun_runs_one_flow_per_job(prefect_harness, tmp_path):
+    from bihil.cli import run_hydra_app
+
+    mod = _flow_module("pipeline")
+    off = [f"pipeline.stages.{s}=false" for s in pl.STAGE_NAMES]
+    docs = []
+    status = run_hydra_app(
+        lambda cfg: docs.append(mod.sweep_job(cfg)) or docs[-1],
+        ["-m", "profile=test", "seed=3,4", f"paths.runs_dir={tmp_path / 'runs'}",
+         f"mlflow.tracking_uri=sqlite:///{tmp_path / 'm.db'}", f"hydra.sweep.dir={tmp_path / 'sweep'}", *off],
+        mod.print_summary,
+    )  # fmt: skip
+    assert status == 0 and [d["status"] for d in docs] == ["completed", "completed"]
+    assert [[o for o in d["overrides"] if o.startswith("seed=")] for d in docs] == [["seed=3"], ["seed=4"]]
+
+
 # --- scale-out: the Dask task runner ---
 
 
