@@ -244,13 +244,14 @@ def test_rfob_follows_the_true_external_torque(demo):
     est = demo.joints["follower"]["effort"][:, 1:4]  # pitch joints: the ones loaded by pushes and pulls
     true = -demo.true_contact_torque[:, 1:4]  # reaction convention
     # 20 ms moving average on both: the contact solver's force chatters at 1 kHz, the RFOB is low-passed
-    # at 200 rad/s (5 ms). After it the error is a few % of the signal (measured ~4%).
+    # at 200 rad/s (5 ms). After it the error is ~10% of the signal and the correlation > 0.99 (measured on
+    # this seeded demo: 0.08-0.10 relative RMS; raw, unsmoothed correlation only 0.88-0.98).
     kernel = np.ones(20) / 20
     smooth = lambda x: np.apply_along_axis(lambda c: np.convolve(c, kernel, mode="same"), 0, x)  # noqa: E731
     e, t = smooth(est)[contact], smooth(true)[contact]
     assert np.sqrt(np.mean((e - t) ** 2)) < 0.15 * np.sqrt(np.mean(t**2))
     for j in range(3):
-        assert np.corrcoef(est[contact, j], true[contact, j])[0, 1] > 0.9
+        assert np.corrcoef(e[:, j], t[:, j])[0, 1] > 0.95
 
 
 @pytest.mark.parametrize("configuration", ["right"])
