@@ -1,0 +1,57 @@
+"""Recording speed: real-time factor of a demonstration with cameras on, against bare physics.
+
+    .venv/bin/python bench/record.py [hydra overrides...]      (default profile: quick)
+
+Prints, measured in this one run on one core: the recording's real-time factor (simulated seconds per
+wall second, cameras on, MCAP written), the same without cameras, bare `mj_step` of the same scene for
+the same number of steps, and the ratios. Target: >= 10x real time at the quick profile."""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def main(overrides: list[str]) -> None:
+    import mujoco
+
+    from bihil.config import compose_config, to_dict
+    from bihil.record.recorder import record_episode
+    from bihil.sim.episode import SimWorld, episode_seed, run_episode
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = to_dict(compose_config(["profile=quick", f"paths.raw_dir={tmp}", *overrides]))
+        t0 = time.perf_counter()
+        summary = record_episode(cfg, 0)  # simulate + render + JPEG + MCAP
+        rec_wall = time.perf_counter() - t0
+        sim_s = summary.duration_s
+
+        t0 = time.perf_counter()
+        run_episode(cfg, "bench", summary.configuration, summary.seed, render=False)
+        nocam_wall = time.perf_counter() - t0
+
+        world = SimWorld(cfg, summary.configuration, summary.seed, render=False)
+        steps = int(round(sim_s / world.dt))
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            mujoco.mj_step(world.model, world.data)
+        bare_wall = time.perf_counter() - t0
+    cam = cfg["sim"]["camera"]
+    print(f"episode: {sim_s:.1f} s simulated, {steps} steps, cameras {cfg['task']['cameras']} "
+          f"{cam['width']}x{cam['height']} at {cam['rate_hz']:.0f} Hz, {summary.bytes / 1e6:.1f} MB MCAP, "
+          f"{summary.subtasks_completed}/{summary.n_subtasks} subtasks (seed {episode_seed(cfg['seed'], 0)})")
+    print(f"recording (cameras, MCAP): {rec_wall:7.2f} s wall  real-time factor {sim_s / rec_wall:6.1f}x")
+    print(f"simulation, no cameras:    {nocam_wall:7.2f} s wall  real-time factor {sim_s / nocam_wall:6.1f}x")
+    print(f"bare mj_step:              {bare_wall:7.2f} s wall  real-time factor {sim_s / bare_wall:6.1f}x")
+    print(f"ratio recording / bare physics: {rec_wall / bare_wall:.2f}; "
+          f"no-camera loop / bare physics: {nocam_wall / bare_wall:.2f}; "
+          f"cameras+MCAP share of the recording: {(rec_wall - nocam_wall) / rec_wall:.0%}")
+    print(f"target >= 10x real time: {'met' if sim_s / rec_wall >= 10 else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
