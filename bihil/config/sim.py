@@ -72,3 +72,7 @@ class SimConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     position_jitter_m: float = 0.01  # seeded randomisation of object positions
     render_backend: str = "egl"  # MUJOCO_GL for offscreen rendering: egl | osmesa
+    # Rasteriser threads of Mesa's software GL (LP_NUM_THREADS) when there is no GPU; 0 renders in the
+    # calling thread: faster for these small frames (bench/record.py: 5.9x vs 4.8x real time) and one
+    # core per recording process. Has no effect on a GPU's EGL.
+    software_gl_threads: int = 0

@@ -192,6 +192,7 @@ class SimWorld:
 
     def __init__(self, cfg: dict[str, Any], configuration: str, seed: int, *, render: bool = True):
         os.environ.setdefault("MUJOCO_GL", cfg["sim"]["render_backend"])
+        os.environ.setdefault("LP_NUM_THREADS", str(cfg["sim"]["software_gl_threads"]))
         import mujoco
 
         from bihil.sim.kinematics import inverse_kinematics
