@@ -30,7 +30,6 @@ from bihil.paths import PROJECT_ROOT, resolve
 
 RECORD_FORMAT = 1  # bump when the stage record's layout changes (old records then count as absent)
 RUN_DIR_MARKER = ".pipeline_fingerprint"  # in a training run dir: the fingerprint it was trained for
-HASH_BLOCK = 1 << 22
 
 # Config keys that never change a stage's outputs (display, where logs go, how work is spread).
 IGNORED_KEYS = ("train.progress",)
