@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+import bihil.sim as bihil_sim
 from bihil.data.annotations import write_csv
 from bihil.paths import resolve
 from bihil.record.reader import RecordingError, read_metadata
@@ -51,15 +52,24 @@ def episode_plan(cfg: dict[str, Any], index: int) -> tuple[str, str, int]:
     return episode_id(cfg["task"]["name"], index), confs[index % len(confs)], episode_seed(int(cfg["seed"]), index)
 
 
+def _sim_source_digest() -> str:
+    """The simulator's own code: an edit to the scene, controller or operator makes a new recording."""
+    h = hashlib.sha256()
+    for path in sorted(Path(bihil_sim.__file__).parent.glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def recording_key(cfg: dict[str, Any], configuration: str, seed: int) -> str:
-    """What determines a recording: the task, simulator config, configuration, seed and software version.
-    An existing file with the same key is the same recording, so it is not recorded again."""
+    """What determines a recording: the task, simulator config and code, configuration, seed and software
+    version. An existing file with the same key is the same recording, so it is not recorded again."""
     payload = {
         "task": cfg["task"],
         "sim": cfg["sim"],
         "configuration": configuration,
         "seed": seed,
         "version": version("bihil"),
+        "sim_code": _sim_source_digest(),
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
