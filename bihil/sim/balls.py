@@ -218,7 +218,7 @@ def make_plan(
     scene: Scene, subtasks: list[dict[str, Any]], op: dict[str, Any], rng: np.random.Generator
 ) -> list[SubtaskPlan]:
     """The scripted operator's plan: four subtasks per drawer, in the order of the task config."""
-    s = BallsScene(**{k: tuple(v) if isinstance(v, list) else v for k, v in scene.facts["scene"].items()})
+    s = BallsScene.from_cfg(scene.facts["scene"])
     balls_xy = scene.facts["balls_xy"]
     speed = float(op["speed"])
     spread = float(op["speed_jitter"])
@@ -285,7 +285,7 @@ class _Handles:
     """Indices into MjData for the objects the predicates look at."""
 
     def __init__(self, model: mujoco.MjModel, scene: Scene):
-        self.s = BallsScene(**{k: tuple(v) if isinstance(v, list) else v for k, v in scene.facts["scene"].items()})
+        self.s = BallsScene.from_cfg(scene.facts["scene"])
         jid = lambda n: model.joint(n).id  # noqa: E731
         self.drawer_q = {d: int(model.jnt_qposadr[jid(f"drawer_{d}")]) for d in DRAWERS}
         self.drawer_body = {d: model.body(f"drawer_{d}").id for d in DRAWERS}
