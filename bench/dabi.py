@@ -36,9 +36,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=6)
     args, overrides = ap.parse_known_args()
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = to_dict(
-            compose_config([f"paths.raw_dir={tmp}/raw", f"paths.processed_dir={tmp}/processed", *overrides])
-        )
+        cfg = to_dict(compose_config([f"paths.raw_dir={tmp}/raw", f"paths.processed_dir={tmp}/processed", *overrides]))
         layout = DatasetLayout.from_config(cfg)
         cam = cfg["sim"]["camera"]
         t0 = time.perf_counter()
@@ -77,10 +75,7 @@ def main() -> None:
             f"disk: source {(joints + frames) * mb:.1f} MB (joints {joints * mb:.1f}, "
             f"frames {frames * mb:.1f}), DABI {dabi * mb:.1f} MB"
         )
-        print(
-            f"ratio augmented / source = {dabi / (joints + frames):.3f} "
-            f"(augmented / joints = {dabi / joints:.2f})"
-        )
+        print(f"ratio augmented / source = {dabi / (joints + frames):.3f} (augmented / joints = {dabi / joints:.2f})")
 
 
 if __name__ == "__main__":

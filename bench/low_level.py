@@ -61,7 +61,7 @@ def bench_profile(profile: str, steps: int, threads: int, ticks: int, batch: int
 
         torch.manual_seed(0)
         policy = build_policy(low, data)
-        policy.set_normalization(data.norm_stats(low["norm_std_floor"]))
+        policy.set_normalization(data.norm_stats(low["norm_std_floor"], low["relative_position"]))
         opt = torch.optim.Adam(policy.parameters(), lr=low["lr"])
         sched = {"steps": WARMUP_STEPS + steps, "batch_size": bs, "log_interval": 1, "val_interval": 0}
         sched["checkpoint_interval"] = 0

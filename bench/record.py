@@ -41,15 +41,19 @@ def main(overrides: list[str]) -> None:
             mujoco.mj_step(world.model, world.data)
         bare_wall = time.perf_counter() - t0
     cam = cfg["sim"]["camera"]
-    print(f"episode: {sim_s:.1f} s simulated, {steps} steps, cameras {cfg['task']['cameras']} "
-          f"{cam['width']}x{cam['height']} at {cam['rate_hz']:.0f} Hz, {summary.bytes / 1e6:.1f} MB MCAP, "
-          f"{summary.subtasks_completed}/{summary.n_subtasks} subtasks (seed {episode_seed(cfg['seed'], 0)})")
+    print(
+        f"episode: {sim_s:.1f} s simulated, {steps} steps, cameras {cfg['task']['cameras']} "
+        f"{cam['width']}x{cam['height']} at {cam['rate_hz']:.0f} Hz, {summary.bytes / 1e6:.1f} MB MCAP, "
+        f"{summary.subtasks_completed}/{summary.n_subtasks} subtasks (seed {episode_seed(cfg['seed'], 0)})"
+    )
     print(f"recording (cameras, MCAP): {rec_wall:7.2f} s wall  real-time factor {sim_s / rec_wall:6.1f}x")
     print(f"simulation, no cameras:    {nocam_wall:7.2f} s wall  real-time factor {sim_s / nocam_wall:6.1f}x")
     print(f"bare mj_step:              {bare_wall:7.2f} s wall  real-time factor {sim_s / bare_wall:6.1f}x")
-    print(f"ratio recording / bare physics: {rec_wall / bare_wall:.2f}; "
-          f"no-camera loop / bare physics: {nocam_wall / bare_wall:.2f}; "
-          f"cameras+MCAP share of the recording: {(rec_wall - nocam_wall) / rec_wall:.0%}")
+    print(
+        f"ratio recording / bare physics: {rec_wall / bare_wall:.2f}; "
+        f"no-camera loop / bare physics: {nocam_wall / bare_wall:.2f}; "
+        f"cameras+MCAP share of the recording: {(rec_wall - nocam_wall) / rec_wall:.0%}"
+    )
     print(f"target >= 10x real time: {'met' if sim_s / rec_wall >= 10 else 'NOT met'}")
 
 

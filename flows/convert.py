@@ -30,9 +30,7 @@ def convert_episode_task(cfg: dict[str, Any], mcap_path: str) -> dict[str, Any]:
     from bihil.data.convert import convert_config, try_convert_episode
     from bihil.data.layout import DatasetLayout
 
-    return asdict(
-        try_convert_episode(mcap_path, DatasetLayout.from_config(cfg), convert_config(cfg["convert"]))
-    )
+    return asdict(try_convert_episode(mcap_path, DatasetLayout.from_config(cfg), convert_config(cfg["convert"])))
 
 
 @task(name="write-episode-table")
@@ -53,9 +51,7 @@ def finish_task(cfg: dict[str, Any], plan: dict[str, Any], results: list[dict[st
 @flow(name="bihil-convert")
 def convert_flow(cfg: dict[str, Any]) -> dict[str, Any]:
     plan = plan_task(cfg)
-    results = (
-        convert_episode_task.map(cfg=unmapped(cfg), mcap_path=plan["todo"]).result() if plan["todo"] else []
-    )
+    results = convert_episode_task.map(cfg=unmapped(cfg), mcap_path=plan["todo"]).result() if plan["todo"] else []
     report = finish_task(cfg, plan, results)
     _summary(report)
     return report

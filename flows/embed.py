@@ -43,10 +43,7 @@ def log_embed_task(cfg: dict[str, Any], frames: dict[str, Any], instructions: di
             }
         )
         mlflow.log_metrics(
-            {
-                f"embed/{k}": float(frames[k])
-                for k in ("frames", "computed", "reused", "seconds", "images_per_s")
-            }
+            {f"embed/{k}": float(frames[k]) for k in ("frames", "computed", "reused", "seconds", "images_per_s")}
         )
         mlflow.log_metric("embed/instructions_computed", float(instructions["computed"]))
         return run.info.run_id

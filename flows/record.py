@@ -43,8 +43,14 @@ def _log_episode(s) -> None:
     state = "unchanged" if s.skipped else f"{s.wall_s:.1f} s wall"
     get_run_logger().info(
         "episode %s (%s, seed %d): %d/%d subtasks, %.1f s, %.1f MB, %s",
-        s.episode_id, s.configuration, s.seed, s.subtasks_completed, s.n_subtasks, s.duration_s,
-        s.bytes / 1e6, state,
+        s.episode_id,
+        s.configuration,
+        s.seed,
+        s.subtasks_completed,
+        s.n_subtasks,
+        s.duration_s,
+        s.bytes / 1e6,
+        state,
     )
 
 
@@ -53,8 +59,12 @@ def _log_summary(report: dict[str, Any]) -> None:
 
     get_run_logger().info(
         "%d episodes (%d recorded, %d unchanged), %d all subtasks done, %.1f s of demonstrations, %.1f MB",
-        report["episodes"], report["recorded"], report["skipped"], report["successful"],
-        report["duration_s"], report["bytes"] / 1e6,
+        report["episodes"],
+        report["recorded"],
+        report["skipped"],
+        report["successful"],
+        report["duration_s"],
+        report["bytes"] / 1e6,
     )
 
 
@@ -73,8 +83,13 @@ def print_report(report: dict[str, Any]) -> None:
         table.add_column(col)
     for r in report["rows"]:
         table.add_row(
-            r["episode_id"], r["configuration"], str(r["seed"]), f"{r['subtasks_completed']}/{r['n_subtasks']}",
-            f"{r['duration_s']:.1f}", f"{r['bytes'] / 1e6:.1f}", "cached" if r["skipped"] else f"{r['wall_s']:.1f}",
+            r["episode_id"],
+            r["configuration"],
+            str(r["seed"]),
+            f"{r['subtasks_completed']}/{r['n_subtasks']}",
+            f"{r['duration_s']:.1f}",
+            f"{r['bytes'] / 1e6:.1f}",
+            "cached" if r["skipped"] else f"{r['wall_s']:.1f}",
         )
     Console().print(table)
     print(

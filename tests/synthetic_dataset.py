@@ -114,9 +114,7 @@ def write_synthetic_dataset(
         out.boundaries[ep] = bounds
         if write_csv:
             lines = ["episode,start_s,end_s,instruction"]
-            lines += [
-                f"{ep},{bounds[i]:.3f},{bounds[i + 1]:.3f},{s['instruction']}" for i, s in enumerate(subtasks)
-            ]
+            lines += [f"{ep},{bounds[i]:.3f},{bounds[i + 1]:.3f},{s['instruction']}" for i, s in enumerate(subtasks)]
             (raw_dir / f"{ep}.annotations.csv").write_text("\n".join(lines) + "\n")
         rows.append({
             "episode_id": ep, "task": task, "configuration": configurations[e % len(configurations)],

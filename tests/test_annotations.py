@@ -39,10 +39,7 @@ def dataset(make_cfg):
 
 def rows_of(syn, cfg, ep):
     b = syn.boundaries[ep]
-    return [
-        [ep, f"{b[i]:.3f}", f"{b[i + 1]:.3f}", s["instruction"]]
-        for i, s in enumerate(cfg["task"]["subtasks"])
-    ]
+    return [[ep, f"{b[i]:.3f}", f"{b[i + 1]:.3f}", s["instruction"]] for i, s in enumerate(cfg["task"]["subtasks"])]
 
 
 def write_rows(path: Path, rows, header="episode,start_s,end_s,instruction") -> Path:

@@ -63,10 +63,7 @@ def test_six_demos_give_sixty_aligned_copies(built):
     for cid in set(copies):
         rows = table.filter(pc.field("copy_id") == cid)
         assert rows["step"].to_pylist() == list(range(n_frames))  # a full 100 Hz copy
-        assert (
-            len(set(rows["offset_index"].to_pylist())) == 1
-            and len(set(rows["parent_episode"].to_pylist())) == 1
-        )
+        assert len(set(rows["offset_index"].to_pylist())) == 1 and len(set(rows["parent_episode"].to_pylist())) == 1
     # images are referenced, not copied
     assert not any(pa.types.is_binary(f.type) for f in table.schema)
 
@@ -209,9 +206,7 @@ def test_episode_without_annotations_is_refused(built):
     cfg, layout, syn = built
     table = pq.read_table(layout.annotations_path)
     pq.write_table(table.filter(pc.field("episode_id") != syn.episodes[5]), layout.annotations_path)
-    with pytest.raises(
-        DabiError, match=f"{layout.annotations_path}: episode {syn.episodes[5]} has no annotations"
-    ):
+    with pytest.raises(DabiError, match=f"{layout.annotations_path}: episode {syn.episodes[5]} has no annotations"):
         build_dabi(cfg)
 
 

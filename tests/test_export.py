@@ -81,10 +81,7 @@ def test_episodes_index_into_the_shared_data_and_video_files(exported):
     assert [e["bihil/episode_id"] for e in eps] == syn.episodes
     assert eps[0]["tasks"][0] == cfg["task"]["subtasks"][0]["instruction"]
     key = f"videos/observation.images.{syn.cameras[0]}"
-    assert (
-        eps[1][f"{key}/from_timestamp"] == pytest.approx(n / 100)
-        and eps[1][f"{key}/to_timestamp"] == 2 * n / 100
-    )
+    assert eps[1][f"{key}/from_timestamp"] == pytest.approx(n / 100) and eps[1][f"{key}/to_timestamp"] == 2 * n / 100
     # decode the shared video: frame from_timestamp * fps + i of episode 1 is its frame i
     reader = imageio_ffmpeg.read_frames(str(root / "videos" / f"observation.images.{syn.cameras[0]}" /
                                             "chunk-000" / "file-000.mp4"))  # fmt: skip

@@ -291,6 +291,45 @@ def test_dataset_follows_the_dabi_contract(make_cfg, synthetic):
         load_split(layout, "train", low, {"other": np.zeros(12, np.float32)}, 1)
 
 
+def test_relative_angles_round_trip_and_stats_are_offsets(make_cfg, synthetic):
+    """With low.relative_position the model's targets are the chunk's leader angles minus the follower's
+    current angle (velocity and torque stay absolute); denormalising adds the angle back exactly."""
+    layout, emb = synthetic
+    low = dict(make_cfg()["low"], variant="bihil", chunk_size=10, action_offset=1, relative_position=True)
+    train = load_split(layout, "train", low, emb, 1)
+    stats = train.norm_stats(1e-4, relative_position=True)
+    rows = train.rows
+    idx = np.minimum(rows[:, None] + 1 + np.arange(10)[None], train.copy_end[rows][:, None] - 1)
+    offsets = train.leader[idx].astype(np.float64)
+    offsets[..., :5] -= train.state[rows][:, None, :5]
+    flat = offsets.reshape(-1, 15)
+    assert torch.allclose(stats.action_mean, torch.from_numpy(flat.mean(0)).float(), atol=1e-5)
+    assert torch.allclose(stats.action_std, torch.from_numpy(np.maximum(flat.std(0), 1e-4)).float(), atol=1e-5)
+    absolute = train.norm_stats(1e-4)
+    assert torch.allclose(absolute.action_mean, torch.from_numpy(train.leader.mean(0)), atol=1e-5)
+    assert not torch.allclose(stats.action_mean[:5], absolute.action_mean[:5])
+
+    spec = _spec("bihil")
+    model = LowLevelPolicy(low, spec)
+    model.set_normalization(stats)
+    batch = _batch(spec)
+    target = model.normalize_actions(batch["actions"], batch["state"])
+    expect = batch["actions"].clone()
+    expect[..., :5] -= batch["state"][:, None, :5]
+    assert torch.allclose(target, (expect - stats.action_mean) / stats.action_std, atol=1e-5)
+    assert torch.allclose(model.denormalize_actions(target, batch["state"]), batch["actions"], atol=1e-5)
+    # The same normalised output means a different absolute angle from a different follower angle.
+    moved = batch["state"].clone()
+    moved[:, :5] += 0.1
+    shift = model.denormalize_actions(target, moved) - batch["actions"]
+    assert torch.allclose(shift[..., :5], torch.full_like(shift[..., :5], 0.1), atol=1e-5)
+    assert torch.allclose(shift[..., 5:], torch.zeros_like(shift[..., 5:]), atol=1e-5)
+    absolute_model = LowLevelPolicy(dict(low, relative_position=False), spec)
+    absolute_model.set_normalization(absolute)
+    same = absolute_model.denormalize_actions(target, batch["state"])
+    assert torch.allclose(absolute_model.denormalize_actions(target, moved), same)
+
+
 def test_missing_frames_name_the_file(make_cfg, synthetic):
     layout, emb = synthetic
     layout.frames_path("syn_000").unlink()

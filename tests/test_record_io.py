@@ -124,9 +124,7 @@ def test_file_opens_with_the_mcap_library(tmp_path: Path):
         }
         assert all(c.message_encoding == "protobuf" for c in summary.channels.values())
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
-        assert (
-            meta["episode"]["n_joint_samples"] == "500" and meta["episode"]["cameras"] == '["top", "gripper"]'
-        )
+        assert meta["episode"]["n_joint_samples"] == "500" and meta["episode"]["cameras"] == '["top", "gripper"]'
 
         counts: Counter[str] = Counter()
         times: dict[str, list[int]] = {}
@@ -141,9 +139,7 @@ def test_file_opens_with_the_mcap_library(tmp_path: Path):
         "/camera/top/compressed": 50,
         "/camera/gripper/compressed": 50,
     }
-    assert dict(summary.statistics.channel_message_counts) == {
-        c.id: counts[c.topic] for c in summary.channels.values()
-    }
+    assert dict(summary.statistics.channel_message_counts) == {c.id: counts[c.topic] for c in summary.channels.values()}
     for topic, ts in times.items():
         rate = 1e9 / np.median(np.diff(ts))
         assert rate == pytest.approx(1000.0 if "joint" in topic else 100.0, rel=1e-6), topic
@@ -191,9 +187,7 @@ def test_interrupted_write_leaves_no_file_under_the_final_name(tmp_path: Path, m
     calls.clear()
     monkeypatch.setattr(writer_mod, "_compress", dying_compress)
     with pytest.raises(KeyboardInterrupt):
-        write_episode_mcap(
-            path, synthetic_recording(duration_s=0.3, seed=5), compression="none", chunk_size=4096
-        )
+        write_episode_mcap(path, synthetic_recording(duration_s=0.3, seed=5), compression="none", chunk_size=4096)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
 
@@ -349,9 +343,7 @@ def test_arms_must_share_timestamps(tmp_path: Path):
                 w.write_message(
                     f"/{arm}/joint_states",
                     JointStates(
-                        joints=[
-                            JointState(name=n, position=float(i), velocity=0.0, effort=0.0) for n in NAMES
-                        ]
+                        joints=[JointState(name=n, position=float(i), velocity=0.0, effort=0.0) for n in NAMES]
                     ),
                     log_time=t + shift,
                     publish_time=t,

@@ -25,8 +25,12 @@ def test_ik_inverts_fk_over_the_workspace():
     arm = ArmSpec()
     rng = np.random.default_rng(0)
     poses = np.column_stack(
-        [rng.uniform(0.12, 0.26, 200), rng.uniform(-0.15, 0.15, 200), rng.uniform(0.03, 0.15, 200),
-         rng.uniform(math.pi / 2, math.pi, 200)]
+        [
+            rng.uniform(0.12, 0.26, 200),
+            rng.uniform(-0.15, 0.15, 200),
+            rng.uniform(0.03, 0.15, 200),
+            rng.uniform(math.pi / 2, math.pi, 200),
+        ]
     )
     ok = []
     for p in poses:

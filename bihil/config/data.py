@@ -68,9 +68,7 @@ class ExportConfig:
 
     out_dir: str = ""  # empty: data/processed/<task>/lerobot
     robot_type: str = "bihil_sim"
-    video_codec: str = (
-        "libx264"  # h264 decodes everywhere (LeRobot's torchcodec/pyav); av1 is LeRobot's default
-    )
+    video_codec: str = "libx264"  # h264 decodes everywhere (LeRobot's torchcodec/pyav); av1 is LeRobot's default
     video_crf: int = 18
     video_gop: int = 2  # short GOP: random frame access is cheap (LeRobot uses g=2 too)
     pix_fmt: str = "yuv420p"

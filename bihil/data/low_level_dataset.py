@@ -203,8 +203,11 @@ class LowLevelDataset(Dataset):
             item["instruction"] = torch.from_numpy(self.instruction_table[self.instruction[i]])
         return item
 
-    def norm_stats(self, std_floor: float) -> NormStats:
-        """Mean / std of the follower state and the leader state over every row (the training split)."""
+    def norm_stats(self, std_floor: float, relative_position: bool = False, max_rows: int = 20_000) -> NormStats:
+        """Mean / std of the follower state over every row (the training split) and of the targets as the
+        model predicts them: the leader state, or with `relative_position` the chunk's leader angles minus
+        the follower's angle at the sample (over every chunk offset of up to `max_rows` evenly spread
+        samples: enough for a mean and a std, and it bounds the memory)."""
 
         def ms(m: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
             m64 = m.astype(np.float64)
@@ -212,7 +215,18 @@ class LowLevelDataset(Dataset):
             return torch.from_numpy(mean.astype(np.float32)), torch.from_numpy(std.astype(np.float32))
 
         sm, ss = ms(self.state)
-        am, as_ = ms(self.leader)
+        if not relative_position:
+            am, as_ = ms(self.leader)
+            return NormStats(sm, ss, am, as_)
+        rows = self.rows
+        if len(rows) > max_rows:
+            rows = rows[np.linspace(0, len(rows) - 1, max_rows).round().astype(int)]
+        idx = rows[:, None] + self.action_offset + np.arange(self.chunk_size)[None]
+        idx = np.minimum(idx, self.copy_end[rows][:, None] - 1)
+        targets = self.leader[idx]  # (rows, chunk, A)
+        j = self.n_joints
+        targets[..., :j] -= self.state[rows][:, None, :j]
+        am, as_ = ms(targets.reshape(-1, targets.shape[-1]))
         return NormStats(sm, ss, am, as_)
 
 

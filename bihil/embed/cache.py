@@ -274,9 +274,7 @@ def embed_instructions(
         have.update(zip(todo, encoder.embed(todo), strict=True))
         names = sorted(have)
         meta = {"key": encoder.key, "encoder_id": encoder.encoder_id, "dim": int(len(have[names[0]]))}
-        table = _emb_table(
-            {INSTRUCTION: pa.array(names, pa.string())}, np.stack([have[n] for n in names]), meta
-        )
+        table = _emb_table({INSTRUCTION: pa.array(names, pa.string())}, np.stack([have[n] for n in names]), meta)
         with atomic_path(path) as tmp:
             pq.write_table(table, tmp)
     return InstructionEmbedResult(len(have), len(todo), str(path))

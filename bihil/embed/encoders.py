@@ -71,9 +71,7 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     device = torch.device(name)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise EncoderUnavailable(
-            f"embed.device={name!r} but this machine has no CUDA device; set embed.device=auto"
-        )
+        raise EncoderUnavailable(f"embed.device={name!r} but this machine has no CUDA device; set embed.device=auto")
     return device
 
 
@@ -140,9 +138,7 @@ def locate_model(name: str, revision: str, allow_download: bool, what: str) -> t
         try:  # only what from_pretrained reads: configs, safetensors weights, tokenizer files
             snap = snapshot_download(name, revision=revision, allow_patterns=_DOWNLOAD_PATTERNS)
         except Exception as err2:  # noqa: BLE001
-            raise EncoderUnavailable(
-                unavailable_message(what, name, revision, allow_download, err2)
-            ) from err2
+            raise EncoderUnavailable(unavailable_message(what, name, revision, allow_download, err2)) from err2
     return Path(snap), f"hub:{name}@{Path(snap).name}"  # a snapshot folder is named by its commit
 
 
@@ -300,9 +296,7 @@ class ImagePreprocess:
         std = tuple(float(v) for v in d["image_std"]) if d["do_normalize"] else (1.0, 1.0, 1.0)
         interp = _RESAMPLE.get(int(d["resample"]))
         if interp is None:
-            raise ValueError(
-                f"{where}: resample={d['resample']} is not supported (nearest, bilinear, bicubic)"
-            )
+            raise ValueError(f"{where}: resample={d['resample']} is not supported (nearest, bilinear, bicubic)")
         rescale = float(d["rescale_factor"]) if d["do_rescale"] else 1.0
         if mode == "squash":  # straight to the model's input size: the whole frame, aspect not kept
             if crop_hw is not None:
@@ -441,9 +435,7 @@ class ImageEncoder:
             location = build_seeded_clip(img["seeded"], seeded_model_dir(embed_cfg, processed_root))
             weights = dir_fingerprint(location)
         elif img["source"] == "pretrained":
-            location, weights = locate_model(
-                img["name"], img["revision"], embed_cfg["allow_download"], "image encoder"
-            )
+            location, weights = locate_model(img["name"], img["revision"], embed_cfg["allow_download"], "image encoder")
         else:
             raise ValueError(f"embed.image.source={img['source']!r}: expected pretrained | seeded")
         conf_path = location / "preprocessor_config.json"
@@ -466,9 +458,7 @@ class ImageEncoder:
             try:
                 model = CLIPVisionModelWithProjection.from_pretrained(self.location)
             except (OSError, ValueError) as err:
-                raise EncoderUnavailable(
-                    f"{self.location}: not a loadable CLIP vision checkpoint ({err})"
-                ) from err
+                raise EncoderUnavailable(f"{self.location}: not a loadable CLIP vision checkpoint ({err})") from err
             self._model = model.to(device=self.device, dtype=self.dtype).eval().requires_grad_(False)
         return self._model
 
@@ -553,9 +543,7 @@ class TextEncoder:
     @classmethod
     def from_config(cls, embed_cfg: dict[str, Any]) -> TextEncoder:
         txt = embed_cfg["text"]
-        location, weights = locate_model(
-            txt["name"], txt["revision"], embed_cfg["allow_download"], "text encoder"
-        )
+        location, weights = locate_model(txt["name"], txt["revision"], embed_cfg["allow_download"], "text encoder")
         return cls(location, weights, embed_cfg, text_encoder_id(embed_cfg))
 
     def _load(self) -> tuple[torch.nn.Module, Any]:
@@ -576,9 +564,7 @@ class TextEncoder:
                 model = towers.get(model_type, AutoModel).from_pretrained(self.location)
                 tokenizer = AutoTokenizer.from_pretrained(self.location)
             except (OSError, ValueError, ImportError) as err:
-                raise EncoderUnavailable(
-                    f"{self.location}: not a loadable text model + tokenizer ({err})"
-                ) from err
+                raise EncoderUnavailable(f"{self.location}: not a loadable text model + tokenizer ({err})") from err
             self._loaded = (
                 model.to(device=self.device, dtype=self.dtype).eval().requires_grad_(False),
                 tokenizer,

@@ -33,9 +33,7 @@ def embed_frames_for_config(
     layout = DatasetLayout.from_config(cfg)
     episodes = list(episode_ids) if episode_ids is not None else list_episodes(layout)
     if not episodes:
-        raise FileNotFoundError(
-            f"{layout.frames_dir}: no frames tables to embed; run the convert stage first"
-        )
+        raise FileNotFoundError(f"{layout.frames_dir}: no frames tables to embed; run the convert stage first")
     emb_cfg = cfg["embed"]
     encoder = image_encoder(cfg)
     write_manifest(layout.processed_dir, encoder)

@@ -35,7 +35,7 @@ from bihil.policy.efficientnet import (
     load_backbone_weights,
 )
 
-POLICY_FORMAT = 1  # bump when the saved policy file's layout changes
+POLICY_FORMAT = 2  # bump when the saved policy file's layout changes
 QUANTITIES_FORCE = ("position", "velocity", "effort")
 QUANTITIES_NO_FORCE = ("position", "velocity")
 EMBED_INIT_STD = 0.02  # learned positional / query embeddings start small (BERT's and ViT's scale)
@@ -208,11 +208,26 @@ class LowLevelPolicy(nn.Module):
                 raise ValueError(f"normalisation {name}: shape {tuple(value.shape)} or non-finite values")
             getattr(self, name).copy_(value)
 
-    def normalize_actions(self, a: torch.Tensor) -> torch.Tensor:
-        return (a - self.action_mean) / self.action_std
+    def action_reference(self, state: torch.Tensor) -> torch.Tensor | None:
+        """(B, S) raw state -> (B, 1, A): what the model's actions are offsets from (the follower's angle in
+        the angle channels, zero elsewhere), or None for absolute actions. State and action share layout."""
+        if not self.cfg.relative_position:
+            return None
+        j = self.spec.n_joints
+        ref = state.new_zeros(state.shape[0], 1, self.spec.action_dim)
+        ref[:, 0, :j] = state[:, :j]
+        return ref
 
-    def denormalize_actions(self, a: torch.Tensor) -> torch.Tensor:
-        return a * self.action_std + self.action_mean
+    def normalize_actions(self, a: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Raw leader chunk (B, T, A) -> the model's normalised targets, given the raw state it follows."""
+        ref = self.action_reference(state)
+        return ((a - ref if ref is not None else a) - self.action_mean) / self.action_std
+
+    def denormalize_actions(self, a: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The model's normalised output -> raw leader chunk (absolute angles)."""
+        out = a * self.action_std + self.action_mean
+        ref = self.action_reference(state)
+        return out + ref if ref is not None else out
 
     # --- forward ---
 
@@ -250,7 +265,7 @@ class LowLevelPolicy(nn.Module):
         state_n = (state - self.state_mean) / self.state_std
         mu = logvar = target = None
         if actions is not None:
-            target = self.normalize_actions(actions)
+            target = self.normalize_actions(actions, state)
             tokens = torch.cat(
                 [
                     self.cls_token.expand(b, -1, -1),
@@ -289,7 +304,7 @@ class LowLevelPolicy(nn.Module):
         spr_level: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(B, chunk, A) leader targets in physical units (z = 0)."""
-        return self.denormalize_actions(self(images, state, instruction, spr_level).actions)
+        return self.denormalize_actions(self(images, state, instruction, spr_level).actions, state)
 
 
 class LowLevelExport(nn.Module):
@@ -305,7 +320,7 @@ class LowLevelExport(nn.Module):
     ) -> torch.Tensor:
         v = self.policy.variant
         out = self.policy(images, state, instruction if v.instruction else None, spr_level if v.spr else None)
-        return self.policy.denormalize_actions(out.actions)
+        return self.policy.denormalize_actions(out.actions, state)
 
 
 def example_inputs(policy: LowLevelPolicy, batch: int = 2) -> tuple[torch.Tensor, ...]:
@@ -437,7 +452,7 @@ class LowLevelRunner:
             v = self.policy.variant
             with torch.inference_mode():
                 out = self.policy(img, state, instr if v.instruction else None, level if v.spr else None)
-                return self.policy.denormalize_actions(out.actions)[0].cpu().numpy()
+                return self.policy.denormalize_actions(out.actions, state)[0].cpu().numpy()
 
         action = self.chunker.step(query)
         j = self.spec.n_joints

@@ -94,9 +94,7 @@ def _walk_records(raw: bytes, start: int, end: int, walk: _Walk, where: str, pat
             )
         if op == Opcode.MESSAGE:
             if length < 22:
-                raise RecordingError(
-                    path, f"corrupt: message record of {length} bytes at byte {pos} ({where})"
-                )
+                raise RecordingError(path, f"corrupt: message record of {length} bytes at byte {pos} ({where})")
             _, _, cid, _, log_time, _ = unpack_msg(buf, pos)
             entry = messages.get(cid)
             if entry is None:
@@ -142,9 +140,7 @@ def _read_chunk(buf: memoryview, body: int, end: int, walk: _Walk, path: Path) -
         raise RecordingError(path, f"corrupt chunk header at byte {body - 9}: {e}") from e
     dstart = p + clen + 8
     if dstart + dlen != end:
-        raise RecordingError(
-            path, f"corrupt chunk at byte {body - 9}: data length {dlen} does not fit the record"
-        )
+        raise RecordingError(path, f"corrupt chunk at byte {body - 9}: data length {dlen} does not fit the record")
     packed = buf[dstart:end]
     try:
         if compression == "zstd":
@@ -158,15 +154,11 @@ def _read_chunk(buf: memoryview, body: int, end: int, walk: _Walk, path: Path) -
         elif compression == "":
             data = bytes(packed)
         else:
-            raise RecordingError(
-                path, f"chunk at byte {body - 9} uses unsupported compression {compression!r}"
-            )
+            raise RecordingError(path, f"chunk at byte {body - 9} uses unsupported compression {compression!r}")
     except RecordingError:
         raise
     except Exception as e:  # zstd/lz4 raise their own error types
-        raise RecordingError(
-            path, f"corrupt chunk at byte {body - 9}: cannot {compression}-decompress: {e}"
-        ) from e
+        raise RecordingError(path, f"corrupt chunk at byte {body - 9}: cannot {compression}-decompress: {e}") from e
     if len(data) != usize:
         raise RecordingError(
             path, f"corrupt chunk at byte {body - 9}: {len(data)} bytes decompressed, {usize} announced"
@@ -183,9 +175,7 @@ def _walk_file(path: Path, data: bytes) -> _Walk:
     walk = _Walk()
     footer_end = _walk_records(data, _MAGIC_LEN, len(data), walk, "the file", path)
     if footer_end is None:
-        raise RecordingError(
-            path, f"truncated: no footer record in {len(data)} bytes; the recording was not finished"
-        )
+        raise RecordingError(path, f"truncated: no footer record in {len(data)} bytes; the recording was not finished")
     rest = data[footer_end:]
     if rest != MCAP0_MAGIC:
         if MCAP0_MAGIC.startswith(rest):
@@ -200,9 +190,7 @@ def _decode_metadata(path: Path, raw: dict[str, str]) -> dict[str, Any]:
         try:
             out[k] = json.loads(v)
         except json.JSONDecodeError as e:
-            raise RecordingError(
-                path, f"metadata {METADATA_NAME!r} key {k!r} is not JSON ({e.msg}): {v[:60]!r}"
-            ) from e
+            raise RecordingError(path, f"metadata {METADATA_NAME!r} key {k!r} is not JSON ({e.msg}): {v[:60]!r}") from e
     return out
 
 
@@ -259,9 +247,7 @@ def read_episode_mcap(path: str | Path, *, data: bytes | None = None) -> Episode
         schema = walk.schemas.get(c.schema_id)
         want = _EXPECTED_SCHEMA[kind[0]]
         if schema is None:
-            raise RecordingError(
-                path, f"channel {c.topic} refers to schema id {c.schema_id}, which the file lacks"
-            )
+            raise RecordingError(path, f"channel {c.topic} refers to schema id {c.schema_id}, which the file lacks")
         if schema.name != want or schema.encoding != "protobuf" or c.message_encoding != MESSAGE_ENCODING:
             raise RecordingError(
                 path,
@@ -273,9 +259,7 @@ def read_episode_mcap(path: str | Path, *, data: bytes | None = None) -> Episode
         if cid not in walk.channels:
             raise RecordingError(path, f"messages on channel id {cid}, which has no channel record")
 
-    arms = metadata.get("arms") or sorted(
-        k[1] for t in by_topic if (k := parse_topic(t)) and k[0] == "joints"
-    )
+    arms = metadata.get("arms") or sorted(k[1] for t in by_topic if (k := parse_topic(t)) and k[0] == "joints")
     cameras = metadata.get("cameras")
     if cameras is None:
         cameras = sorted(k[1] for t in by_topic if (k := parse_topic(t)) and k[0] == "camera")
@@ -304,9 +288,7 @@ def read_episode_mcap(path: str | Path, *, data: bytes | None = None) -> Episode
         except (DecodeError, ValueError) as e:
             raise RecordingError(path, f"{topic}: cannot decode foxglove.JointStates: {e}") from e
         if meta_names is not None and meta_names.get(arm) is not None and list(meta_names[arm]) != names:
-            raise RecordingError(
-                path, f"{topic}: joints {names} differ from the metadata's {meta_names[arm]}"
-            )
+            raise RecordingError(path, f"{topic}: joints {names} differ from the metadata's {meta_names[arm]}")
         if joint_t is None:
             joint_t = t
         elif not np.array_equal(t, joint_t):

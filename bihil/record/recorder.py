@@ -140,8 +140,18 @@ def record_episode(cfg: dict[str, Any], index: int) -> EpisodeSummary:
     meta = _existing(path, key)
     if meta is not None and (out_dir / f"{ep_id}{ANNOTATION_SUFFIX}").exists():
         return EpisodeSummary(
-            ep_id, configuration, seed, str(path), meta["duration_s"], len(meta["subtasks_completed"]),
-            meta["n_subtasks"], meta["success"], meta["failure"], path.stat().st_size, 0.0, skipped=True,
+            ep_id,
+            configuration,
+            seed,
+            str(path),
+            meta["duration_s"],
+            len(meta["subtasks_completed"]),
+            meta["n_subtasks"],
+            meta["success"],
+            meta["failure"],
+            path.stat().st_size,
+            0.0,
+            skipped=True,
         )
     result = run_episode(cfg, ep_id, configuration, seed)
     rec = to_recording(cfg, result, key)
@@ -150,8 +160,17 @@ def record_episode(cfg: dict[str, Any], index: int) -> EpisodeSummary:
     write_csv(out_dir / f"{ep_id}{ANNOTATION_SUFFIX}", ep_id, spans)
     size = write_episode_mcap(path, rec)
     return EpisodeSummary(
-        ep_id, configuration, seed, str(path), float(result.t[-1]), len(result.completed),
-        len(cfg["task"]["subtasks"]), rec.metadata["success"], result.failure, size, result.wall_s,
+        ep_id,
+        configuration,
+        seed,
+        str(path),
+        float(result.t[-1]),
+        len(result.completed),
+        len(cfg["task"]["subtasks"]),
+        rec.metadata["success"],
+        result.failure,
+        size,
+        result.wall_s,
     )
 
 

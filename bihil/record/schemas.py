@@ -210,9 +210,7 @@ class JointStatesCodec:
         if np.any(head_len < 2):
             return None
         # the head must be exactly one length-delimited field 1 (the timestamp) spanning it
-        if np.any(flat[starts] != _tag(1, _WT_LEN)) or np.any(
-            flat[starts + 1].astype(np.int64) != head_len - 2
-        ):
+        if np.any(flat[starts] != _tag(1, _WT_LEN)) or np.any(flat[starts + 1].astype(np.int64) != head_len - 2):
             return None
         # a strided view of every `size`-byte window: gathering rows needs no (N, size) index matrix
         tails = np.lib.stride_tricks.sliding_window_view(flat, size)[ends - size]

@@ -60,9 +60,7 @@ COMPRESSIONS = ("zstd", "lz4", "none")
 ZSTD_LEVEL = 1
 
 # Message record: opcode u8, length u64, channel u16, sequence u32, log_time u64, publish_time u64.
-_MSG_HEADER = np.dtype(
-    [("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")]
-)
+_MSG_HEADER = np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")])
 MESSAGE_HEADER_SIZE = _MSG_HEADER.itemsize  # 31
 _MSG_FIXED = MESSAGE_HEADER_SIZE - 9  # record content before the data: 22 bytes
 
@@ -86,8 +84,7 @@ class EpisodeRecording:
             raise ValueError(f"{self.episode_id}: joint_t_ns must be 1-D, got shape {t.shape}")
         if set(self.joints) != set(self.joint_names):
             raise ValueError(
-                f"{self.episode_id}: arms in joints {sorted(self.joints)} != joint_names "
-                f"{sorted(self.joint_names)}"
+                f"{self.episode_id}: arms in joints {sorted(self.joints)} != joint_names {sorted(self.joint_names)}"
             )
         for arm, arrays in self.joints.items():
             want = (t.shape[0], len(self.joint_names[arm]))
@@ -95,9 +92,7 @@ class EpisodeRecording:
                 if q not in arrays:
                     raise ValueError(f"{self.episode_id}: arm {arm!r} lacks {q!r}")
                 if np.shape(arrays[q]) != want:
-                    raise ValueError(
-                        f"{self.episode_id}: {arm}.{q} has shape {np.shape(arrays[q])}, expected {want}"
-                    )
+                    raise ValueError(f"{self.episode_id}: {arm}.{q} has shape {np.shape(arrays[q])}, expected {want}")
         if set(self.camera_t_ns) != set(self.camera_jpeg):
             raise ValueError(
                 f"{self.episode_id}: cameras in camera_t_ns {sorted(self.camera_t_ns)} != "

@@ -48,9 +48,7 @@ class ArmSpec:
     )
 
 
-def arm_body_xml(
-    spec: ArmSpec, prefix: str, pos: tuple[float, float, float], *, collide: bool, group: int
-) -> str:
+def arm_body_xml(spec: ArmSpec, prefix: str, pos: tuple[float, float, float], *, collide: bool, group: int) -> str:
     """The arm's kinematic tree as an MJCF <body>. `collide=False` makes every geom contact-free."""
     s = spec
     con = "" if collide else ' contype="0" conaffinity="0"'
@@ -71,9 +69,7 @@ def arm_body_xml(
         )
 
     cam = (
-        f'<camera name="{prefix}gripper_cam" pos="-0.035 0 0.03" xyaxes="0 -1 0 -1 0 0" fovy="80"/>'
-        if collide
-        else ""
+        f'<camera name="{prefix}gripper_cam" pos="-0.035 0 0.03" xyaxes="0 -1 0 -1 0 0" fovy="80"/>' if collide else ""
     )
     link, servo, pad = s.colors["link"], s.colors["servo"], s.colors["pad"]
     return f"""

@@ -75,7 +75,9 @@ class BallsScene:
         known = {f.name for f in fields(cls)}
         unknown = set(scene_cfg) - known
         if unknown:
-            raise ValueError(f"task.scene has unknown keys {sorted(unknown)} for the balls scene; known: {sorted(known)}")
+            raise ValueError(
+                f"task.scene has unknown keys {sorted(unknown)} for the balls scene; known: {sorted(known)}"
+            )
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in scene_cfg.items()}
         return cls(**kw)
 
@@ -125,7 +127,7 @@ def _drawer_xml(s: BallsScene, drawer: str) -> str:
   <geom type="box" size="{(s.knob_out - t) / 2} 0.003 0.004" pos="{-(s.knob_out + t) / 2} 0 {hh / 2}" mass="0.005"
         contype="{BIT_DRAWER}" conaffinity="{BIT_BALL}" rgba="0.3 0.3 0.3 1"/>
   <geom name="knob_{drawer}" type="cylinder" size="{s.knob_radius} 0.012" pos="{-s.knob_out} 0 {hh / 2}" mass="0.005"
-        friction="1.5 0.01 0.001" condim="4" {col.replace('0.8 0.65 0.45 1', '0.25 0.25 0.25 1')}/>
+        friction="1.5 0.01 0.001" condim="4" {col.replace("0.8 0.65 0.45 1", "0.25 0.25 0.25 1")}/>
   <site name="drawer_{drawer}_origin" pos="0 0 0" size="0.002" group="4"/>
 </body>"""
 
@@ -306,9 +308,7 @@ class _Handles:
         rel = data.xpos[self.ball_body[c]] - data.xpos[self.drawer_body[d]]
         s = self.s
         return (
-            0.0 <= rel[0] <= s.drawer_depth
-            and abs(rel[1]) <= s.drawer_width / 2
-            and 0.0 <= rel[2] <= s.drawer_height
+            0.0 <= rel[0] <= s.drawer_depth and abs(rel[1]) <= s.drawer_width / 2 and 0.0 <= rel[2] <= s.drawer_height
         )
 
 

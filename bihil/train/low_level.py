@@ -111,11 +111,11 @@ def make_val_fn(val: LowLevelDataset, low: Mapping[str, Any]):
             post = model(**batch_inputs(batch), actions=batch["actions"], is_pad=batch["is_pad"])
             loss, parts = cvae_loss(post, batch["is_pad"], beta)
             prior = model(**batch_inputs(batch))
-            target = model.normalize_actions(batch["actions"])
+            target = model.normalize_actions(batch["actions"], batch["state"])
             w = len(items)
             metrics = {"val/loss": loss, "val/l1": parts["l1"], "val/kl": parts["kl"]}
             metrics["val/l1_prior"] = masked_l1(prior.actions, target, batch["is_pad"])
-            phys = model.denormalize_actions(prior.actions)
+            phys = model.denormalize_actions(prior.actions, batch["state"])
             j = model.spec.n_joints
             for q, name in enumerate(model.spec.quantities):
                 sl = slice(q * j, (q + 1) * j)
@@ -157,7 +157,7 @@ def train_low_level(
 
     torch.manual_seed(int(cfg["seed"]))  # the initial weights; fit seeds the rest
     policy = build_policy(low, train)
-    policy.set_normalization(train.norm_stats(float(low["norm_std_floor"])))
+    policy.set_normalization(train.norm_stats(float(low["norm_std_floor"]), bool(low["relative_position"])))
     optimizer = torch.optim.Adam(policy.parameters(), lr=typed.lr, weight_decay=typed.weight_decay)
     params = {
         "low.variant_used": variant,

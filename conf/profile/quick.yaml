@@ -6,6 +6,10 @@ data:
   split: {val_fraction: 0.25}
 sim:
   camera: {width: 128, height: 96, rate_hz: 100.0}
+embed:
+  # Every 5th frame (20 Hz): the 1 Hz high-level windows still start at 20 phases a second, and the embed
+  # stage takes a fifth of the time (all 100 Hz frames: ~97k for 8 episodes at ~90 frames/s on 2 cores).
+  frame_stride: 5
 high:  # CPU-sized high-level policy (the paper gives no size); window, K_max, loss weights as the paper
   d_model: 128
   n_layers: 2
@@ -14,20 +18,20 @@ high:  # CPU-sized high-level policy (the paper gives no size); window, K_max, l
   lr: 3.0e-4
   schedule: {steps: 3000, batch_size: 64, log_interval: 20, val_interval: 500, checkpoint_interval: 500, grad_clip_norm: 1.0, val_metric: val/cmd_err}
 low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/config/low.py's docstring)
-  image_height: 72  # the 96x128 frames at 0.75 (aspect kept): 3x3 feature tokens per camera
-  image_width: 96
+  image_height: 48  # the 96x128 frames at 0.5 (aspect kept): 2x2 feature tokens per camera
+  image_width: 64
   backbone_width_mult: 0.5
   backbone_depth_mult: 0.25  # one MBConv block per stage: 7 blocks instead of 16
-  hidden_dim: 256
-  n_heads: 8
+  hidden_dim: 128
+  n_heads: 4
   enc_layers: 2
   dec_layers: 2
   cvae_enc_layers: 1
-  ff_dim: 512  # with the chunk, the decoder's matmuls are most of a batch-1 query on CPU
+  ff_dim: 256  # with the chunk, the decoder's matmuls are most of a batch-1 query on CPU
   chunk_size: 30  # 0.3 s at 100 Hz
   execute_horizon: 10
-  lr: 1.0e-4  # 10x the paper's: a few thousand steps, not the paper's many epochs
+  lr: 2.0e-4  # 20x the paper's: two thousand steps, not the paper's many epochs
   beta: 10.0
-  schedule: {steps: 3000, batch_size: 32, log_interval: 20, val_interval: 250, checkpoint_interval: 250, grad_clip_norm: 10.0, val_metric: val/l1_prior}
+  schedule: {steps: 2000, batch_size: 32, log_interval: 20, val_interval: 250, checkpoint_interval: 250, grad_clip_norm: 10.0, val_metric: val/l1_prior}
 eval:  # closed loop: 10 trials per configuration (20 for balls: the issue's 80% target is out of 20)
   trials_per_configuration: 10
