@@ -34,6 +34,7 @@ from bihil.policy.high_level import (
     HighLevelPolicy,
     HighLevelStepper,
     LossWeights,
+    decode_command,
     export_module,
     high_level_loss,
     variant_name,
@@ -403,3 +404,13 @@ def test_loader_reads_labels_splits_and_the_embedding_cache(make_cfg, tmp_path):
 def test_keyframe_targets_band():
     t = keyframe_targets(30, np.array([10]), radius=3)
     assert list(np.flatnonzero(t)) == [8, 9, 10, 11, 12, 13]
+
+
+def test_ordered_command_decoding_stays_or_moves_to_the_next_subtask():
+    probs = np.array([0.1, 0.2, 0.05, 0.6, 0.05])
+    assert decode_command(probs, 1, "argmax") == 3  # the paper's argmax may skip ahead
+    assert decode_command(probs, None, "ordered") == 0  # an episode starts in the first subtask
+    assert decode_command(probs, 0, "ordered") == 1  # next (0.2) beats current (0.1); never jumps to 3
+    assert decode_command(probs, 1, "ordered") == 1  # next (0.05) loses to current (0.2)
+    assert decode_command(probs, 3, "ordered") == 3  # never goes back
+    assert decode_command(np.array([0.1, 0.9]), 1, "ordered") == 1  # the last subtask stays

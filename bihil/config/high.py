@@ -48,6 +48,10 @@ class HighLevelConfig:
     kf_threshold: float = 0.5
     cluster_distance_s: float = 1.5
     memory_keep: str = "latest"  # which keyframes survive the K_max limit: latest | earliest
+    # How a tick's command is read from the command head: `argmax` over every subtask (the paper), or
+    # `ordered`: the task's subtasks run in order, so the command either stays or moves on to the next one,
+    # whichever of the two the head rates higher (it never skips ahead nor goes back).
+    command_decoding: str = "argmax"
     # Training-time input noise: Gaussian, this many per-dimension stds of the training embeddings (0: off).
     # On synthetic 100 Hz episodes (quick profile, 3000 steps) 0.5 raised held-out keyframe recall 0.86 -> 0.94.
     emb_noise: float = 0.5

@@ -68,6 +68,10 @@ class LowLevelConfig:
     beta: float = 10.0
     lr: float = 1.0e-5
     weight_decay: float = 0.0
+    # Training only: Gaussian noise (in normalised units) on the follower state the model sees, so it cannot
+    # lean on the state alone (with the velocity, "continue as before" predicts the next step well and then
+    # misses every turn of the demonstration in closed loop). The targets stay relative to the true state.
+    state_noise_std: float = 0.0
     norm_std_floor: float = 1.0e-4  # a (near-)constant joint channel is not blown up by normalisation
     schedule: ScheduleConfig = field(default_factory=_low_schedule)
     # Samples: every sample_stride-th 100 Hz step of every DABI copy (1: all).

@@ -235,6 +235,20 @@ class TickOutput:
     memory_out: list[int] = field(default_factory=list)  # after this tick's update
 
 
+COMMAND_DECODINGS = ("argmax", "ordered")
+
+
+def decode_command(probs: np.ndarray, previous: int | None, decoding: str) -> int:
+    """The subtask command from the head's probabilities. `ordered`: stay at `previous` or move to the next
+    subtask, whichever is likelier (the first tick of an episode, `previous` None, starts at subtask 0)."""
+    if decoding == "argmax":
+        return int(np.argmax(probs))
+    if previous is None:
+        return 0
+    nxt = min(previous + 1, len(probs) - 1)
+    return nxt if probs[nxt] > probs[previous] else previous
+
+
 class HighLevelStepper:
     """Runs the policy at its rate along one episode: feed it the current frame's embeddings each tick.
 
@@ -247,10 +261,14 @@ class HighLevelStepper:
         self.window = model.window
         self.k_max = model.k_max
         self.memory = KeyframeMemory.from_config(high, frame_rate_hz) if model.use_keyframes else None
+        self.decoding = str(_get(high, "command_decoding"))
+        if self.decoding not in COMMAND_DECODINGS:
+            raise ValueError(f"high.command_decoding: {self.decoding!r}; expected one of {COMMAND_DECODINGS}")
         self.reset()
 
     def reset(self) -> None:
         self.tick = 0
+        self._command = 0  # the episode starts in the first subtask
         self._frames: list[int] = []
         self._seen: dict[int, np.ndarray] = {}
         if self.memory is not None:
@@ -286,10 +304,11 @@ class HighLevelStepper:
         memory_out = memory_in
         if self.memory is not None and kf is not None:
             memory_out = self.memory.update(self.tick, frames, kf)
+        self._command = decode_command(probs, self._command if self.tick else None, self.decoding)
         res = TickOutput(
             tick=self.tick,
             frame_index=int(frame_index),
-            subtask_index=int(probs.argmax()),
+            subtask_index=self._command,
             subtask_probs=probs,
             spr=spr,
             window_frames=frames,

@@ -263,6 +263,8 @@ class LowLevelPolicy(nn.Module):
             raise ValueError(f"low.variant {self.cfg.variant}: needs the SPR level")
         b = state.shape[0]
         state_n = (state - self.state_mean) / self.state_std
+        if self.training and self.cfg.state_noise_std > 0:
+            state_n = state_n + torch.randn_like(state_n) * self.cfg.state_noise_std
         mu = logvar = target = None
         if actions is not None:
             target = self.normalize_actions(actions, state)
