@@ -36,11 +36,11 @@ class LowLevelConfig:
     # Action chunk: leader (angle, velocity[, torque]) at steps t + action_offset ... + chunk_size - 1.
     chunk_size: int = 100
     action_offset: int = 1  # the paper predicts the *next* leader state
-    # The chunk's leader angles as offsets from the follower's current angle (the runtime adds it back:
-    # the robot still gets absolute targets). Absolute angles leave an error of ~0.03 rad that a 100 Hz
-    # loop integrates into drift (measured on balls: the arm wandered off every demo in a second); an
-    # offset's std is that of the motion in one chunk, so the same normalised error is a few mrad.
-    relative_position: bool = True
+    # Predict the chunk's leader angles as offsets from the follower's current angle (the runtime adds it
+    # back) instead of absolute angles (the paper). Measured on balls (quick, 2000 steps): offsets cut the
+    # held-out angle error 2.5x, but in closed loop they integrate and the arm ended 0.2-0.3 rad off the
+    # demonstrated pose; absolute angles with a 1 s chunk stayed closer. Off by default.
+    relative_position: bool = False
     # Transformer CVAE (ACT-style).
     hidden_dim: int = 512
     n_heads: int = 8

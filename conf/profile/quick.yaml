@@ -28,8 +28,8 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   dec_layers: 2
   cvae_enc_layers: 1
   ff_dim: 256  # with the chunk, the decoder's matmuls are most of a batch-1 query on CPU
-  chunk_size: 30  # 0.3 s at 100 Hz
-  execute_horizon: 10
+  chunk_size: 100  # 1 s at 100 Hz (30 drifted off the demonstrations within a second in closed loop)
+  execute_horizon: 20
   lr: 2.0e-4  # 20x the paper's: two thousand steps, not the paper's many epochs
   beta: 10.0
   schedule: {steps: 2000, batch_size: 32, log_interval: 20, val_interval: 250, checkpoint_interval: 250, grad_clip_norm: 10.0, val_metric: val/l1_prior}
