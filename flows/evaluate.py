@@ -3,6 +3,7 @@
     .venv/bin/python flows/evaluate.py task=balls                          every variant in eval.variants
     .venv/bin/python flows/evaluate.py task=balls 'eval.variants=[oracle]' one variant
     .venv/bin/python flows/evaluate.py compare task=balls                  only print the table from MLflow
+    .venv/bin/python flows/evaluate.py replay 'eval.variants=[bihil]'      open loop along the demonstrations
 
 Trials of all variants map over the task runner the config names (`runner.kind`, default: processes
 on this machine's cores); each task is one call into `bihil.eval.stage.run_trial`. Each variant's report
@@ -92,11 +93,30 @@ def compare(cfg: dict[str, Any]) -> str:
     return table.markdown(f"{cfg['task']['name']}: closed-loop comparison")
 
 
+def replay(cfg: dict[str, Any]) -> str:
+    """Every trained system of `eval.variants`, open loop along the first trial's demonstration of every
+    configuration (bihil/eval/replay_check.py): how far its actions and commands are from the operator's."""
+    import json
+
+    from bihil.eval.policies import get_variant
+    from bihil.eval.replay_check import replay_check
+
+    lines = []
+    for v in cfg["eval"]["variants"]:
+        if get_variant(v).kind != "trained":
+            continue
+        for conf in cfg["eval"]["configurations"] or cfg["task"]["configurations"]:
+            lines.append(json.dumps(replay_check(cfg, v, conf).summary()))
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     from bihil.cli import stage_main  # overrides composed once; `-m` sweeps through Hydra's multirun
 
     args = sys.argv[1:]
     if args and args[0] == "compare":
         stage_main(compare, print, args[1:])
+    elif args and args[0] == "replay":
+        stage_main(replay, print, args[1:])
     else:
         stage_main(run, lambda out: print(out["comparison"]), args)

@@ -259,6 +259,38 @@ def test_flat_variants_load_from_the_training_run_dir(make_cfg, variant):
     assert r.extra["renders"] == 30 // cfg["low"]["execute_horizon"]  # frames only when the chunk is queried
 
 
+def test_replay_check_compares_the_policy_with_the_demonstration_it_is_shown(make_cfg):
+    """A policy that always commands the start pose, shown the operator's demonstration: its error is the
+    demonstration's distance from the start pose, tick by tick."""
+    from bihil.eval.policies import low_policy_path
+    from bihil.eval.replay_check import replay_check
+    from bihil.policy.low_level import save_policy
+    from bihil.sim.episode import SimWorld
+
+    cfg = make_cfg("task.time_limit_s=1.5")
+    save_policy(low_policy_path(cfg, "bi_act"), _tiny_low(cfg, "bi_act"))
+    check = replay_check(cfg, "bi_act", "right")
+    n = check.n_low_ticks
+    assert n == 150 and check.command_accuracy is None  # Bi-ACT has no high level
+
+    from bihil.eval.closed_loop import eval_seed
+    from bihil.eval.policies import make_policy
+
+    oracle = make_policy(cfg, "oracle")
+    seed = eval_seed(cfg, cfg["task"]["configurations"].index("right"), 0)
+    assert check.seed == seed
+    oracle.reset("right", seed)
+    traj = oracle._traj
+    idx = np.minimum(np.arange(n) + int(cfg["eval"]["oracle_offset"]), len(traj["position"]) - 1)
+    home = SimWorld(cfg, "right", seed, render=False).q_home
+    expected = np.abs(traj["position"][idx] - home).mean(0)
+    assert np.allclose(check.mae["position"], expected, atol=1e-4)
+    assert np.allclose(check.mae["effort"], np.abs(traj["effort"][idx]).mean(0), atol=1e-4)
+    assert max(expected) > 1e-3  # the demonstration moved: the check measured something
+    with pytest.raises(ValueError, match="not a trained system"):
+        replay_check(cfg, "oracle", "right")
+
+
 def test_hierarchy_runs_high_level_memory_and_low_level_on_live_frames(make_cfg):
     from bihil.embed.stage import image_encoder
     from bihil.eval.policies import HierarchicalPolicy, load_high_level

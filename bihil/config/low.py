@@ -5,14 +5,14 @@ feed-forward 3200, SPR in 10 uniform levels, Adam lr 1e-5, KL weight beta = 10, 
 (ACT's values unless said): chunk size, latent size, dropout, the CVAE encoder's depth, the execution
 horizon, the ensembling constant. `conf/profile/*.yaml` sets the sizes per profile.
 
-The quick profile (2 CPU cores, `bench/low_level.py`): the 96x128 frames resized to 72x96 in the model
-(3x3 feature tokens per camera), EfficientNet at width 0.5 / depth 0.25 (one MBConv block per stage, 7 of
-B0's 16), hidden 256, 8 heads, 2 encoder / 2 decoder layers, feed-forward 512, chunk 30 executed 10 at a
-time, lr 1e-4, 3000 steps of 32. Measured on the shared 2-core machine with 1 thread: ~0.8 s of CPU per
-training step (3000 steps: roughly 40 min on an idle core, less on two) and ~13 ms of CPU per batch-1
-query, of which the backbone is ~4.5 ms and the decoder most of the rest (hence the short chunk, 2
-decoder layers and the narrow feed-forward). A query comes once per 10 ticks; between queries a tick
-costs microseconds. The full B0 at the full 96x128 measured ~3.2 s of CPU a step and ~33 ms a query."""
+The quick profile (2 CPU cores, `bench/low_level.py`): the 96x128 frames resized to 48x64 in the model
+(2x2 feature tokens per camera), EfficientNet at width 0.5 / depth 0.25 (one MBConv block per stage, 7 of
+B0's 16), hidden 128, 4 heads, 2 encoder / 2 decoder layers, feed-forward 256, a 1 s chunk (100 steps)
+executed 20 steps at a time, lr 2e-4, 2000 steps of 32. Measured on balls with two such trainings sharing
+the 2 cores (1 thread each): ~1.8 steps/s each, ~18.5 min for 2000 steps; held-out prior L1 0.19
+(normalised), angle error 0.043 rad averaged over the chunk. The 72x96 / hidden-256 model of the first
+version cost ~1.2 s of CPU a step (~0.45 s at 48x64 / hidden 128 with a 30-step chunk, measured side by
+side, one thread, batch 32); the full B0 at 96x128 ~3.2 s."""
 
 from __future__ import annotations
 
