@@ -242,6 +242,26 @@ def test_stepper_window_and_memory_follow_the_ticks(make_cfg):
         st.step(100, np.zeros((2, 7)))
 
 
+def test_stepper_ordered_decoding_starts_at_the_first_subtask_and_never_skips(make_cfg):
+    high = _high(make_cfg, "high.command_decoding=ordered")
+    model = _policy(high)
+    eps = synthetic_episodes(1, SPEC)
+    st = HighLevelStepper(model, high, frame_rate_hz=5.0)
+    free = HighLevelStepper(model, dict(high, command_decoding="argmax"), frame_rate_hz=5.0)
+    frames = range(0, 60, 5)
+    ordered = [st.step(f, eps[0].embeddings[f]) for f in frames]
+    argmax = [free.step(f, eps[0].embeddings[f]) for f in frames]
+    cmds = [o.subtask_index for o in ordered]
+    assert cmds[0] == 0 and all(b - a in (0, 1) for a, b in zip(cmds, cmds[1:], strict=False))
+    assert [o.subtask_index for o in argmax] == [int(o.subtask_probs.argmax()) for o in argmax]
+    for o, a in zip(ordered, argmax, strict=True):  # same model, same inputs: only the reading differs
+        assert np.allclose(o.subtask_probs, a.subtask_probs)
+    st.reset()
+    assert st.step(0, eps[0].embeddings[0]).subtask_index == 0
+    with pytest.raises(ValueError, match="command_decoding"):
+        HighLevelStepper(model, dict(high, command_decoding="beam"), frame_rate_hz=5.0)
+
+
 def test_keyframe_hits_and_metrics():
     assert keyframe_hits([10, 52, 200], [12, 50, 100], tolerance=5) == (2, 2)
     assert keyframe_hits([], [12], tolerance=5) == (0, 0)
