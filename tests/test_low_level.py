@@ -330,6 +330,21 @@ def test_relative_angles_round_trip_and_stats_are_offsets(make_cfg, synthetic):
     assert torch.allclose(absolute_model.denormalize_actions(target, moved), same)
 
 
+def test_state_noise_only_in_training(make_cfg):
+    low = dict(make_cfg()["low"], variant="bi_act", dropout=0.0, backbone_stochastic_depth=0.0)
+    spec = _spec("bi_act")
+    batch = _batch(spec)
+    torch.manual_seed(0)
+    noisy = LowLevelPolicy(dict(low, state_noise_std=1.0), spec)
+    clean = LowLevelPolicy(low, spec)
+    clean.load_state_dict(noisy.state_dict())
+    args = (batch["images"], batch["state"])
+    assert torch.equal(clean(*args).actions, clean(*args).actions)  # no other randomness in training mode
+    assert not torch.allclose(noisy(*args).actions, noisy(*args).actions)
+    noisy.eval(), clean.eval()
+    assert torch.equal(noisy(*args).actions, clean(*args).actions)  # the robot sees the true state
+
+
 def test_missing_frames_name_the_file(make_cfg, synthetic):
     layout, emb = synthetic
     layout.frames_path("syn_000").unlink()
