@@ -186,12 +186,16 @@ class LowLevelDataset(Dataset):
         imgs = [self.frames.image(ep, cam, fi) for cam in self.frames.cameras]
         return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()
 
+    def chunk_indices(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Row indices of the target chunk of each row in `rows` ((n, chunk), past the copy's end: its last
+        row) and which of them are padding."""
+        idx = rows[:, None] + self.action_offset + np.arange(self.chunk_size)[None]
+        end = self.copy_end[rows][:, None]
+        return np.minimum(idx, end - 1), idx >= end
+
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         i = int(self.rows[k])
-        first = i + self.action_offset
-        idx = np.arange(first, first + self.chunk_size)
-        is_pad = idx >= self.copy_end[i]
-        idx = np.minimum(idx, self.copy_end[i] - 1)
+        idx, is_pad = (a[0] for a in self.chunk_indices(np.array([i])))
         item = {
             "images": self.images(i),
             "state": torch.from_numpy(self.state[i]),
@@ -221,9 +225,7 @@ class LowLevelDataset(Dataset):
         rows = self.rows
         if len(rows) > max_rows:
             rows = rows[np.linspace(0, len(rows) - 1, max_rows).round().astype(int)]
-        idx = rows[:, None] + self.action_offset + np.arange(self.chunk_size)[None]
-        idx = np.minimum(idx, self.copy_end[rows][:, None] - 1)
-        targets = self.leader[idx]  # (rows, chunk, A)
+        targets = self.leader[self.chunk_indices(rows)[0]]  # (rows, chunk, A)
         j = self.n_joints
         targets[..., :j] -= self.state[rows][:, None, :j]
         am, as_ = ms(targets.reshape(-1, targets.shape[-1]))

@@ -15,7 +15,7 @@ feeds it, is wrong before any drift. Used by `flows/evaluate.py replay`."""
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -34,14 +34,8 @@ class ReplayCheck:
     commands: list[tuple[int, int]] = field(default_factory=list)  # (demonstration, policy) per high tick
 
     def summary(self) -> dict[str, Any]:
-        return {
-            "variant": self.variant,
-            "configuration": self.configuration,
-            "seed": self.seed,
-            "n_low_ticks": self.n_low_ticks,
-            "mae": self.mae,
-            "command_accuracy": self.command_accuracy,
-        }
+        """Every field but the per-tick command pairs."""
+        return {k: v for k, v in asdict(self).items() if k != "commands"}
 
 
 class _Shadow(EvalPolicy):
