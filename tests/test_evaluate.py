@@ -141,6 +141,19 @@ def test_rollout_runs_each_level_at_its_rate_and_the_controller_tracks_the_inter
     assert r.policy_s < r.wall_s and np.abs(seen[-1][0] - reached).max() < 1e-3
 
 
+def test_a_policy_that_makes_no_progress_is_stopped_as_stalled(make_cfg):
+    from bihil.eval.policies import make_policy
+
+    cfg = make_cfg("task.time_limit_s=5", "eval.stall_s=1.5")
+    r = run_rollout(cfg, make_policy(cfg, "hold"), TrialSpec("hold", "left", 0, 123))
+    assert r.end == "failure" and r.failure.startswith("stalled") and r.n_completed == 0
+    assert r.sim_s == pytest.approx(1.51)  # the first camera check past 1.5 s (100 Hz)
+    off = run_rollout(
+        make_cfg("task.time_limit_s=2", "eval.stall_s=0"), make_policy(cfg, "hold"), TrialSpec("hold", "left", 0, 123)
+    )
+    assert off.end == "time_limit" and off.sim_s == pytest.approx(2.0)
+
+
 # --- seeds ---
 
 

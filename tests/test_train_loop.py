@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import socket
 from pathlib import Path
@@ -12,6 +13,7 @@ import torch
 from torch import nn
 from torch.utils.data import TensorDataset
 
+from bihil.config.train import ScheduleConfig
 from bihil.train.loop import (
     BEST,
     LAST,
@@ -19,6 +21,7 @@ from bihil.train.loop import (
     checkpoint_dir,
     fit,
     load_checkpoint,
+    lr_factor,
 )
 
 SCHED = {"steps": 40, "batch_size": 8, "log_interval": 5, "val_interval": 10, "checkpoint_interval": 10}
@@ -53,15 +56,15 @@ def _val_fn(data):
     return val
 
 
-def _fit(run_dir, steps=40, model=None, **train):
+def _fit(run_dir, steps=40, model=None, sched=None, loss=_loss, **train):
     model = model or _model()
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     res = fit(
         model,
-        _loss,
+        loss,
         _data(),
         opt,
-        {**SCHED, "steps": steps},
+        {**SCHED, "steps": steps, **(sched or {})},
         {**TRAIN, **train},
         run_dir,
         val_fn=_val_fn(_data(32, 1)),
@@ -103,6 +106,39 @@ def test_checkpoint_round_trip_and_exact_resume(tmp_path):
         "step_00000030.pt",
         "step_00000040.pt",
     ]
+
+
+def test_lr_schedule_warmup_and_cosine():
+    sched = ScheduleConfig(steps=111, warmup_steps=10, lr_decay="cosine", min_lr_ratio=0.1)
+    f = [lr_factor(s, sched) for s in range(111)]
+    assert f[0] == pytest.approx(0.1) and f[4] == pytest.approx(0.5) and f[9] == pytest.approx(1.0)
+    assert f[10] == pytest.approx(1.0) and f[-1] == pytest.approx(0.1)
+    assert f[60] == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 0.5)))  # the cosine's middle
+    assert all(a >= b for a, b in itertools.pairwise(f[10:]))  # it only decays after the warm-up
+    assert {lr_factor(s, ScheduleConfig(steps=50)) for s in range(50)} == {1.0}
+    with pytest.raises(ValueError, match="lr_decay"):
+        lr_factor(0, ScheduleConfig(lr_decay="linear"))
+
+
+def test_cosine_schedule_resumes_on_the_same_curve(tmp_path):
+    sched = {"warmup_steps": 5, "lr_decay": "cosine", "min_lr_ratio": 0.0}
+    full, res_full = _fit(tmp_path / "full", steps=40, sched=sched)
+    calls = itertools.count(1)
+
+    def dies_at_step_21(model, batch):  # the 40-step run killed after its step-20 checkpoint
+        if next(calls) == 21:
+            raise KeyboardInterrupt
+        return _loss(model, batch)
+
+    with pytest.raises(KeyboardInterrupt):
+        _fit(tmp_path / "cut", steps=40, sched=sched, loss=dies_at_step_21)
+    resumed, res = _fit(tmp_path / "cut", steps=40, sched=sched)
+    assert res.resumed_from == 20
+    for a, b in zip(full.state_dict().values(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    lrs = [h["train/lr"] for h in res_full.history]
+    assert lrs[0] == pytest.approx(1e-2 * lr_factor(4, ScheduleConfig(steps=40, **sched)))
+    assert lrs[-1] == pytest.approx(0.0, abs=1e-12)  # cosine to min_lr_ratio 0 at the last step
 
 
 def test_resume_off_starts_again(tmp_path):

@@ -8,9 +8,10 @@ horizon, the ensembling constant. `conf/profile/*.yaml` sets the sizes per profi
 The quick profile (2 CPU cores, `bench/low_level.py`): the 96x128 frames resized to 48x64 in the model
 (2x2 feature tokens per camera), EfficientNet at width 0.5 / depth 0.25 (one MBConv block per stage, 7 of
 B0's 16), hidden 128, 4 heads, 2 encoder / 2 decoder layers, feed-forward 256, a 1 s chunk (100 steps)
-executed 20 steps at a time, lr 2e-4, 2000 steps of 32. Measured on balls with two such trainings sharing
-the 2 cores (1 thread each): ~1.8 steps/s each, ~18.5 min for 2000 steps; held-out prior L1 0.19
-(normalised), angle error 0.043 rad averaged over the chunk. The 72x96 / hidden-256 model of the first
+executed 20 steps at a time, 2000 steps of 32 at lr 1e-3 (100-step warm-up, cosine decay, no dropout).
+Measured on balls with two such trainings sharing the 2 cores (1 thread each): ~1.8-2.2 steps/s each,
+~16-18.5 min for 2000 steps; held-out prior L1 0.151 (normalised), angle error 0.037 rad averaged over the
+chunk (a constant lr 2e-4 with dropout 0.1: 0.189 and 0.042 rad). The 72x96 / hidden-256 model of the first
 version cost ~1.2 s of CPU a step (~0.45 s at 48x64 / hidden 128 with a 30-step chunk, measured side by
 side, one thread, batch 32); the full B0 at 96x128 ~3.2 s."""
 

@@ -37,3 +37,8 @@ class ScheduleConfig:
     checkpoint_interval: int = 200  # steps between checkpoints (0: only at the end)
     grad_clip_norm: float = 0.0  # clip the gradient's global norm to this (0: no clipping)
     val_metric: str = "val/loss"  # the validation metric that picks best.pt (lower is better)
+    # Learning rate over the steps (`bihil.train.loop.lr_factor`): a linear warm-up from 0 over warmup_steps,
+    # then constant or a cosine decay to min_lr_ratio x the optimizer's lr at the last step.
+    warmup_steps: int = 0
+    lr_decay: str = "constant"  # constant | cosine
+    min_lr_ratio: float = 0.0

@@ -162,6 +162,7 @@ def run_rollout(
         frames = LiveFrames(world, list(task["cameras"]))
         tracker, failed = world.tracker, world.failed
         n_max = int(round(float(ev["time_limit_s"]) / world.dt))
+        stall_s = float(ev["stall_s"])
         video_every = max(1, int(round(1.0 / (float(ev["video"]["fps"]) * world.dt)))) if film else 0
         n_video = 0
         r0 = time.perf_counter()
@@ -184,6 +185,10 @@ def run_rollout(
                     break
                 if tracker.all_done:
                     end = END_SUCCESS
+                    break
+                since = t - (tracker.completed_at[-1] if tracker.completed_at else 0.0)
+                if stall_s > 0 and since > stall_s:
+                    end, failure = END_FAILURE, f"stalled: no subtask completed in {stall_s:g} s"
                     break
                 if film and k % video_every == 0:
                     on_frame(world.cameras.render(data))

@@ -83,6 +83,24 @@ def _as(cls: type, cfg: Any) -> Any:
     return OmegaConf.to_object(merged)
 
 
+LR_DECAYS = ("constant", "cosine")
+
+
+def lr_factor(step: int, sched: ScheduleConfig) -> float:
+    """The multiplier of the optimizer's lr for the update at 0-based `step`: linear warm-up to 1 over
+    `warmup_steps`, then 1 (constant) or a cosine from 1 to `min_lr_ratio` at the last step. A pure
+    function of the step, so a resumed run continues the same curve."""
+    if sched.lr_decay not in LR_DECAYS:
+        raise ValueError(f"schedule.lr_decay: {sched.lr_decay!r} is not one of {LR_DECAYS}")
+    if sched.warmup_steps > 0 and step < sched.warmup_steps:
+        return (step + 1) / sched.warmup_steps
+    if sched.lr_decay == "constant":
+        return 1.0
+    span = max(sched.steps - 1 - sched.warmup_steps, 1)
+    progress = min(max(step - sched.warmup_steps, 0) / span, 1.0)
+    return sched.min_lr_ratio + (1.0 - sched.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -255,6 +273,9 @@ def fit(
     tcfg: TrainConfig = _as(TrainConfig, train_cfg)
     if sched.steps <= 0 or sched.batch_size <= 0 or sched.log_interval <= 0:
         raise ValueError(f"schedule: steps, batch_size and log_interval must be positive, got {sched}")
+    lr_factor(0, sched)  # an unknown lr_decay fails here, before any work
+    if sched.warmup_steps < 0 or not 0.0 <= sched.min_lr_ratio <= 1.0:
+        raise ValueError(f"schedule: warmup_steps must be >= 0 and min_lr_ratio in [0, 1], got {sched}")
 
     if tcfg.num_threads > 0:
         torch.set_num_threads(tcfg.num_threads)
@@ -286,6 +307,8 @@ def _fit(
     model_name: str,
     extra_state: Callable[[], Mapping[str, Any]] | None,
 ) -> FitResult:
+    for group in optimizer.param_groups:  # the schedule scales this; a checkpoint brings back its own copy
+        group.setdefault("initial_lr", group["lr"])
     # Each rank its own stream of dropout / noise; rank 0 reproduces a single-process run.
     seed_everything(tcfg.seed + ctx.rank)
     model.to(device)
@@ -382,6 +405,9 @@ def _fit(
                 raise FloatingPointError(f"{model_name}: loss is {loss.item()} at step {step} (run_dir {run_dir})")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            factor = lr_factor(step, sched)
+            for group in optimizer.param_groups:
+                group["lr"] = group["initial_lr"] * factor
             if sched.grad_clip_norm > 0:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), sched.grad_clip_norm)
             optimizer.step()
@@ -397,6 +423,7 @@ def _fit(
                 now = time.perf_counter()
                 means = {k: float(v) / count for k, v in sums.items()}
                 means["train/steps_per_s"] = count / max(now - t_interval, 1e-9)
+                means["train/lr"] = float(optimizer.param_groups[0]["lr"])
                 means = all_reduce_mean(means, ctx, device)
                 sums, count, t_interval = {}, 0, now
                 result.train_metrics = means

@@ -30,8 +30,12 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   ff_dim: 256  # with the chunk, the decoder's matmuls are most of a batch-1 query on CPU
   chunk_size: 100  # 1 s at 100 Hz (30 drifted off the demonstrations within a second in closed loop)
   execute_horizon: 20
-  lr: 2.0e-4  # 20x the paper's: two thousand steps, not the paper's many epochs
+  # 100x the paper's lr, warmed up and decayed (cosine), no dropout: two thousand steps, not the paper's
+  # many epochs. Measured on balls against a constant 2e-4 with dropout 0.1: held-out prior L1 0.151
+  # instead of 0.189 at 2000 steps (0.183 already at 800).
+  lr: 1.0e-3
+  dropout: 0.0
   beta: 10.0
-  schedule: {steps: 2000, batch_size: 32, log_interval: 20, val_interval: 250, checkpoint_interval: 250, grad_clip_norm: 10.0, val_metric: val/l1_prior}
+  schedule: {steps: 2000, batch_size: 32, log_interval: 20, val_interval: 250, checkpoint_interval: 250, grad_clip_norm: 10.0, val_metric: val/l1_prior, warmup_steps: 100, lr_decay: cosine}
 eval:  # closed loop: 10 trials per configuration (20 for balls: the issue's 80% target is out of 20)
   trials_per_configuration: 10
