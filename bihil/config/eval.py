@@ -40,10 +40,11 @@ class EvalConfig:
     # previous action to this one (the action is the leader state one low-level step ahead).
     interpolation: str = "linear"
     time_limit_s: float = II("task.time_limit_s")  # a trial that runs past this is cut off
-    # A detected failure: no subtask completed for this long (0: off). The balls demonstrations complete
-    # one every 6.8 s at most (8 recordings), so 30 s is a stalled policy, not a slow one; it ends a failing
-    # trial at 30 s instead of the 120 s limit.
-    stall_s: float = 30.0
+    # A detected failure: no subtask completed for this long (0: off, the paper's time limit only). The balls
+    # demonstrations complete one every 6.8 s at most, so 30 s ends a failing trial at a quarter of the
+    # time. Off by default: measured on balls, 30 s cut 2 of 20 Bi-ACT trials that opened the first drawer
+    # later (55 % -> 45 % first subtask), so it biases the per-subtask table.
+    stall_s: float = 0.0
     # The oracle's action at low tick i is the recorded leader at tick i + oracle_offset (the trained
     # policies' action_offset: they predict the next leader state).
     oracle_offset: int = II("low.action_offset")
