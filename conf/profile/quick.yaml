@@ -15,8 +15,11 @@ high:  # CPU-sized high-level policy (the paper gives no size); window, K_max, l
   n_layers: 2
   n_heads: 4
   ff_dim: 512
-  lr: 3.0e-4
-  schedule: {steps: 3000, batch_size: 64, log_interval: 20, val_interval: 500, checkpoint_interval: 500, grad_clip_norm: 1.0, val_metric: val/cmd_err}
+  # Warmed up and decayed (cosine): half the steps of a constant 3e-4 for the same held-out figures (bihil,
+  # measured side by side: command accuracy 0.984 / 2nd half 0.992 / SPR MAE 0.063 / keyframe recall 1.0 at
+  # 1500 steps, against 0.984 / 0.992 / 0.069 / 1.0 at 3000 constant).
+  lr: 1.0e-3
+  schedule: {steps: 1500, batch_size: 64, log_interval: 20, val_interval: 500, checkpoint_interval: 500, grad_clip_norm: 1.0, val_metric: val/cmd_err, warmup_steps: 100, lr_decay: cosine}
 low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/config/low.py's docstring)
   image_height: 48  # the 96x128 frames at 0.5 (aspect kept): 2x2 feature tokens per camera
   image_width: 64
