@@ -15,9 +15,9 @@ high:  # CPU-sized high-level policy (the paper gives no size); window, K_max, l
   n_layers: 2
   n_heads: 4
   ff_dim: 512
-  # Warmed up and decayed (cosine): half the steps of a constant 3e-4 for the same held-out figures (bihil,
-  # measured side by side: command accuracy 0.984 / 2nd half 0.992 / SPR MAE 0.063 / keyframe recall 1.0 at
-  # 1500 steps, against 0.984 / 0.992 / 0.069 / 1.0 at 3000 constant).
+  # Warmed up and decayed (cosine): half the steps of a constant 3e-4 for the same held-out figures (bihil:
+  # command accuracy 0.984 / 2nd half 0.992 / SPR MAE 0.063 / keyframe recall 1.0 at 1500 steps, 1 thread;
+  # the pipeline's run at 3000 constant steps: 0.984 / 0.992 / 0.069 / 1.0; docs/results.md).
   lr: 1.0e-3
   schedule: {steps: 1500, batch_size: 64, log_interval: 20, val_interval: 500, checkpoint_interval: 500, grad_clip_norm: 1.0, val_metric: val/cmd_err, warmup_steps: 100, lr_decay: cosine}
 low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/config/low.py's docstring)
