@@ -272,6 +272,22 @@ def test_flat_variants_load_from_the_training_run_dir(make_cfg, variant):
     assert r.extra["renders"] == 30 // cfg["low"]["execute_horizon"]  # frames only when the chunk is queried
 
 
+def test_evaluation_can_override_the_low_levels_chunking(make_cfg):
+    """`eval.execute_horizon` / `eval.temporal_ensemble` replace what the policy was trained with."""
+    from bihil.eval.policies import low_policy_path, make_policy
+    from bihil.policy.low_level import save_policy
+
+    cfg = make_cfg("task.time_limit_s=0.3")
+    save_policy(low_policy_path(cfg, "bi_act"), _tiny_low(cfg, "bi_act"))
+    trained = make_policy(cfg, "bi_act").low.chunker
+    cfg = make_cfg("task.time_limit_s=0.3", "eval.execute_horizon=3", "eval.temporal_ensemble=true")
+    policy = make_policy(cfg, "bi_act")
+    assert (policy.low.chunker.execute_horizon, policy.low.chunker.temporal_ensemble) == (3, True)
+    assert trained.execute_horizon == cfg["low"]["execute_horizon"] != 3
+    r = run_rollout(cfg, policy, TrialSpec("bi_act", "left", 0, 5))
+    assert r.extra["renders"] == 30 // 3  # a chunk (and its frames) every 3 ticks
+
+
 def test_replay_check_compares_the_policy_with_the_demonstration_it_is_shown(make_cfg):
     """A policy that always commands the start pose, shown the operator's demonstration: its error is the
     demonstration's distance from the start pose, tick by tick."""
@@ -393,3 +409,64 @@ def test_evaluate_flow_with_hold_and_oracle(prefect_harness, make_cfg):
     assert {"report.md", "report.csv", "outcomes.csv", "media/left_000.mp4", "media/left_000.png"} <= arts
     table = comparison_from_mlflow(cfg)
     assert table.variants() == ["hold", "oracle"]
+
+
+def test_oracle_high_level_follows_the_simulators_checks_with_the_demos_lag(make_cfg):
+    from bihil.eval.policies import Observation, OracleHighLevel
+    from bihil.sim.operator import SubtaskSpan
+
+    cfg = make_cfg()
+    names = [s["name"] for s in cfg["task"]["subtasks"]]
+    oracle = OracleHighLevel(cfg)
+    # The demo: subtask 0's check passed at 3 s, its segment ended at 5 s (lag 2 s); subtask 1 lasted 4 s.
+    spans = [SubtaskSpan(names[0], "", 0.0, 5.0), SubtaskSpan(names[1], "", 5.0, 9.0)]
+    oracle.set_timing(spans, {names[0]: 3.0, names[1]: 9.5})
+    assert oracle.lag[:2].tolist() == [2.0, 0.0]  # a check after the segment's end: no lag, not a negative one
+    assert oracle.duration[:2].tolist() == [5.0, 4.0] and oracle.duration[2] == 4.5  # unreached: the median
+
+    def tick(t, n_completed):
+        return oracle.tick(Observation(t, 0, 0, 0, {}, None, n_completed))
+
+    assert (tick(0.0, 0).subtask_index, tick(0.0, 0).spr) == (0, 0.0)
+    assert tick(2.5, 0).spr == 0.5
+    assert tick(4.0, 1).subtask_index == 0  # check passed at 4 s: still subtask 0 for the 2 s lag
+    assert tick(5.0, 1).subtask_index == 0 and tick(5.0, 1).spr == 1.0
+    s = tick(6.0, 1)
+    assert (s.subtask_index, s.spr) == (1, 0.0)
+    assert tick(8.0, 1).spr == 0.5  # 2 s into a 4 s subtask
+    assert tick(9.0, 2).subtask_index == 2  # subtask 1 had no lag: it moves on at the first tick after its check
+    s = tick(30.0, len(names))
+    assert s.subtask_index == 3  # one completion per tick, as a 1 Hz high level would see them
+
+
+def test_oracle_high_variant_runs_a_trained_low_level_under_the_demos_timing(make_cfg):
+    """A command-only low level under the oracle high level: it is handed the first subtask's instruction
+    and the SPR grows with time; no high-level checkpoint is needed."""
+    from bihil.data.layout import DatasetLayout
+    from bihil.embed.stage import embed_instructions_for_config
+    from bihil.eval.policies import low_policy_path, make_policy
+    from bihil.eval.stage import missing_models
+    from bihil.policy.low_level import save_policy
+    from bihil.train.low_level import instruction_embeddings
+
+    cfg = make_cfg("task.time_limit_s=2.1")
+    assert [m.split(":")[0] for m in missing_models(cfg, ["oracle_high_command"])] == ["oracle_high_command"]
+    embed_instructions_for_config(cfg)
+    emb = instruction_embeddings(cfg, DatasetLayout.from_config(cfg))
+    first = cfg["task"]["subtasks"][0]["instruction"]
+    save_policy(low_policy_path(cfg, "command_only"), _tiny_low(cfg, "command_only", len(emb[first])))
+    assert missing_models(cfg, ["oracle_high_command"]) == []  # the low level only
+    policy = make_policy(cfg, "oracle_high_command")
+    seen = []
+    step = policy.low.step
+
+    def spy(images, follower, instruction=None, spr=None):
+        seen.append(instruction)
+        return step(images, follower, instruction, spr)
+
+    policy.low.step = spy
+    r = run_rollout(cfg, policy, TrialSpec("oracle_high_command", "left", 0, 5))
+    assert [t["subtask_index"] for t in r.trace] == [0, 0, 0]  # the start pose opens no drawer
+    sprs = [t["spr"] for t in r.trace]
+    assert sprs[0] == 0.0 and 0 < sprs[1] < sprs[2] <= 1.0
+    assert len(seen) == 210 and all(np.array_equal(i, emb[first]) for i in seen)

@@ -262,3 +262,57 @@ def test_rfob_follows_the_true_external_torque(demo):
 def test_a_right_configuration_demo_succeeds_too(make_cfg, configuration):
     r = run_episode(make_cfg(), "t", configuration, episode_seed(0, 1), render=False)
     assert r.success and len(r.completed) == 12
+
+
+def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3):
+    """An operator whose plan is one 4 s free move with the gripper open, then one with it closed."""
+    from bihil.sim.episode import HOME_TCP
+    from bihil.sim.operator import ScriptedOperator
+    from bihil.sim.task import GRIP_CLOSE, GRIP_OPEN, SubtaskPlan, Waypoint
+
+    arm = ArmSpec()
+    q0 = np.append(inverse_kinematics(arm, np.array(HOME_TCP)), arm.ranges[4][1] * 0.85)
+    x, y, z, p = HOME_TCP
+    plan = [
+        SubtaskPlan("a", "a", [Waypoint((x + 0.05, y, z, p), GRIP_OPEN, 4.0)]),
+        SubtaskPlan("b", "b", [Waypoint((x, y, z, p), GRIP_CLOSE, 4.0)]),
+    ]
+    op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=wobble_rad, pause_s=[0.1, 0.1])
+    return ScriptedOperator(plan, arm, op_cfg, np.random.default_rng(seed), q0, 0.001), q0
+
+
+def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
+    """The wobble is the difference of the hand's torque from that of the same operator without it (the hand
+    is a joint impedance: tau = k (q_ref + wobble - theta) + ...), at a frozen leader state."""
+    plain, q0 = _two_move_operator(make_cfg, 0.0)
+    wobbly, _ = _two_move_operator(make_cfg, 0.03)
+    k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"][:4])
+    offsets, phases = [], []
+    for i in range(10_000):
+        t = i * 0.001
+        theta, w = q0.copy(), np.zeros(5)
+        offsets.append((wobbly.torque(t, theta, w)[:4] - plain.torque(t, theta, w)[:4]) / k)
+        phases.append((wobbly.subtask_index, wobbly._phase))
+    off = np.abs(np.stack(offsets)).max(1)
+    t = np.arange(len(off)) * 0.001
+    first_move = np.array([s == 0 and ph == "move" for s, ph in phases])
+    start = t[first_move][0]
+    early = first_move & (t < start + 0.6 * 4.0)  # driven for the first 60 % of the move
+    assert off[early].max() > 0.02  # a real wobble, of the configured spread
+    assert off[early].max() < 0.2
+    # It fades over the rest of the move (tau 0.3 s: 1.6 s is > 5 tau) and stays out of the closed-grip move.
+    end_of_first = t[first_move][-1]
+    assert off[(t > end_of_first - 0.05) & (t <= end_of_first)].max() < 0.01
+    second = np.array([s == 1 for s, _ in phases]) & (t > end_of_first + 0.5)
+    assert second.any() and off[second].max() < 0.005
+
+
+def test_operator_without_wobble_draws_nothing_extra(make_cfg):
+    """wobble_rad = 0 leaves the operator's random stream alone: demonstrations stay what they were."""
+    op, q0 = _two_move_operator(make_cfg, 0.0, seed=11)
+    for i in range(12_000):  # pause, move a, 3 s patience at its waypoint, pause, move b
+        op.torque(i * 0.001, q0, np.zeros(5))
+    assert op.subtask_index == 1 and op._phase != "pause"
+    expected = np.random.default_rng(11)
+    expected.uniform(0.1, 0.1, size=None), expected.uniform(0.1, 0.1, size=None)  # the two pauses, nothing else
+    assert op.rng.bit_generator.state == expected.bit_generator.state

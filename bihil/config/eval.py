@@ -7,6 +7,7 @@ Trials run on seeds of their own stream (`seed_stream`), never the recording's."
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 from omegaconf import II
 
@@ -48,6 +49,11 @@ class EvalConfig:
     # The oracle's action at low tick i is the recorded leader at tick i + oracle_offset (the trained
     # policies' action_offset: they predict the next leader state).
     oracle_offset: int = II("low.action_offset")
+    # The low level's inference chunking for this evaluation; None: what the policy was trained with
+    # (`low.execute_horizon`, `low.temporal_ensemble`, `low.ensemble_k`, saved in policy.pt).
+    execute_horizon: Optional[int] = None  # noqa: UP045 (OmegaConf reads Optional, not `int | None`)
+    temporal_ensemble: Optional[bool] = None  # noqa: UP045
+    ensemble_k: Optional[float] = None  # noqa: UP045
     torch_threads: int = 1  # per rollout worker (workers x threads <= cores)
     device: str = "cpu"
     # Where trained policies are read from: <runs_dir>/<task>/{high,low}/<variant>/ (training's run dirs).

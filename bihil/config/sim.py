@@ -61,6 +61,13 @@ class OperatorConfig:
     converge_timeout_s: float = 3.0  # ... or after this long waiting at a waypoint
     grip_force: float = 1.5  # [N] the hand's squeeze on the leader's gripper (the follower grips as hard)
     settle_s: float = 1.0  # the recording runs on this long after the last subtask
+    # A hand that wobbles off its plan while it moves (DART-style perturbation, 0: off): an Ornstein-Uhlenbeck
+    # offset on the joint targets, of this stationary spread [rad] and correlation time, that fades out
+    # (same time constant) while the hand settles at a waypoint, pauses or pushes / pulls against the scene.
+    # The demonstrations then show the leader drifting off and coming back to the plan, the states a policy
+    # reaches when its own errors add up.
+    wobble_rad: float = 0.0
+    wobble_tau_s: float = 0.3
 
 
 @dataclass

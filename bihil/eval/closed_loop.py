@@ -200,7 +200,7 @@ def run_rollout(
                 o = Observation(
                     t, k, sched.low_tick_index(k), sched.frame_index(k),
                     {"position": qpos[fi.qpos].copy(), "velocity": obs.w.copy(), "effort": obs.tau_reac.copy()},
-                    frames.at(k),
+                    frames.at(k), len(tracker.completed),
                 )  # fmt: skip
                 r0 = frames.render_s
                 p0 = time.perf_counter()

@@ -27,6 +27,9 @@ from bihil.paths import resolve
 QUANTITIES = ("position", "velocity", "effort")
 
 
+ORACLE_HIGH = "oracle"  # VariantSpec.high: the simulator's subtask progress instead of a trained high level
+
+
 @dataclass(frozen=True)
 class VariantSpec:
     name: str
@@ -46,6 +49,12 @@ VARIANTS: dict[str, VariantSpec] = {
         VariantSpec("wo_kf", "Bi-HIL (w/o KF)", "trained", "wo_kf", "bihil"),
         VariantSpec("bihil", "Bi-HIL (Proposed)", "trained", "bihil", "bihil"),
         VariantSpec("oracle", "Scripted operator (oracle)", "oracle"),
+        # Diagnostics (not in the paper): a trained low level under the oracle high level, so a low-level
+        # failure can be told apart from a high-level one.
+        VariantSpec("oracle_high_bihil", "Bi-HIL low level, oracle high level", "trained", ORACLE_HIGH, "bihil"),
+        VariantSpec(
+            "oracle_high_command", "Command-only low level, oracle high level", "trained", ORACLE_HIGH, "command_only"
+        ),
         VariantSpec("hold", "Hold start pose", "hold"),
     )
 }
@@ -144,6 +153,8 @@ class Observation:
     frame_index: int  # camera frame index (camera-rate timeline, as in the recordings)
     follower: dict[str, np.ndarray]  # position / velocity / effort (RFOB), as recorded
     frames: LiveFrames
+    # The simulator's count of subtasks completed so far. Privileged: only the oracle high level reads it.
+    n_completed: int = 0
 
 
 class EvalPolicy:
@@ -281,6 +292,54 @@ def load_high_level(cfg: Mapping[str, Any], variant: str):
     return model.eval(), high
 
 
+class OracleHighLevel:
+    """A high level that reads the simulator: the command is the subtask after the completed ones, the SPR
+    the time spent in it over the demonstration's duration of it.
+
+    The annotated segments do not end where the subtask checks pass (the operator lets go and backs off
+    first), so the command moves on `lag_k` after check k passed, lag_k = the scripted demonstration's own
+    segment end minus its check time, both from the trial's seed (`reset` runs that demo without cameras).
+    A low level that fails under it fails by itself."""
+
+    def __init__(self, cfg: Mapping[str, Any]):
+        self.cfg = cfg
+        self.names = [s["name"] for s in cfg["task"]["subtasks"]]
+        self.lag = np.zeros(len(self.names))
+        self.duration = np.ones(len(self.names))
+        self._done = 0  # completions seen
+        self._start = 0.0  # when the current command began
+        self._switch_at: float | None = None  # when the command moves on (a check passed)
+
+    def reset(self, configuration: str, seed: int) -> None:
+        from bihil.sim.episode import run_episode
+
+        demo = run_episode(dict(self.cfg), f"oracle_high_{configuration}_{seed}", configuration, seed, render=False)
+        self.set_timing(demo.spans, dict(zip(demo.completed, demo.completed_at, strict=True)))
+        self._done, self._start, self._switch_at = 0, 0.0, None
+
+    def set_timing(self, spans, done_at: Mapping[str, float]) -> None:
+        """Lags and durations from a demonstration's segments and check times. A subtask the demonstration
+        did not reach (a cut-off demo) gets no lag and the median duration of the others."""
+        spans = {s.name: s for s in spans}
+        known = [max(s.end_s - s.start_s, 1e-3) for s in spans.values()]
+        fallback = float(np.median(known)) if known else 1.0
+        for k, n in enumerate(self.names):
+            s = spans.get(n)
+            self.duration[k] = max(s.end_s - s.start_s, 1e-3) if s is not None else fallback
+            self.lag[k] = max(s.end_s - done_at[n], 0.0) if s is not None and n in done_at else 0.0
+
+    def tick(self, obs: Observation) -> HighState:
+        k = min(self._done, len(self.names) - 1)
+        if obs.n_completed > self._done and self._done < len(self.names):
+            if self._switch_at is None:  # check k just passed: move on after the demo's lag
+                self._switch_at = obs.t + self.lag[k]
+            if obs.t >= self._switch_at:
+                self._done, self._start, self._switch_at = self._done + 1, obs.t, None
+                k = min(self._done, len(self.names) - 1)
+        spr = float(np.clip((obs.t - self._start) / self.duration[k], 0.0, 1.0))
+        return HighState(k, spr)
+
+
 class HierarchicalPolicy(EvalPolicy):
     """A trained high level (or none, for Bi-ACT) over a trained low level.
 
@@ -307,7 +366,7 @@ class HierarchicalPolicy(EvalPolicy):
         self.cameras = list(cameras or low_runner.spec.cameras)
         if (v.instruction or v.spr) and stepper is None:
             raise ValueError(f"eval {name}: the low level needs a command / SPR but there is no high level")
-        if v.spr and not stepper.model.use_spr:
+        if v.spr and not isinstance(stepper, OracleHighLevel) and not stepper.model.use_spr:
             raise ValueError(f"eval {name}: the low level needs the SPR, the high level predicts none")
         self._instr: list[np.ndarray] = []
         if v.instruction:
@@ -319,13 +378,18 @@ class HierarchicalPolicy(EvalPolicy):
 
     def reset(self, configuration: str, seed: int) -> None:
         self.low.reset()
-        if self.stepper is not None:
+        if isinstance(self.stepper, OracleHighLevel):
+            self.stepper.reset(configuration, seed)
+        elif self.stepper is not None:
             self.stepper.reset()
         self._state = None
 
     def high_tick(self, obs: Observation) -> HighState | None:
         if self.stepper is None:
             return None
+        if isinstance(self.stepper, OracleHighLevel):
+            self._state = self.stepper.tick(obs)
+            return self._state
         emb = self.encoder.embed_jpegs(obs.frames.jpegs())  # (cameras, D), cameras in task order
         out = self.stepper.step(obs.frame_index, emb)
         self._state = HighState(
@@ -365,9 +429,15 @@ def load_trained(cfg: Mapping[str, Any], variant: str) -> HierarchicalPolicy:
         raise ValueError(
             f"{low_policy_path(cfg, spec.low)}: trained on cameras {low.spec.cameras}, task has {task['cameras']}"
         )
-    runner = LowLevelRunner(low, device=ev["device"])
+    runner = LowLevelRunner(low, ev["execute_horizon"], ev["temporal_ensemble"], ev["ensemble_k"], device=ev["device"])
     stepper = encoder = emb = None
-    if spec.high is not None:
+    if spec.high == ORACLE_HIGH:
+        from bihil.train.low_level import instruction_embeddings
+
+        stepper = OracleHighLevel(cfg)
+        if low.variant.instruction:
+            emb = instruction_embeddings(cfg, DatasetLayout.from_config(cfg))
+    elif spec.high is not None:
         from bihil.embed.stage import image_encoder
         from bihil.train.high_level import image_encoder_id
         from bihil.train.low_level import instruction_embeddings

@@ -21,7 +21,7 @@ from typing import Any
 
 from bihil.atomic import atomic_write_text
 from bihil.eval.closed_loop import TrialSpec, run_rollout, trial_plan
-from bihil.eval.policies import VARIANTS, EvalPolicy, get_variant, make_policy
+from bihil.eval.policies import ORACLE_HIGH, VARIANTS, EvalPolicy, get_variant, make_policy
 from bihil.eval.report import ALL, ResultTable, outcomes_csv, read_outcomes_csv, result_table
 from bihil.paths import resolve
 
@@ -62,7 +62,7 @@ def missing_models(cfg: Mapping[str, Any], variants: Sequence[str]) -> list[str]
         low = low_policy_path(cfg, spec.low)
         if not low.exists():
             missing.append(f"{v}: {low}")
-        if spec.high is not None:
+        if spec.high is not None and spec.high != ORACLE_HIGH:
             ckpts = checkpoint_dir(high_run_dir(cfg, spec.high))
             if not any((ckpts / n).exists() for n in (cfg["eval"]["high_checkpoint"], LAST)):
                 missing.append(f"{v}: {ckpts}/{cfg['eval']['high_checkpoint']} (or {LAST})")

@@ -433,7 +433,7 @@ class LowLevelRunner:
         if v.instruction:
             if instruction is None:
                 raise ValueError(f"low-level runner: variant {self.policy.cfg.variant} needs the instruction embedding")
-            instr = torch.as_tensor(np.asarray(instruction, np.float32)).reshape(1, -1)
+            instr = torch.from_numpy(np.array(instruction, np.float32)).reshape(1, -1)  # a copy: may be read-only
         level = torch.zeros(1, dtype=torch.long)
         if v.spr:
             if spr is None:

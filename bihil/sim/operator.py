@@ -18,6 +18,8 @@ from bihil.sim.arm import ArmSpec
 from bihil.sim.kinematics import forward_kinematics, inverse_kinematics
 from bihil.sim.task import GRIP_CLOSE, SubtaskPlan, Waypoint
 
+WOBBLE_DRIVEN_FRACTION = 0.6  # of a free move's duration; the rest and the settle let the offset fade
+
 
 def _to_cyl(pose: np.ndarray) -> np.ndarray:
     x, y, z, p = pose
@@ -67,6 +69,11 @@ class ScriptedOperator:
         self.pause_range = tuple(op_cfg["pause_s"])
         self.rng = rng
         self.grip_open = arm.ranges[4][1] * 0.85
+        self.wobble_rad = float(op_cfg.get("wobble_rad", 0.0))
+        self.wobble_tau = float(op_cfg.get("wobble_tau_s", 0.3))
+        if self.wobble_rad < 0 or self.wobble_tau <= 0:
+            raise ValueError(f"sim.operator: wobble_rad {self.wobble_rad} must be >= 0 and wobble_tau_s > 0")
+        self.wobble = np.zeros(4)  # the hand's current offset from the plan [rad]
         # Where the hand "means" to be: the plan's last target, starting from the leader's pose.
         self._pose = forward_kinematics(arm, theta0[:4])
         self._sub = 0
@@ -78,6 +85,7 @@ class ScriptedOperator:
         self._dq_path = np.zeros_like(self._q_path)
         self._grip = "open"
         self._contact = False
+        self._moving = False
         self.spans: list[SubtaskSpan] = []
         self._span_start = 0.0
         self.done = False
@@ -106,6 +114,7 @@ class ScriptedOperator:
         self._pose = np.asarray(wp.pose, dtype=float)
         self._grip = wp.grip
         self._contact = wp.contact
+        self._moving = bool(np.max(np.abs(self._q_path[-1] - self._q_path[0])) > 1e-3)  # not a grip-only step
         self._phase = "move"
         self._t_phase = t
         self._phase_end = t + wp.duration
@@ -160,6 +169,8 @@ class ScriptedOperator:
             q_ref, dq_ref = self._q_path[i], self._dq_path[i]
         else:
             q_ref, dq_ref = self._q_path[-1], 0.0
+        if self.wobble_rad > 0:
+            q_ref = q_ref + self._step_wobble(t)
         tau = np.empty(5)
         tau[:4] = self.k[:4] * (q_ref - theta[:4]) + self.d[:4] * (dq_ref - w[:4])
         if self._grip == GRIP_CLOSE:
@@ -167,6 +178,18 @@ class ScriptedOperator:
         else:
             tau[4] = self.k[4] * (self.grip_open - theta[4]) - self.d[4] * w[4]
         return tau
+
+    def _step_wobble(self, t: float) -> np.ndarray:
+        """Advance the Ornstein-Uhlenbeck offset by one step: driven during the first part of a free move with
+        the gripper open (the hand homes in on the waypoint at the end, as a person does, and carries a ball
+        steadily), decaying otherwise."""
+        a = self.dt / self.wobble_tau
+        self.wobble *= 1.0 - a
+        early = t - self._t_phase < WOBBLE_DRIVEN_FRACTION * (self._phase_end - self._t_phase)
+        free = self._phase == "move" and self._moving and not self._contact and self._grip != GRIP_CLOSE
+        if free and early:
+            self.wobble += self.wobble_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(4)
+        return self.wobble
 
     def pose_home(self) -> np.ndarray:
         return self._pose.copy()
