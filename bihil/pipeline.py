@@ -28,6 +28,7 @@ from bihil.config.pipeline import STAGE_NAMES
 from bihil.data.layout import DatasetLayout
 from bihil.paths import PROJECT_ROOT, resolve
 
+TRAINING_STAGE_NAMES = ("train_high", "train_low")  # stages that train one variant each, independent of each other
 RECORD_FORMAT = 1  # bump when the stage record's layout changes (old records then count as absent)
 RUN_DIR_MARKER = ".pipeline_fingerprint"  # in a training run dir: the fingerprint it was trained for
 
@@ -461,7 +462,7 @@ def prepare_run_dir(cfg: Mapping[str, Any], stage: Stage, fp: Fingerprint) -> st
     """Before a training stage runs: a run dir trained for another fingerprint is removed (training would
     otherwise resume it with the old config); one for this fingerprint is kept, so a retried stage resumes
     from its last checkpoint. Returns what was done, for the log (None: nothing)."""
-    if stage.name not in ("train_high", "train_low"):
+    if stage.name not in TRAINING_STAGE_NAMES:
         return None
     (run_dir,) = stage.spec.outputs(cfg, stage.variant)
     marker = run_dir / RUN_DIR_MARKER

@@ -111,73 +111,169 @@ def run_stages(cfg: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
         atomic_write_text(summary_path, json.dumps(doc, indent=1, default=str))
         return doc
 
-    with tracking.start_run(cfg, "pipeline", tags=_pipeline_tags(cfg, overrides)) as parent:
-        mlflow.log_param("overrides", json.dumps(overrides))
-        for stage in stages:
-            if not switches[stage.name]:
-                log.info("stage %s: SKIPPED, switched off (pipeline.stages.%s=false)", stage.id, stage.name)
-                outcomes.append(pl.StageOutcome(stage.id, "disabled", reason=f"pipeline.stages.{stage.name}=false"))
-                continue
+    def stage_tags(stage, chk, parent_id: str) -> dict[str, str]:
+        tags = {
+            "pipeline.stage": stage.name,
+            "pipeline.stage_id": stage.id,
+            "pipeline.cached": str(chk.cached).lower(),
+            "pipeline.fingerprint": chk.fingerprint.value[:16],
+            "pipeline.parent_run_id": parent_id,
+            "task": cfg["task"]["name"],
+            "profile": cfg["profile"],
+        }
+        if stage.variant:
+            tags.update({"variant": stage.variant, "level": stage.name.removeprefix("train_")})
+        return tags
+
+    def new_outcome(stage, chk) -> pl.StageOutcome:
+        return pl.StageOutcome(
+            stage.id, "cached" if chk.cached else "ran", reason=chk.reason,
+            fingerprint=chk.fingerprint.value, record=str(pl.record_path(cfg, stage)),
+        )  # fmt: skip
+
+    def skip_cached(stage, chk, outcome: pl.StageOutcome, t0: float) -> None:
+        rec = chk.record or {}
+        outcome.report, outcome.wall_s = rec.get("report"), time.perf_counter() - t0
+        outcome.extra = {"original_wall_s": rec.get("wall_s"), "finished_at": rec.get("finished_at")}
+        log.info("stage %s: cached (unchanged; ran %.1f s on %s)", stage.id, rec.get("wall_s", 0.0),
+                 rec.get("finished_at", "?"))  # fmt: skip
+        mlflow.log_metrics({"wall_s": outcome.wall_s, "original_wall_s": float(rec.get("wall_s", 0.0))})
+
+    def finish(stage, chk, outcome: pl.StageOutcome, report: Any, wall_s: float, run_id: str) -> None:
+        outcome.wall_s, outcome.report = wall_s, report
+        pl.write_record(
+            cfg, stage, chk.fingerprint, report, wall_s, extra={"mlflow_run_id": run_id}, hashes=hashes
+        )  # fmt: skip
+        log.info("stage %s: done in %.1f s", stage.id, wall_s)
+
+    def fail(stage, outcome: pl.StageOutcome, err: BaseException, t0: float) -> None:
+        outcome.status, outcome.wall_s = "failed", time.perf_counter() - t0
+        outcome.reason = f"{type(err).__name__}: {err}"
+        log.error("stage %s FAILED after %.1f s: %s (re-run the pipeline to retry it; the stages "
+                  "before it stay cached)", stage.id, outcome.wall_s, err)  # fmt: skip
+
+    def run_one(stage, parent_id: str) -> None:
+        t0 = time.perf_counter()
+        chk = pl.check(cfg, stage, force, hashes)
+        outcome = new_outcome(stage, chk)
+        with tracking.start_run(
+            cfg, f"stage {stage.id}", tags=stage_tags(stage, chk, parent_id), log_config=False
+        ) as srun:
+            outcome.mlflow_run_id = srun.info.run_id
+            if chk.cached:
+                skip_cached(stage, chk, outcome, t0)
+                outcomes.append(outcome)
+                return
+            log.info("stage %s: running (%s)", stage.id, chk.reason)
+            note = pl.prepare_run_dir(cfg, stage, chk.fingerprint)
+            if note:
+                log.info("stage %s: %s", stage.id, note)
+            run = _stage_callable(stage)
+            stage_cfg = pl.variant_config(cfg, stage)
+            for attempt in range(retries + 1):
+                try:
+                    report = run(stage_cfg)
+                    _check_report(stage, report)
+                    break
+                except Exception as err:
+                    if attempt < retries:
+                        log.warning("stage %s: attempt %d failed (%s); retrying", stage.id, attempt + 1, err)
+                        continue
+                    fail(stage, outcome, err, t0)
+                    outcomes.append(outcome)
+                    write_summary("failed")
+                    raise
+            finish(stage, chk, outcome, report, time.perf_counter() - t0, srun.info.run_id)
+            mlflow.log_metric("wall_s", outcome.wall_s)
+            mlflow.log_dict(json.loads(json.dumps(report, default=str)), f"{stage.id}.report.json")
+            outcomes.append(outcome)
+
+    def run_training_group(group, parent_id: str) -> None:
+        """Training stages side by side in `pipeline.train_workers` processes (bihil/stage_workers.py)."""
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        from multiprocessing import get_context
+
+        from bihil.stage_workers import run_training_stage, threads_per_worker
+
+        threads = threads_per_worker(cfg, workers)
+        todo, done = [], {}
+        for stage in group:
             t0 = time.perf_counter()
             chk = pl.check(cfg, stage, force, hashes)
-            tags = {
-                "pipeline.stage": stage.name,
-                "pipeline.stage_id": stage.id,
-                "pipeline.cached": str(chk.cached).lower(),
-                "pipeline.fingerprint": chk.fingerprint.value[:16],
-                "pipeline.parent_run_id": parent.info.run_id,
-                "task": cfg["task"]["name"],
-                "profile": cfg["profile"],
-            }
-            if stage.variant:
-                tags.update({"variant": stage.variant, "level": stage.name.removeprefix("train_")})
-            outcome = pl.StageOutcome(
-                stage.id, "cached" if chk.cached else "ran", reason=chk.reason,
-                fingerprint=chk.fingerprint.value, record=str(pl.record_path(cfg, stage)),
-            )  # fmt: skip
-            with tracking.start_run(cfg, f"stage {stage.id}", tags=tags, log_config=False) as srun:
-                outcome.mlflow_run_id = srun.info.run_id
-                if chk.cached:
-                    rec = chk.record or {}
-                    outcome.report, outcome.wall_s = rec.get("report"), time.perf_counter() - t0
-                    outcome.extra = {"original_wall_s": rec.get("wall_s"), "finished_at": rec.get("finished_at")}
-                    log.info("stage %s: cached (unchanged; ran %.1f s on %s)", stage.id, rec.get("wall_s", 0.0),
-                             rec.get("finished_at", "?"))  # fmt: skip
-                    mlflow.log_metrics({"wall_s": outcome.wall_s, "original_wall_s": float(rec.get("wall_s", 0.0))})
-                    outcomes.append(outcome)
-                    continue
-                log.info("stage %s: running (%s)", stage.id, chk.reason)
-                note = pl.prepare_run_dir(cfg, stage, chk.fingerprint)
-                if note:
-                    log.info("stage %s: %s", stage.id, note)
-                run = _stage_callable(stage)
-                stage_cfg = pl.variant_config(cfg, stage)
-                for attempt in range(retries + 1):
+            outcome = new_outcome(stage, chk)
+            done[stage.id] = outcome
+            if chk.cached:
+                with tracking.start_run(cfg, f"stage {stage.id}", tags=stage_tags(stage, chk, parent_id),
+                                        log_config=False) as srun:  # fmt: skip
+                    outcome.mlflow_run_id = srun.info.run_id
+                    skip_cached(stage, chk, outcome, t0)
+                continue
+            note = pl.prepare_run_dir(cfg, stage, chk.fingerprint)
+            stage_cfg = pl.variant_config(cfg, stage)
+            stage_cfg["train"] = {**stage_cfg["train"], "num_threads": threads}
+            todo.append((stage, chk, stage_cfg, stage_tags(stage, chk, parent_id), note))
+        if todo:
+            log.info("training %d stage(s) in %d worker processes, %d torch thread(s) each: %s", len(todo),
+                     min(workers, len(todo)), threads, ", ".join(t[0].id for t in todo))  # fmt: skip
+        errors: list[BaseException] = []
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            running = {}
+
+            def submit(item, attempt: int) -> None:
+                stage, chk, stage_cfg, tags, note = item
+                log.info("stage %s: running (%s)%s", stage.id, chk.reason, f"; {note}" if note else "")
+                fut = pool.submit(run_training_stage, stage.name, stage.variant, stage_cfg, parent_id,
+                                  f"stage {stage.id}", tags)  # fmt: skip
+                running[fut] = (item, attempt, time.perf_counter())
+
+            for item in todo:
+                submit(item, 0)
+            while running:
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    item, attempt, t0 = running.pop(fut)
+                    stage, chk = item[0], item[1]
+                    outcome = done[stage.id]
                     try:
-                        report = run(stage_cfg)
-                        _check_report(stage, report)
-                        break
+                        res = fut.result()
                     except Exception as err:
                         if attempt < retries:
                             log.warning("stage %s: attempt %d failed (%s); retrying", stage.id, attempt + 1, err)
+                            submit(item, attempt + 1)
                             continue
-                        outcome.status, outcome.wall_s = "failed", time.perf_counter() - t0
-                        outcome.reason = f"{type(err).__name__}: {err}"
-                        outcomes.append(outcome)
-                        write_summary("failed")
-                        log.error("stage %s FAILED after %.1f s: %s (re-run the pipeline to retry it; the stages "
-                                  "before it stay cached)", stage.id, outcome.wall_s, err)  # fmt: skip
-                        raise
-                outcome.wall_s = time.perf_counter() - t0
-                outcome.report = report
-                pl.write_record(
-                    cfg, stage, chk.fingerprint, report, outcome.wall_s,
-                    extra={"mlflow_run_id": srun.info.run_id}, hashes=hashes,
-                )  # fmt: skip
-                mlflow.log_metric("wall_s", outcome.wall_s)
-                mlflow.log_dict(json.loads(json.dumps(report, default=str)), f"{stage.id}.report.json")
-                log.info("stage %s: done in %.1f s", stage.id, outcome.wall_s)
-                outcomes.append(outcome)
+                        fail(stage, outcome, err, t0)
+                        errors.append(err)
+                        continue
+                    outcome.mlflow_run_id = res["mlflow_run_id"]
+                    finish(stage, chk, outcome, res["report"], time.perf_counter() - t0, res["mlflow_run_id"])
+        outcomes.extend(done[s.id] for s in group)  # in pipeline order, whichever finished first
+        if errors:
+            write_summary("failed")
+            raise errors[0]
+
+    workers = int(cfg["pipeline"]["train_workers"])
+    with tracking.start_run(cfg, "pipeline", tags=_pipeline_tags(cfg, overrides)) as parent:
+        mlflow.log_param("overrides", json.dumps(overrides))
+        i = 0
+        while i < len(stages):
+            stage = stages[i]
+            if not switches[stage.name]:
+                log.info("stage %s: SKIPPED, switched off (pipeline.stages.%s=false)", stage.id, stage.name)
+                outcomes.append(pl.StageOutcome(stage.id, "disabled", reason=f"pipeline.stages.{stage.name}=false"))
+                i += 1
+                continue
+            group = []
+            while workers > 1 and i + len(group) < len(stages):
+                nxt = stages[i + len(group)]
+                if nxt.name not in pl.TRAINING_STAGE_NAMES or not switches[nxt.name]:
+                    break
+                group.append(nxt)
+            if len(group) > 1:
+                run_training_group(group, parent.info.run_id)
+                i += len(group)
+                continue
+            run_one(stage, parent.info.run_id)
+            i += 1
         doc = write_summary("completed")
         mlflow.log_metrics({"wall_s": doc["wall_s"], "stages_ran": sum(o.status == "ran" for o in outcomes)})
         for o in outcomes:

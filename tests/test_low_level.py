@@ -25,6 +25,7 @@ from bihil.policy.low_level import (
     LowLevelPolicy,
     LowLevelRunner,
     PolicySpec,
+    cvae_loss,
     kl_divergence,
     load_policy,
     masked_l1,
@@ -343,6 +344,27 @@ def test_state_noise_only_in_training(make_cfg):
     assert not torch.allclose(noisy(*args).actions, noisy(*args).actions)
     noisy.eval(), clean.eval()
     assert torch.equal(noisy(*args).actions, clean(*args).actions)  # the robot sees the true state
+
+
+def test_state_skip_starts_at_zero_and_passes_the_state_through_per_chunk_step(make_cfg):
+    low = dict(make_cfg()["low"], variant="bi_act", dropout=0.0, backbone_stochastic_depth=0.0)
+    spec = _spec("bi_act")
+    batch = _batch(spec)
+    torch.manual_seed(0)
+    plain = LowLevelPolicy(low, spec).eval()
+    skip = LowLevelPolicy(dict(low, state_skip=True), spec).eval()
+    skip.load_state_dict(plain.state_dict(), strict=False)
+    assert skip.state_skip.shape == (10, spec.action_dim, spec.state_dim)
+    args = (batch["images"], batch["state"])
+    assert torch.equal(skip(*args).actions, plain(*args).actions)  # zero at init: the plain model
+    with torch.no_grad():  # the identity at step 0 only: that step gains the normalised state exactly
+        skip.state_skip[0] = torch.eye(spec.state_dim)
+    delta = skip(*args).actions - plain(*args).actions
+    state_n = (batch["state"] - skip.state_mean) / skip.state_std
+    assert torch.allclose(delta[:, 0], state_n, atol=1e-6) and torch.equal(delta[:, 1:], torch.zeros_like(delta[:, 1:]))
+    out = skip(**batch)
+    cvae_loss(out, batch["is_pad"], 1.0)[0].backward()
+    assert skip.state_skip.grad.abs().sum() > 0  # it learns
 
 
 def test_missing_frames_name_the_file(make_cfg, synthetic):

@@ -251,6 +251,36 @@ def test_switched_off_stage_is_skipped_with_a_reason(first_run):
     assert ev["status"] == "disabled" and ev["reason"] == "pipeline.stages.evaluate=false"
 
 
+@pytest.mark.slow
+def test_training_stages_run_side_by_side_in_worker_processes(first_run):
+    """pipeline.train_workers=2: the two training stages (their config changed) train in two processes at
+    once, with their records, outcomes in pipeline order and MLflow runs nested as in the serial path."""
+    import mlflow
+
+    overrides = [*first_run["overrides"], "pipeline.train_workers=2", "train.keep_checkpoints=1"]
+    doc = _flow_module("pipeline").bihil(overrides)
+    status = _status(doc)
+    assert list(status)[5:7] == ["train_high.bihil", "train_low.bihil"]
+    assert status["train_high.bihil"] == status["train_low.bihil"] == status["evaluate"] == "ran"
+    stages = {s["id"]: s for s in doc["stages"]}
+    for sid in ("train_high.bihil", "train_low.bihil"):
+        rec = json.loads(Path(stages[sid]["record"]).read_text())
+        assert rec["fingerprint"] == stages[sid]["fingerprint"] and stages[sid]["report"]["steps"] > 0
+    mlflow.set_tracking_uri(f"sqlite:///{first_run['tmp'] / 'mlflow.db'}")
+    exp = mlflow.get_experiment_by_name("bihil-balls")
+    runs = mlflow.search_runs([exp.experiment_id], output_format="list")
+    by_id = {r.info.run_id: r for r in runs}
+    stage_run = by_id[stages["train_low.bihil"]["mlflow_run_id"]]
+    parent = by_id[stage_run.data.tags["mlflow.parentRunId"]]
+    assert parent.data.tags.get("pipeline") == "true" and stage_run.data.tags["variant"] == "bihil"
+    trained = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == stage_run.info.run_id]
+    assert [r.info.run_name for r in trained] == ["low-bihil"]
+    assert stage_run.data.metrics["wall_s"] > 0
+    # The same again: cached in the parallel path too.
+    again = _flow_module("pipeline").bihil(overrides)
+    assert set(_status(again).values()) == {"cached"}
+
+
 def test_deployment_is_bihil_full_pipeline_with_an_overrides_parameter(prefect_harness):
     mod = _flow_module("pipeline")
     dep = mod.bihil.to_deployment(name=mod.DEPLOYMENT_NAME)

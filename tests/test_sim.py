@@ -197,10 +197,13 @@ def test_episode_seeds_are_distinct_and_reproducible():
 # --- whole demonstrations ------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def demo():
-    """One teleoperated demonstration with ground-truth diagnostics (no cameras: physics only)."""
+    """One teleoperated demonstration with ground-truth diagnostics (no cameras: physics only). The
+    controller's properties are measured with the steady hand: the wobble (sim.operator.wobble_rad) adds
+    hand transients at contact onsets (with 0.03 rad, |tau_l + tau_f| measured 0.30 of each side's mean
+    instead of 0.17). The recordings' own success with it is tested below."""
     from bihil.config import compose_config, to_dict
 
-    cfg = to_dict(compose_config(["profile=test"]))
+    cfg = to_dict(compose_config(["profile=test", "sim.operator.wobble_rad=0"]))
     return run_episode(cfg, "t", "left", episode_seed(0, 0), render=False, diagnostics=True)
 
 
@@ -258,8 +261,8 @@ def test_rfob_follows_the_true_external_torque(demo):
         assert np.corrcoef(e[:, j], t[:, j])[0, 1] > 0.95
 
 
-@pytest.mark.parametrize("configuration", ["right"])
-def test_a_right_configuration_demo_succeeds_too(make_cfg, configuration):
+@pytest.mark.parametrize("configuration", ["left", "right"])
+def test_a_demo_with_the_default_wobbling_hand_succeeds(make_cfg, configuration):
     r = run_episode(make_cfg(), "t", configuration, episode_seed(0, 1), render=False)
     assert r.success and len(r.completed) == 12
 

@@ -42,6 +42,10 @@ class LowLevelConfig:
     # held-out angle error 2.5x, but in closed loop they integrate and the arm ended 0.2-0.3 rad off the
     # demonstrated pose; absolute angles with a 1 s chunk stayed closer. Off by default.
     relative_position: bool = False
+    # A learned linear path from the (normalised) follower state to every step of the chunk, beside the
+    # transformer (zero at init): the model can pass its state through to the near steps exactly, the
+    # transformer then learns the rest. relative_position fixes that path to the identity on the angles.
+    state_skip: bool = False
     # Transformer CVAE (ACT-style).
     hidden_dim: int = 512
     n_heads: int = 8

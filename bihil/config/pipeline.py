@@ -44,6 +44,9 @@ class PipelineConfig:
     cache: bool = True  # skip a stage whose fingerprint (config it reads + inputs + code) is unchanged
     force: list[str] = field(default_factory=list)  # stages to rerun anyway, e.g. [embed, train_low]
     stage_retries: int = 0  # extra tries of a failing stage within one pipeline run
+    # Training stages (every high- and low-level variant) run this many at a time, each in a process of its
+    # own with train.num_threads threads (0: the cores shared out). 1: one after the other, in this process.
+    train_workers: int = 1
     # Stage records (fingerprint, output digest, report) live beside each stage's outputs in this folder.
     record_dir: str = ".stages"
     server: ServerConfig = field(default_factory=ServerConfig)

@@ -185,6 +185,7 @@ class LowLevelPolicy(nn.Module):
         self.decoder = nn.TransformerDecoder(dec_layer, cfg.dec_layers, norm=nn.LayerNorm(d))
         self.query_embed = nn.Parameter(torch.randn(1, cfg.chunk_size, d) * EMBED_INIT_STD)
         self.action_head = nn.Linear(d, a_dim)
+        self.state_skip = nn.Parameter(torch.zeros(cfg.chunk_size, a_dim, s_dim)) if cfg.state_skip else None
 
         # CVAE (style) encoder over [CLS, state, target chunk].
         self.cls_token = nn.Parameter(torch.zeros(1, 1, d))
@@ -295,7 +296,10 @@ class LowLevelPolicy(nn.Module):
         tokens = torch.cat([torch.stack(cond, dim=1), self.image_tokens(images, instr if self.cfg.film else None)], 1)
         memory = self.encoder(tokens + self.pos_embed)
         hs = self.decoder(self.query_embed.expand(b, -1, -1), memory)
-        return LowLevelOutput(self.action_head(hs), mu, logvar, target)
+        actions = self.action_head(hs)
+        if self.state_skip is not None:
+            actions = actions + torch.einsum("tas,bs->bta", self.state_skip, state_n)
+        return LowLevelOutput(actions, mu, logvar, target)
 
     @torch.no_grad()
     def predict(

@@ -49,7 +49,10 @@ class BallsScene:
     side_ball_x: float = 0.14  # the two swappable balls at (x, +-y)
     side_ball_y: float = 0.15
     red_ball_xy: tuple[float, float] = (0.0, 0.2)
-    top_camera_height: float = 0.62
+    # Low enough that the workspace (drawer fronts to the arm's base, the balls at +-0.2 m) fills the frame:
+    # at 0.62 m a ball was ~2 px across in the low level's 48x64 input and the white one barely showed.
+    top_camera_height: float = 0.42
+    table_rgba: str = "0.36 0.38 0.42 1"  # a dark mat: the white ball stands out from it
     # Operator geometry.
     hover_z: float = 0.08  # TCP height above a ball before descending
     lift_z: float = 0.09
@@ -180,7 +183,7 @@ def build_scene(
   </default>
   <worldbody>
     <light pos="0.1 0 1.2" dir="0 0 -1" diffuse="0.4 0.4 0.4" castshadow="false"/>
-    <geom name="table" type="box" size="0.45 0.45 0.01" pos="0.1 0 -0.01" rgba="0.82 0.82 0.78 1"
+    <geom name="table" type="box" size="0.45 0.45 0.01" pos="0.1 0 -0.01" rgba="{s.table_rgba}"
           contype="{BIT_BALL}" conaffinity="{BIT_BALL | BIT_ARM}"/>
     <camera name="top" pos="{top_cam_x} 0 {s.top_camera_height}" xyaxes="0 -1 0 1 0 0" fovy="55"/>
     {_cabinet_xml(s)}

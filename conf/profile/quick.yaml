@@ -42,3 +42,7 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   schedule: {steps: 2000, batch_size: 32, log_interval: 20, val_interval: 250, checkpoint_interval: 250, grad_clip_norm: 10.0, val_metric: val/l1_prior, warmup_steps: 100, lr_decay: cosine}
 eval:  # closed loop: 10 trials per configuration (20 for balls: the issue's 80% target is out of 20)
   trials_per_configuration: 10
+pipeline:
+  # Two training stages at a time, one torch thread each: on 2 cores two small trainings side by side made
+  # ~1.4x the steps of one with both threads (docs/results.md).
+  train_workers: 2
