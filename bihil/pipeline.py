@@ -180,13 +180,13 @@ assert tuple(SPECS) == STAGE_NAMES, "bihil/config/pipeline.py STAGE_NAMES and SP
 def training_variants(cfg: Mapping[str, Any]) -> tuple[list[str], list[str]]:
     """(high-level, low-level) variants the systems in `eval.variants` need, in first-use order: the
     config's one list of what to compare decides what to train (bihil.eval.policies.VARIANTS)."""
-    from bihil.eval.policies import get_variant
+    from bihil.eval.policies import ORACLE_HIGH, get_variant
 
     high: list[str] = []
     low: list[str] = []
     for name in cfg["eval"]["variants"]:
         spec = get_variant(name)
-        if spec.high and spec.high not in high:
+        if spec.high and spec.high != ORACLE_HIGH and spec.high not in high:  # the oracle is not trained
             high.append(spec.high)
         if spec.low and spec.low not in low:
             low.append(spec.low)

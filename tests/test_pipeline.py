@@ -88,6 +88,11 @@ def test_fingerprints_follow_the_config_sections_each_stage_reads(make_cfg):
 def test_variants_to_train_come_from_the_systems_to_evaluate(make_cfg):
     cfg = make_cfg("eval.variants=[bi_act,wo_spr,wo_kf,oracle]")
     assert pl.training_variants(cfg) == (["wo_spr", "wo_kf"], ["bi_act", "command_only", "bihil"])
+    # The oracle high level reads the simulator: only its low level is trained.
+    assert pl.training_variants(make_cfg("eval.variants=[oracle_high_command,wo_kf]")) == (
+        ["wo_kf"],
+        ["command_only", "bihil"],
+    )
     ids = [s.id for s in pl.plan(cfg)]
     assert ids[5:10] == ["train_high.wo_spr", "train_high.wo_kf", "train_low.bi_act", "train_low.command_only",
                          "train_low.bihil"]  # fmt: skip
