@@ -221,7 +221,7 @@ def run_stages(cfg: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
 
             def submit(item, attempt: int) -> None:
                 stage, chk, stage_cfg, tags, note = item
-                log.info("stage %s: running (%s)%s", stage.id, chk.reason, f"; {note}" if note else "")
+                log.info("stage %s: queued for a worker (%s)%s", stage.id, chk.reason, f"; {note}" if note else "")
                 fut = pool.submit(run_training_stage, stage.name, stage.variant, stage_cfg, parent_id,
                                   f"stage {stage.id}", tags)  # fmt: skip
                 running[fut] = (item, attempt, time.perf_counter())
@@ -245,7 +245,8 @@ def run_stages(cfg: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
                         errors.append(err)
                         continue
                     outcome.mlflow_run_id = res["mlflow_run_id"]
-                    finish(stage, chk, outcome, res["report"], time.perf_counter() - t0, res["mlflow_run_id"])
+                    # The worker's own wall time: the time queued for a free worker is not the stage's.
+                    finish(stage, chk, outcome, res["report"], res["wall_s"], res["mlflow_run_id"])
         outcomes.extend(done[s.id] for s in group)  # in pipeline order, whichever finished first
         if errors:
             write_summary("failed")
