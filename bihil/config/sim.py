@@ -65,9 +65,9 @@ class OperatorConfig:
     # offset on the joint targets, of this stationary spread [rad] and correlation time, driven during the
     # first 60 % of each free move with the gripper open and fading (same time constant) otherwise. The
     # demonstrations then show the leader drifting off and coming back to the plan: the states a policy
-    # reaches when its own errors add up. Measured on balls (quick, 2000 low-level steps, oracle high level,
-    # 10 trials): the top drawer opened in 8 / 10 trials with 0.03 rad, 3 / 10 without. All 16 of 16
-    # demonstrations succeeded at 0.03 rad; at 0.05 rad 5 of 8 did.
+    # reaches when its own errors add up. Measured on balls, quick profile (docs/results.md): the systems with
+    # the command-only low level opened the top drawer in 20 / 20 trials with it (and the new camera), 10-20 %
+    # before; 43 of 44 seeded demonstrations succeeded at 0.03 rad, 5 of 8 at 0.05 rad.
     wobble_rad: float = 0.03
     wobble_tau_s: float = 0.3
 
