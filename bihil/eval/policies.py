@@ -309,6 +309,7 @@ class OracleHighLevel:
         self._done = 0  # completions seen
         self._start = 0.0  # when the current command began
         self._switch_at: float | None = None  # when the command moves on (a check passed)
+        self.use_spr = True
 
     def reset(self, configuration: str, seed: int) -> None:
         from bihil.sim.episode import run_episode
@@ -340,12 +341,29 @@ class OracleHighLevel:
         return HighState(k, spr)
 
 
-class HierarchicalPolicy(EvalPolicy):
-    """A trained high level (or none, for Bi-ACT) over a trained low level.
+class TrainedHighLevel:
+    """A trained high level at evaluation: embed the current frame of every camera, step the
+    `HighLevelStepper` (keyframe memory inside). Same interface as `OracleHighLevel`."""
 
-    High tick: embed the current frame of every camera, step the `HighLevelStepper` (keyframe memory
-    inside), keep its command (as the instruction's embedding) and SPR until the next tick. Low tick: the
-    `LowLevelRunner` (chunking) on the live images, the follower state and the held command / SPR."""
+    def __init__(self, stepper, image_encoder):
+        self.stepper, self.encoder = stepper, image_encoder
+        self.use_spr = bool(stepper.model.use_spr)
+
+    def reset(self, configuration: str, seed: int) -> None:
+        self.stepper.reset()
+
+    def tick(self, obs: Observation) -> HighState:
+        emb = self.encoder.embed_jpegs(obs.frames.jpegs())  # (cameras, D), cameras in task order
+        out = self.stepper.step(obs.frame_index, emb)
+        return HighState(out.subtask_index, out.spr, out.keyframe_probs, list(out.window_frames), list(out.memory_out))
+
+
+class HierarchicalPolicy(EvalPolicy):
+    """A high level (trained, the oracle, or none for Bi-ACT) over a trained low level.
+
+    High tick: the high level's command (as the instruction's embedding) and SPR, kept until the next tick.
+    Low tick: the `LowLevelRunner` (chunking) on the live images, the follower state and the held command /
+    SPR. `stepper`: a `HighLevelStepper` (embedded with `image_encoder`) or an `OracleHighLevel`."""
 
     needs_images = True
 
@@ -360,13 +378,16 @@ class HierarchicalPolicy(EvalPolicy):
         cameras: list[str] | None = None,
     ):
         self.name = name
-        self.low, self.stepper, self.encoder = low_runner, stepper, image_encoder
+        self.low, self.stepper = low_runner, stepper
+        self.high = None
+        if stepper is not None:
+            self.high = stepper if isinstance(stepper, OracleHighLevel) else TrainedHighLevel(stepper, image_encoder)
         v = low_runner.policy.variant
         self.force = bool(v.force)
         self.cameras = list(cameras or low_runner.spec.cameras)
-        if (v.instruction or v.spr) and stepper is None:
+        if (v.instruction or v.spr) and self.high is None:
             raise ValueError(f"eval {name}: the low level needs a command / SPR but there is no high level")
-        if v.spr and not isinstance(stepper, OracleHighLevel) and not stepper.model.use_spr:
+        if v.spr and not self.high.use_spr:
             raise ValueError(f"eval {name}: the low level needs the SPR, the high level predicts none")
         self._instr: list[np.ndarray] = []
         if v.instruction:
@@ -378,29 +399,20 @@ class HierarchicalPolicy(EvalPolicy):
 
     def reset(self, configuration: str, seed: int) -> None:
         self.low.reset()
-        if isinstance(self.stepper, OracleHighLevel):
-            self.stepper.reset(configuration, seed)
-        elif self.stepper is not None:
-            self.stepper.reset()
+        if self.high is not None:
+            self.high.reset(configuration, seed)
         self._state = None
 
     def high_tick(self, obs: Observation) -> HighState | None:
-        if self.stepper is None:
+        if self.high is None:
             return None
-        if isinstance(self.stepper, OracleHighLevel):
-            self._state = self.stepper.tick(obs)
-            return self._state
-        emb = self.encoder.embed_jpegs(obs.frames.jpegs())  # (cameras, D), cameras in task order
-        out = self.stepper.step(obs.frame_index, emb)
-        self._state = HighState(
-            out.subtask_index, out.spr, out.keyframe_probs, list(out.window_frames), list(out.memory_out)
-        )
+        self._state = self.high.tick(obs)
         return self._state
 
     def low_tick(self, obs: Observation) -> LeaderCommand:
         v = self.low.policy.variant
         instr = spr = None
-        if self.stepper is not None:
+        if self.high is not None:
             if self._state is None:
                 raise RuntimeError(f"eval {self.name}: low tick before the first high tick")
             instr = self._instr[self._state.subtask_index] if v.instruction else None
@@ -432,15 +444,10 @@ def load_trained(cfg: Mapping[str, Any], variant: str) -> HierarchicalPolicy:
     runner = LowLevelRunner(low, ev["execute_horizon"], ev["temporal_ensemble"], ev["ensemble_k"], device=ev["device"])
     stepper = encoder = emb = None
     if spec.high == ORACLE_HIGH:
-        from bihil.train.low_level import instruction_embeddings
-
         stepper = OracleHighLevel(cfg)
-        if low.variant.instruction:
-            emb = instruction_embeddings(cfg, DatasetLayout.from_config(cfg))
     elif spec.high is not None:
         from bihil.embed.stage import image_encoder
         from bihil.train.high_level import image_encoder_id
-        from bihil.train.low_level import instruction_embeddings
 
         model, high = load_high_level(cfg, spec.high)
         stepper = HighLevelStepper(model, high, float(cfg["sim"]["camera"]["rate_hz"]), ev["device"])
@@ -450,8 +457,10 @@ def load_trained(cfg: Mapping[str, Any], variant: str) -> HierarchicalPolicy:
                 f"eval {variant}: the high level was trained on {image_encoder_id(cfg)} embeddings, the embed "
                 f"config builds {encoder.encoder_id}"
             )
-        if low.variant.instruction:
-            emb = instruction_embeddings(cfg, DatasetLayout.from_config(cfg))
+    if low.variant.instruction:
+        from bihil.train.low_level import instruction_embeddings
+
+        emb = instruction_embeddings(cfg, DatasetLayout.from_config(cfg))
     return HierarchicalPolicy(
         variant,
         runner,
