@@ -40,6 +40,16 @@ def main(overrides: list[str]) -> None:
         for _ in range(steps):
             mujoco.mj_step(world.model, world.data)
         bare_wall = time.perf_counter() - t0
+
+        # The cameras alone (render + JPEG, no physics) over the episode's frames, in the end pose: a
+        # floor under the recording's cost that no speed-up of the control loop removes.
+        world = SimWorld(cfg, summary.configuration, summary.seed, render=True)
+        frames = steps // world.camera_every
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            world.cameras.capture(world.data)
+        cam_wall = time.perf_counter() - t0
+        world.close()
     cam = cfg["sim"]["camera"]
     print(
         f"episode: {sim_s:.1f} s simulated, {steps} steps, cameras {cfg['task']['cameras']} "
@@ -53,6 +63,11 @@ def main(overrides: list[str]) -> None:
         f"ratio recording / bare physics: {rec_wall / bare_wall:.2f}; "
         f"no-camera loop / bare physics: {nocam_wall / bare_wall:.2f}; "
         f"cameras+MCAP share of the recording: {(rec_wall - nocam_wall) / rec_wall:.0%}"
+    )
+    print(
+        f"cameras alone (render + JPEG, {frames} frames of {len(cfg['task']['cameras'])} cameras): {cam_wall:7.2f} s "
+        f"wall, {1e3 * cam_wall / frames:.2f} ms a frame; with the bare physics the best real-time factor is "
+        f"{sim_s / (cam_wall + bare_wall):.1f}x"
     )
     print(f"target >= 10x real time: {'met' if sim_s / rec_wall >= 10 else 'NOT met'}")
 

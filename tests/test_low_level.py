@@ -15,6 +15,7 @@ from bihil.policy.efficientnet import (
     BackboneSpec,
     EfficientNet,
     FilmEfficientNet,
+    feature_hw,
     fold_batchnorm,
     load_backbone_weights,
 )
@@ -407,6 +408,17 @@ def test_tiny_training_lowers_loss_and_round_trips(make_cfg, synthetic, tmp_path
     # Resuming a finished run does no more steps and keeps the result.
     again = train_low_level(cfg, "bihil", track=False, embeddings=emb)
     assert again.fit.resumed_from == res.fit.step and not again.fit.history
+
+
+def test_output_stride_16_gives_a_finer_map_from_the_same_parameters():
+    coarse, fine = (EfficientNet(BackboneSpec(0.5, 0.25, output_stride=s)) for s in (32, 16))
+    assert {k: v.shape for k, v in coarse.state_dict().items()} == {k: v.shape for k, v in fine.state_dict().items()}
+    fine.load_state_dict(coarse.state_dict())  # so torchvision's weights load either way
+    x = torch.rand(1, 3, 48, 64)
+    assert coarse.features(x).shape[-2:] == feature_hw(48, 64, BackboneSpec(output_stride=32)) == (2, 2)
+    assert fine.features(x).shape[-2:] == feature_hw(48, 64, BackboneSpec(output_stride=16)) == (3, 4)
+    with pytest.raises(ValueError, match="output_stride 8"):
+        BackboneSpec(output_stride=8)
 
 
 def test_fold_batchnorm_is_exact():

@@ -61,6 +61,7 @@ class LowLevelConfig:
     backbone_width_mult: float = 1.0
     backbone_depth_mult: float = 1.0
     backbone_stochastic_depth: float = 0.2
+    backbone_output_stride: int = 32  # 16: a finer feature map from the same weights (bihil/policy/efficientnet.py)
     backbone_weights: str = ""  # a torchvision efficientnet_b0 state_dict file; empty: random init
     film: bool = True  # FiLM after every MBConv block (only variants with an instruction)
     # Images are resized to this inside the model (0: the camera's size), so training and runtime agree.

@@ -113,12 +113,30 @@ class MBConv(nn.Module):
         return y
 
 
+OUTPUT_STRIDES = (16, 32)
+LAST_DOWNSAMPLING_STAGE = 5  # 112 -> 192 channels, stride 2 (torchvision's features.6)
+
+
 @dataclass(frozen=True)
 class BackboneSpec:
     width_mult: float = 1.0
     depth_mult: float = 1.0
     stochastic_depth: float = 0.2  # torchvision's B0 value, scaled linearly over the blocks
     with_head: bool = True  # the 1x1 conv to 1280 (x width) channels, features.8
+    # 32: torchvision's B0. 16: the last downsampling stage (features.6) keeps its input's size, so a small
+    # image gives a finer feature map (48x64: 3x4 tokens instead of 2x2); every parameter keeps its shape.
+    output_stride: int = 32
+
+    def __post_init__(self) -> None:
+        if self.output_stride not in OUTPUT_STRIDES:
+            raise ValueError(f"backbone output_stride {self.output_stride}: expected one of {OUTPUT_STRIDES}")
+
+    def stage_strides(self) -> list[int]:
+        """Stride of each MBConv stage's first block, B0_STAGES order."""
+        strides = [s for _, _, s, *_ in B0_STAGES]
+        if self.output_stride == 16:
+            strides[LAST_DOWNSAMPLING_STAGE] = 1
+        return strides
 
 
 class EfficientNet(nn.Module):
@@ -129,7 +147,7 @@ class EfficientNet(nn.Module):
         stages = [
             (e, k, s, make_divisible(ci * spec.width_mult), make_divisible(co * spec.width_mult),
              int(math.ceil(n * spec.depth_mult)))
-            for e, k, s, ci, co, n in B0_STAGES
+            for (e, k, _, ci, co, n), s in zip(B0_STAGES, spec.stage_strides(), strict=True)
         ]  # fmt: skip
         total = sum(s[-1] for s in stages)
         layers: list[nn.Module] = [ConvNormAct(3, stages[0][3], 3, stride=2)]
@@ -220,8 +238,8 @@ def load_backbone_weights(backbone: EfficientNet, path: str | Path) -> list[str]
 
 
 def feature_hw(height: int, width: int, spec: BackboneSpec) -> tuple[int, int]:
-    """Spatial size of the feature map: five stride-2 stages, each ceil(x / 2) with 'same'-style padding."""
-    strides = [2] + [s for _, _, s, *_ in B0_STAGES]
+    """Spatial size of the feature map: the stem and the stride-2 stages, each ceil(x / 2) ('same' padding)."""
+    strides = [2, *spec.stage_strides()]
     h, w = height, width
     for s in strides:
         h, w = (h - 1) // s + 1, (w - 1) // s + 1

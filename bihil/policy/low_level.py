@@ -160,7 +160,10 @@ class LowLevelPolicy(nn.Module):
         d, s_dim, a_dim = cfg.hidden_dim, spec.state_dim, spec.action_dim
         self.image_hw = (cfg.image_height or spec.camera_height, cfg.image_width or spec.camera_width)
 
-        bspec = BackboneSpec(cfg.backbone_width_mult, cfg.backbone_depth_mult, cfg.backbone_stochastic_depth)
+        bspec = BackboneSpec(
+            cfg.backbone_width_mult, cfg.backbone_depth_mult, cfg.backbone_stochastic_depth,
+            output_stride=cfg.backbone_output_stride,
+        )  # fmt: skip
         film_dim = spec.instruction_dim if (self.variant.instruction and cfg.film) else 0
         self.backbone = FilmEfficientNet(bspec, film_dim)
         if cfg.backbone_weights:
