@@ -25,13 +25,12 @@ class EvalConfig:
     # What to evaluate (bihil.eval.policies.VARIANTS; the pipeline trains what these need): the paper's
     # models, `oracle` (the scripted operator replayed through the autonomous path: the evaluation's own
     # soundness check, reported beside them), `hold` (holds the start pose: a known failure).
-    # `oracle_high_bihil`: Bi-HIL's low level under a high level that reads the simulator's subtask checks (a
-    # diagnostic: what the low level does when the high level makes no mistake).
+    # Diagnostics, not in the default list (each adds 20 trials to the pipeline's hour): `oracle_high_bihil` /
+    # `oracle_high_command`, a trained low level under a high level that reads the simulator's subtask checks
+    # (what the low level does when the high level makes no mistake).
     variants: list[str] = field(
-        default_factory=lambda: [
-            "bi_act", "bi_act_no_force", "wo_kf_spr", "wo_spr", "wo_kf", "bihil", "oracle_high_bihil", "oracle"
-        ]
-    )  # fmt: skip
+        default_factory=lambda: ["bi_act", "bi_act_no_force", "wo_kf_spr", "wo_spr", "wo_kf", "bihil", "oracle"]
+    )
     trials_per_configuration: int = 10
     configurations: list[str] = field(default_factory=list)  # empty: every configuration of the task
     seed: int = II("seed")

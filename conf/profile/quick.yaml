@@ -33,6 +33,11 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   ff_dim: 256  # with the chunk, the decoder's matmuls are most of a batch-1 query on CPU
   chunk_size: 100  # 1 s at 100 Hz (30 drifted off the demonstrations within a second in closed loop)
   execute_horizon: 20
+  # Every chunk that covers a step votes (ACT's temporal ensembling; at a query every 20 steps, 5 chunks, so
+  # no extra model queries). Without it the arm stalled at the grasp with the gripper open, the commands
+  # alternating between successive chunks. One command-only model, oracle high level, 10 trials: furthest
+  # subtask mean 1.8, two trials reached 6, against mean 1.1 and max 2 without (docs/results.md).
+  temporal_ensemble: true
   # 100x the paper's lr, warmed up and decayed (cosine), no dropout: two thousand steps, not the paper's
   # many epochs. Measured on balls against a constant 2e-4 with dropout 0.1: held-out prior L1 0.151
   # instead of 0.189 at 2000 steps (0.183 already at 800).
