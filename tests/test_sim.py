@@ -11,7 +11,7 @@ import pytest
 
 from bihil.sim import balls
 from bihil.sim.arm import ArmSpec
-from bihil.sim.controller import AutonomousController, BilateralController, Gains, JointObserver
+from bihil.sim.controller import AutonomousController, BilateralController, Gains, JointObserver, saturate
 from bihil.sim.episode import SimWorld, SubtaskTracker, episode_seed, run_episode
 from bihil.sim.kinematics import UnreachableError, forward_kinematics, inverse_kinematics
 from bihil.sim.operator import min_jerk
@@ -319,3 +319,12 @@ def test_operator_without_wobble_draws_nothing_extra(make_cfg):
     expected = np.random.default_rng(11)
     expected.uniform(0.1, 0.1, size=None), expected.uniform(0.1, 0.1, size=None)  # the two pauses, nothing else
     assert op.rng.bit_generator.state == expected.bit_generator.state
+
+
+def test_saturate_is_np_clip_on_finite_torques():
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.0, 3.0, size=(200, 10))
+    hi = rng.uniform(0.5, 2.0, size=10)
+    got = np.stack([saturate(row, -hi, hi) for row in x])
+    assert np.array_equal(got, np.clip(x, -hi, hi))
+    assert (got == hi).any() and (got == -hi).any()  # both limits were hit
