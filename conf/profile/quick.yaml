@@ -38,6 +38,11 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   # alternating between successive chunks. One command-only model, oracle high level, 10 trials: furthest
   # subtask mean 1.8, two trials reached 6, against mean 1.1 and max 2 without (docs/results.md).
   temporal_ensemble: true
+  # Noise on the follower state the model sees in training (normalised units), so it leans on the images.
+  # Command-only low level, oracle high level, ensembling, 10 trials: 3 successes and furthest subtask mean
+  # 5.4, against 0 and 1.8 / 1.9 for two training seeds without; under the trained w/o SPR high level 4/20
+  # successes against 2/20 (docs/results.md, 2026-12-15). One training run with the noise so far.
+  state_noise_std: 0.1
   # 100x the paper's lr, warmed up and decayed (cosine), no dropout: two thousand steps, not the paper's
   # many epochs. Measured on balls against a constant 2e-4 with dropout 0.1: held-out prior L1 0.151
   # instead of 0.189 at 2000 steps (0.183 already at 800).
