@@ -41,8 +41,8 @@ def main(overrides: list[str]) -> None:
             mujoco.mj_step(world.model, world.data)
         bare_wall = time.perf_counter() - t0
 
-        # The cameras alone (render + JPEG, no physics) over the episode's frames, in the end pose: a
-        # floor under the recording's cost that no speed-up of the control loop removes.
+        # The cameras alone (render + JPEG, no physics) over the episode's frames, in a fresh world's start
+        # pose: a floor under the recording's cost that no speed-up of the control loop removes.
         world = SimWorld(cfg, summary.configuration, summary.seed, render=True)
         frames = steps // world.camera_every
         t0 = time.perf_counter()
