@@ -421,6 +421,39 @@ def test_output_stride_16_gives_a_finer_map_from_the_same_parameters():
         BackboneSpec(output_stride=8)
 
 
+def test_space_to_depth_sees_the_full_image_at_the_half_size_cost(tmp_path):
+    plain, folded = (EfficientNet(BackboneSpec(0.5, 0.25, space_to_depth=s)) for s in (1, 2))
+    shapes = {k: v.shape for k, v in plain.state_dict().items()}
+    folded_shapes = {k: v.shape for k, v in folded.state_dict().items()}
+    assert {k for k in shapes if shapes[k] != folded_shapes[k]} == {"features.0.0.weight"}
+    assert folded_shapes["features.0.0.weight"][1] == 12
+    full, half = torch.rand(1, 3, 96, 128), torch.rand(1, 3, 48, 64)
+    assert folded.features(folded.fold(full)).shape == plain.features(half).shape
+    assert feature_hw(96, 128, BackboneSpec(space_to_depth=2)) == feature_hw(48, 64, BackboneSpec()) == (2, 2)
+    # Detail that area-averaging to the half size removes (two pixels of one 2x2 block, one up, one down)
+    # reaches the folded stem.
+    moved = full.clone()
+    moved[..., 40, 60] += 0.5
+    moved[..., 40, 61] -= 0.5
+    pool = torch.nn.functional.avg_pool2d
+    assert torch.allclose(pool(full, 2), pool(moved, 2))
+    stem = folded.features[0].eval()
+    assert (stem(folded.fold(full)) - stem(folded.fold(moved))).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="not a multiple"):
+        folded(torch.rand(1, 3, 95, 128))
+    # torchvision's stem spreads over each 2x2 block: the same as its network on the area-averaged image.
+    src = EfficientNet()
+    for p in src.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    path = tmp_path / "b0.pt"
+    torch.save(src.state_dict(), path)
+    net = EfficientNet(BackboneSpec(space_to_depth=2))
+    load_backbone_weights(net, path)
+    src.eval(), net.eval()
+    want = src.features(pool(full, 2))
+    assert torch.allclose(net(full), want, atol=1e-4)
+
+
 def test_fold_batchnorm_is_exact():
     net = EfficientNet(BackboneSpec(width_mult=0.25, depth_mult=0.25))
     net.train()

@@ -62,6 +62,9 @@ class LowLevelConfig:
     backbone_depth_mult: float = 1.0
     backbone_stochastic_depth: float = 0.2
     backbone_output_stride: int = 32  # 16: a finer feature map from the same weights (bihil/policy/efficientnet.py)
+    # 2: the image (image_height x image_width) folded 2x2 into channels before the stem, so the backbone
+    # runs at the cost of an image half the size but its stem sees every pixel (bihil/policy/efficientnet.py).
+    backbone_space_to_depth: int = 1
     backbone_weights: str = ""  # a torchvision efficientnet_b0 state_dict file; empty: random init
     film: bool = True  # FiLM after every MBConv block (only variants with an instruction)
     # Images are resized to this inside the model (0: the camera's size), so training and runtime agree.

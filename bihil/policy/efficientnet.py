@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from bihil.policy.film import FiLM
@@ -28,6 +29,8 @@ B0_STAGES: tuple[tuple[int, int, int, int, int, int], ...] = (
     (6, 5, 2, 112, 192, 4),
     (6, 3, 1, 192, 320, 1),
 )
+RGB = 3
+STEM_WEIGHT = "features.0.0.weight"
 HEAD_EXPANSION = 4  # torchvision: the head conv has 4x the last stage's channels (1280 for B0)
 SE_REDUCTION = 4  # squeeze channels = block input channels // 4 (torchvision MBConv)
 CHANNEL_DIVISOR = 8  # torchvision's _make_divisible
@@ -126,10 +129,21 @@ class BackboneSpec:
     # 32: torchvision's B0. 16: the last downsampling stage (features.6) keeps its input's size, so a small
     # image gives a finer feature map (48x64: 3x4 tokens instead of 2x2); every parameter keeps its shape.
     output_stride: int = 32
+    # > 1: the image is folded space-to-depth by this factor before the stem (pixel_unshuffle: 2 -> each 2x2
+    # block of pixels becomes 12 channels), so the stem sees every pixel of an image twice the size at the
+    # cost of one half the size. Only the stem's weight changes shape (3 * factor^2 input channels);
+    # `load_backbone_weights` spreads torchvision's stem over the block (the same as area-averaging first).
+    space_to_depth: int = 1
 
     def __post_init__(self) -> None:
         if self.output_stride not in OUTPUT_STRIDES:
             raise ValueError(f"backbone output_stride {self.output_stride}: expected one of {OUTPUT_STRIDES}")
+        if self.space_to_depth < 1:
+            raise ValueError(f"backbone space_to_depth {self.space_to_depth}: expected >= 1")
+
+    @property
+    def in_channels(self) -> int:
+        return RGB * self.space_to_depth**2
 
     def stage_strides(self) -> list[int]:
         """Stride of each MBConv stage's first block, B0_STAGES order."""
@@ -150,7 +164,8 @@ class EfficientNet(nn.Module):
             for (e, k, _, ci, co, n), s in zip(B0_STAGES, spec.stage_strides(), strict=True)
         ]  # fmt: skip
         total = sum(s[-1] for s in stages)
-        layers: list[nn.Module] = [ConvNormAct(3, stages[0][3], 3, stride=2)]
+        self.space_to_depth = spec.space_to_depth
+        layers: list[nn.Module] = [ConvNormAct(spec.in_channels, stages[0][3], 3, stride=2)]
         block_id = 0
         self.block_channels: list[int] = []
         for expand, kernel, stride, cin, cout, n in stages:
@@ -174,8 +189,17 @@ class EfficientNet(nn.Module):
     def blocks(self) -> list[MBConv]:
         return [m for stage in self.features[1 : 1 + len(B0_STAGES)] for m in stage]  # type: ignore[union-attr]
 
+    def fold(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) -> the stem's input: space-to-depth when asked (H, W multiples of the factor)."""
+        s = self.space_to_depth
+        if s == 1:
+            return x
+        if x.shape[-2] % s or x.shape[-1] % s:
+            raise ValueError(f"backbone space_to_depth {s}: image {tuple(x.shape[-2:])} is not a multiple of it")
+        return F.pixel_unshuffle(x, s)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.features(x)
+        x = self.features(self.fold(x))
         if hasattr(self, "classifier"):
             return self.classifier(torch.flatten(self.avgpool(x), 1))
         return x
@@ -193,7 +217,7 @@ class FilmEfficientNet(nn.Module):
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
         f = self.backbone.features
-        x = f[0](x)
+        x = f[0](self.backbone.fold(x))
         k = 0
         for stage in f[1 : 1 + len(B0_STAGES)]:
             for block in stage:
@@ -221,6 +245,11 @@ def load_backbone_weights(backbone: EfficientNet, path: str | Path) -> list[str]
     ignored = [k for k in state if not k.startswith("features.")]
     own = backbone.state_dict()
     feats = {k: v for k, v in state.items() if k.startswith("features.")}
+    s = backbone.space_to_depth
+    if s > 1 and STEM_WEIGHT in feats and feats[STEM_WEIGHT].shape[1] == RGB:
+        # pixel_unshuffle puts colour c's 2x2 block at channels c*s^2 ... c*s^2 + s^2 - 1: the same weight on
+        # each, over s^2, is the torchvision stem on the area-averaged image.
+        feats[STEM_WEIGHT] = feats[STEM_WEIGHT].repeat_interleave(s * s, dim=1) / (s * s)
     bad = [
         f"{k}: {tuple(v.shape)} vs {tuple(own[k].shape)}"
         for k, v in feats.items()
@@ -238,9 +267,10 @@ def load_backbone_weights(backbone: EfficientNet, path: str | Path) -> list[str]
 
 
 def feature_hw(height: int, width: int, spec: BackboneSpec) -> tuple[int, int]:
-    """Spatial size of the feature map: the stem and the stride-2 stages, each ceil(x / 2) ('same' padding)."""
+    """Spatial size of the feature map: the space-to-depth fold, then the stem and the stride-2 stages, each
+    ceil(x / 2) ('same' padding)."""
     strides = [2, *spec.stage_strides()]
-    h, w = height, width
+    h, w = height // spec.space_to_depth, width // spec.space_to_depth
     for s in strides:
         h, w = (h - 1) // s + 1, (w - 1) // s + 1
     return h, w
