@@ -328,3 +328,28 @@ def test_saturate_is_np_clip_on_finite_torques():
     got = np.stack([saturate(row, -hi, hi) for row in x])
     assert np.array_equal(got, np.clip(x, -hi, hi))
     assert (got == hi).any() and (got == -hi).any()  # both limits were hit
+
+
+def test_the_gl_backend_comes_from_the_config_when_the_environment_has_none():
+    """MuJoCo picks its GL platform at first import: without MUJOCO_GL a headless run (`python flows/record.py`)
+    used to get GLFW and fail. A fresh interpreter, so that mujoco is not imported yet."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys\n"
+        "from bihil.sim.gl import select_gl_backend\n"
+        "assert 'mujoco' not in sys.modules\n"
+        "select_gl_backend({'render_backend': 'osmesa', 'software_gl_threads': 0})\n"
+        "first = os.environ['MUJOCO_GL']\n"
+        "import mujoco\n"
+        "os.environ.pop('MUJOCO_GL')\n"
+        "select_gl_backend({'render_backend': 'egl', 'software_gl_threads': 0})\n"
+        "print(first, os.environ.get('MUJOCO_GL'), os.environ['LP_NUM_THREADS'])\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "LP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    # The config's backend before the import; once mujoco is imported, nothing is changed behind its back.
+    assert out.stdout.split() == ["osmesa", "None", "0"]

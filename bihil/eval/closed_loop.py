@@ -138,6 +138,9 @@ def run_rollout(
 ) -> Rollout:
     """Run one trial with `policy` in the loop. `cfg` is the full plain config. A filmed trial hands every
     camera view (all cameras side by side, RGB) at `eval.video.fps` to `on_frame` (e.g. a video writer)."""
+    from bihil.sim.gl import select_gl_backend
+
+    select_gl_backend(cfg["sim"])
     import mujoco
 
     from bihil.sim.controller import AutonomousController

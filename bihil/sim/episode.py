@@ -16,6 +16,7 @@ import numpy as np
 
 from bihil.sim.arm import ARM_JOINTS, ArmSpec
 from bihil.sim.controller import BilateralController, Gains
+from bihil.sim.gl import select_gl_backend
 from bihil.sim.operator import ScriptedOperator, SubtaskSpan
 from bihil.sim.task import Scene, load_task_module
 
@@ -131,9 +132,16 @@ class Cameras:
                 f"scene's offscreen buffer {model.vis.global_.offwidth}x{model.vis.global_.offheight} is smaller "
                 f"than {n} cameras of {self.w}x{self.h} side by side"
             )
-        self._gl = gl_context.GLContext(n * self.w, self.h)
-        self._gl.make_current()
-        self._mjr = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        try:
+            self._gl = gl_context.GLContext(n * self.w, self.h)
+            self._gl.make_current()
+            self._mjr = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        except Exception as err:  # GLFW without a display, a missing EGL / OSMesa library, ...
+            raise RuntimeError(
+                f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {err}. Without a "
+                "display, set MUJOCO_GL=egl or osmesa before mujoco is first imported (sim.render_backend "
+                "does it when bihil imports mujoco first)"
+            ) from err
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr)
         self._scn = mujoco.MjvScene(model, maxgeom=max(100, 2 * model.ngeom))
         for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX", "mjRND_HAZE"):
@@ -191,8 +199,7 @@ class SimWorld:
     closed-loop evaluation, so both see exactly the same physics, sensors and success criteria."""
 
     def __init__(self, cfg: dict[str, Any], configuration: str, seed: int, *, render: bool = True):
-        os.environ.setdefault("MUJOCO_GL", cfg["sim"]["render_backend"])
-        os.environ.setdefault("LP_NUM_THREADS", str(cfg["sim"]["software_gl_threads"]))
+        select_gl_backend(cfg["sim"])
         import mujoco
 
         from bihil.sim.kinematics import inverse_kinematics
@@ -258,6 +265,7 @@ def run_episode(
     diagnostics: bool = False,
 ) -> EpisodeResult:
     """Simulate one teleoperated demonstration. `cfg` is the plain-dict project config."""
+    select_gl_backend(cfg["sim"])
     import mujoco
 
     wall0 = time.perf_counter()
