@@ -5,8 +5,9 @@ feed-forward 3200, SPR in 10 uniform levels, Adam lr 1e-5, KL weight beta = 10, 
 (ACT's values unless said): chunk size, latent size, dropout, the CVAE encoder's depth, the execution
 horizon, the ensembling constant. `conf/profile/*.yaml` sets the sizes per profile.
 
-The quick profile (2 CPU cores, `bench/low_level.py`): the 96x128 frames resized to 48x64 in the model
-(2x2 feature tokens per camera), EfficientNet at width 0.5 / depth 0.25 (one MBConv block per stage, 7 of
+The quick profile (2 CPU cores, `bench/low_level.py`): the 96x128 frames folded space-to-depth to 48x64 x 12
+channels before the stem (2x2 feature tokens per camera; until 2026-12-15 they were area-averaged to 48x64,
+the figures below), EfficientNet at width 0.5 / depth 0.25 (one MBConv block per stage, 7 of
 B0's 16), hidden 128, 4 heads, 2 encoder / 2 decoder layers, feed-forward 256, a 1 s chunk (100 steps)
 executed 20 steps at a time, 2000 steps of 32 at lr 1e-3 (100-step warm-up, cosine decay, no dropout).
 Measured on balls with two such trainings sharing the 2 cores (1 thread each): ~1.8-2.2 steps/s each,

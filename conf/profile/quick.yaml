@@ -1,15 +1,20 @@
 # @package _global_
 # The default: sized for one CPU machine (2 cores), offline.
 profile: quick
-n_episodes: 8  # 6 for training (-> 60 with DABI) and 2 held out, one per configuration
+# 20 for training (-> 200 with DABI) and 2 held out, one per configuration. The paper (and the paper
+# profile) has 6 demonstrations; here the ball positions vary by up to 1 cm and the two configurations swap
+# the balls, and with 3 demonstrations per configuration the low level did not learn where the ball is: it
+# went to the demonstrations' average spot. Command-only low level, oracle high level, 10 trials: 5 whole
+# task successes with 20, none with 6 (docs/results.md, 2026-12-15).
+n_episodes: 22
 data:
-  split: {val_fraction: 0.25}
+  split: {val_fraction: 0.1}
 sim:
   camera: {width: 128, height: 96, rate_hz: 100.0}
 embed:
-  # Every 5th frame (20 Hz): the 1 Hz high-level windows still start at 20 phases a second, and the embed
-  # stage takes a fifth of the time (all 100 Hz frames: ~97k for 8 episodes at ~90 frames/s on 2 cores).
-  frame_stride: 5
+  # Every 10th frame (10 Hz): the 1 Hz high-level windows still start at 10 phases a second, and the embed
+  # stage takes a tenth of the time (8 episodes, every 5th frame: 36 s; every frame ~97k frames at ~90/s).
+  frame_stride: 10
 high:  # CPU-sized high-level policy (the paper gives no size); window, K_max, loss weights as the paper
   d_model: 128
   n_layers: 2
@@ -21,8 +26,14 @@ high:  # CPU-sized high-level policy (the paper gives no size); window, K_max, l
   lr: 1.0e-3
   schedule: {steps: 1500, batch_size: 64, log_interval: 20, val_interval: 500, checkpoint_interval: 500, grad_clip_norm: 1.0, val_metric: val/cmd_err, warmup_steps: 100, lr_decay: cosine}
 low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/config/low.py's docstring)
-  image_height: 48  # the 96x128 frames at 0.5 (aspect kept): 2x2 feature tokens per camera
-  image_width: 64
+  # The 96x128 frames at full size, folded 2x2 into 12 channels before the stem (space-to-depth): the
+  # backbone costs what a 48x64 image costs (2x2 feature tokens per camera; training step 709 against 704 ms,
+  # 72x96 850, 96x128 unfolded 1482) but its stem sees every pixel. Command-only low level, oracle high
+  # level, 20 trials: the arm turned to the green ball's side in 19 / 20 trials, against 15 / 20 with the
+  # frames area-averaged to 48x64; 10 trials: 9 picked it up, against 4 (docs/results.md, 2026-12-15).
+  image_height: 96
+  image_width: 128
+  backbone_space_to_depth: 2
   backbone_width_mult: 0.5
   backbone_depth_mult: 0.25  # one MBConv block per stage: 7 blocks instead of 16
   hidden_dim: 128
