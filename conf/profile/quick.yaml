@@ -30,7 +30,7 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   # backbone costs what a 48x64 image costs (2x2 feature tokens per camera; training step 709 against 704 ms,
   # 72x96 850, 96x128 unfolded 1482) but its stem sees every pixel. Command-only low level, oracle high
   # level, 20 trials: the arm turned to the green ball's side in 19 / 20 trials, against 15 / 20 with the
-  # frames area-averaged to 48x64; 10 trials: 9 picked it up, against 4 (docs/results.md, 2026-12-15).
+  # frames area-averaged to 48x64; 10 trials: 9 picked it up, against 5 (docs/results.md, 2026-12-15).
   image_height: 96
   image_width: 128
   backbone_space_to_depth: 2
