@@ -347,6 +347,32 @@ def test_state_noise_only_in_training(make_cfg):
     assert torch.equal(noisy(*args).actions, clean(*args).actions)  # the robot sees the true state
 
 
+def test_spr_jitter_only_in_training_and_only_moves_the_level(make_cfg):
+    low = dict(make_cfg()["low"], variant="bihil", dropout=0.0, backbone_stochastic_depth=0.0)
+    spec = _spec("bihil")
+    batch = _batch(spec)
+    torch.manual_seed(0)
+    jittered = LowLevelPolicy(dict(low, spr_jitter_levels=3), spec)
+    clean = LowLevelPolicy(low, spec)
+    clean.load_state_dict(jittered.state_dict())
+    args = (batch["images"], batch["state"], batch["instruction"], batch["spr_level"])
+    assert torch.equal(clean(*args).actions, clean(*args).actions)
+    outs = [jittered(*args).actions for _ in range(4)]
+    assert any(not torch.allclose(outs[0], o) for o in outs[1:])
+    # What it sees is some level of the table: every jittered output is the clean model at a level within 3.
+    n = clean.cfg.n_spr_levels
+    options = [clean(*args[:3], torch.full_like(args[3], lv)).actions for lv in range(n)]
+    for o in outs:
+        for b, lv in enumerate(args[3].tolist()):
+            near = range(max(lv - 3, 0), min(lv + 3, n - 1) + 1)
+            assert any(torch.allclose(o[b], options[c][b], atol=1e-5) for c in near)
+    clean.load_state_dict(jittered.state_dict())  # the batch-norm statistics moved with every call above
+    jittered.eval(), clean.eval()
+    assert torch.equal(jittered(*args).actions, clean(*args).actions)  # the robot uses the high level's level
+    with pytest.raises(ValueError, match="spr_jitter_levels"):
+        LowLevelPolicy(dict(low, spr_jitter_levels=n), spec)
+
+
 def test_state_skip_starts_at_zero_and_passes_the_state_through_per_chunk_step(make_cfg):
     low = dict(make_cfg()["low"], variant="bi_act", dropout=0.0, backbone_stochastic_depth=0.0)
     spec = _spec("bi_act")

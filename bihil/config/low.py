@@ -82,6 +82,11 @@ class LowLevelConfig:
     # lean on the state alone (with the velocity, "continue as before" predicts the next step well and then
     # misses every turn of the demonstration in closed loop). The targets stay relative to the true state.
     state_noise_std: float = 0.0
+    # Training only: each sample's SPR level moves by a uniform integer in [-k, k] (clamped to the levels).
+    # At run time the level comes from the high level's estimate at 1 Hz, held between its ticks (off by a
+    # level or two), and a low level that reads its exact phase from the training SPR holds still when the
+    # estimate stops advancing (the arm off the demonstrations' path: the estimate stays mid-subtask).
+    spr_jitter_levels: int = 0
     norm_std_floor: float = 1.0e-4  # a (near-)constant joint channel is not blown up by normalisation
     schedule: ScheduleConfig = field(default_factory=_low_schedule)
     # Samples: every sample_stride-th 100 Hz step of every DABI copy (1: all).

@@ -157,6 +157,8 @@ class LowLevelPolicy(nn.Module):
             raise ValueError(f"low.variant {cfg.variant} needs instruction embeddings (instruction_dim > 0)")
         if cfg.hidden_dim % cfg.n_heads:
             raise ValueError(f"low: hidden_dim {cfg.hidden_dim} is not divisible by n_heads {cfg.n_heads}")
+        if not 0 <= cfg.spr_jitter_levels < cfg.n_spr_levels:
+            raise ValueError(f"low.spr_jitter_levels {cfg.spr_jitter_levels}: must be in [0, {cfg.n_spr_levels})")
         d, s_dim, a_dim = cfg.hidden_dim, spec.state_dim, spec.action_dim
         self.image_hw = (cfg.image_height or spec.camera_height, cfg.image_width or spec.camera_width)
 
@@ -295,7 +297,11 @@ class LowLevelPolicy(nn.Module):
         if self.instr_proj is not None:
             cond.append(self.instr_proj(instr))
         if self.spr_embed is not None:
-            cond.append(self.spr_embed(spr_level.long()))
+            level = spr_level.long()
+            k = self.cfg.spr_jitter_levels
+            if self.training and k > 0:
+                level = (level + torch.randint_like(level, -k, k + 1)).clamp(0, self.cfg.n_spr_levels - 1)
+            cond.append(self.spr_embed(level))
         tokens = torch.cat([torch.stack(cond, dim=1), self.image_tokens(images, instr if self.cfg.film else None)], 1)
         memory = self.encoder(tokens + self.pos_embed)
         hs = self.decoder(self.query_embed.expand(b, -1, -1), memory)
