@@ -353,3 +353,34 @@ def test_the_gl_backend_comes_from_the_config_when_the_environment_has_none():
     assert out.returncode == 0, out.stderr
     # The config's backend before the import; once mujoco is imported, nothing is changed behind its back.
     assert out.stdout.split() == ["osmesa", "None", "0"]
+
+
+def test_a_rendering_world_needs_no_mujoco_gl_in_the_environment(make_cfg):
+    """`SimWorld` is the one place that picks the GL backend (recording and evaluation build one before they
+    import mujoco): in a fresh interpreter without MUJOCO_GL it gets the config's backend and renders."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    cfg = make_cfg()
+    code = (
+        "import json, os, sys\n"
+        "from bihil.sim.episode import SimWorld\n"
+        "assert 'mujoco' not in sys.modules\n"
+        "cfg = json.loads(sys.stdin.read())\n"
+        "w = SimWorld(cfg, cfg['task']['configurations'][0], 0, render=True)\n"
+        "img = w.cameras.render(w.data)\n"
+        "print(os.environ['MUJOCO_GL'], img.shape[0], img.shape[1], int(img.max()))\n"
+        "w.close()\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], input=json.dumps(cfg), env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr
+    backend, h, w, peak = out.stdout.split()[-4:]
+    cam = cfg["sim"]["camera"]
+    assert backend == cfg["sim"]["render_backend"]
+    assert (int(h), int(w)) == (cam["height"], cam["width"] * len(cfg["task"]["cameras"]))
+    assert int(peak) > 0  # something was drawn

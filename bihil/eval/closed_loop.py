@@ -138,11 +138,6 @@ def run_rollout(
 ) -> Rollout:
     """Run one trial with `policy` in the loop. `cfg` is the full plain config. A filmed trial hands every
     camera view (all cameras side by side, RGB) at `eval.video.fps` to `on_frame` (e.g. a video writer)."""
-    from bihil.sim.gl import select_gl_backend
-
-    select_gl_backend(cfg["sim"])
-    import mujoco
-
     from bihil.sim.controller import AutonomousController
     from bihil.sim.episode import SimWorld
 
@@ -150,7 +145,9 @@ def run_rollout(
     ev, task = cfg["eval"], cfg["task"]
     film = trial.film and on_frame is not None
     render = bool(policy.needs_images or film)
-    world = SimWorld(dict(cfg), trial.configuration, trial.seed, render=render)
+    world = SimWorld(dict(cfg), trial.configuration, trial.seed, render=render)  # picks the GL backend first
+    import mujoco
+
     try:
         sched = HierarchySchedule.from_config(cfg)
         if sched.dt != world.dt:

@@ -265,12 +265,11 @@ def run_episode(
     diagnostics: bool = False,
 ) -> EpisodeResult:
     """Simulate one teleoperated demonstration. `cfg` is the plain-dict project config."""
-    select_gl_backend(cfg["sim"])
-    import mujoco
-
     wall0 = time.perf_counter()
     task, sim = cfg["task"], cfg["sim"]
-    world = SimWorld(cfg, configuration, seed, render=render)
+    world = SimWorld(cfg, configuration, seed, render=render)  # picks the GL backend before mujoco loads
+    import mujoco
+
     model, data, dt, rng = world.model, world.data, world.dt, world.rng
     li, fi, q_home = world.leader, world.follower, world.q_home
     ctrl = BilateralController(q_home, q_home, world.j_n, world.gains, dt, world.tau_limit)
