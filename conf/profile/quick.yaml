@@ -55,9 +55,10 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   # successes against 2/20 (docs/results.md, 2026-12-15). One training run with the noise so far.
   state_noise_std: 0.1
   # The SPR level moved by up to 2 levels in training. Without it the Bi-HIL low level read its phase from the
-  # SPR alone: off the demonstrations' path (a knob missed) it held still, the high level's estimate stayed
-  # mid-subtask, and the arm waited there. The pipeline's high level over an SPR low level, 10 trials: 5
-  # successes, furthest subtask mean 7.5, against 1 and 2.5 without (4 and 8.4 at 4 levels; docs/results.md).
+  # SPR: in one trial the arm stopped short of a knob, the high level's estimate stayed at the demos' "grip
+  # the knob, hold still" level, and the arm waited there for 20 s. Under the pipeline's Bi-HIL high level,
+  # 10 trials: 5 successes (furthest subtask mean 7.5) against 1 (2.5) without; 4 (8.4) at 4 levels. All 20
+  # trials: 11 / 20 (docs/results.md, 2026-12-15, third session).
   spr_jitter_levels: 2
   # 100x the paper's lr, warmed up and decayed (cosine), no dropout: two thousand steps, not the paper's
   # many epochs. Measured on balls against a constant 2e-4 with dropout 0.1: held-out prior L1 0.151
