@@ -2,6 +2,10 @@
 to a bare torch loop on the same model (the data path's overhead), and the 100 Hz runner's latency.
 
     .venv/bin/python bench/low_level.py [--profiles quick paper] [--steps 6] [--threads 0] [--ticks 300]
+        [--variants "" "low.chunk_size=50" ...]
+
+`--variants`: each a set of space-separated Hydra overrides, timed in the same run on every profile (""
+is the profile as it is); each line then ends with its training step's ratio to the first variant's.
 
 Our step = `bihil.train.loop.fit` over a synthetic dataset in the contract's layout (JPEG frames decoded
 per sample, DABI rows, chunk gathering, collation, the loop's bookkeeping). Bare step = the same model
@@ -40,8 +44,10 @@ def _pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q))
 
 
-def bench_profile(profile: str, steps: int, threads: int, ticks: int, batch: int | None) -> dict[str, float]:
-    cfg = to_dict(compose_config([f"profile={profile}"]))
+def bench_profile(
+    profile: str, steps: int, threads: int, ticks: int, batch: int | None, overrides: list[str] | None = None
+) -> dict[str, float]:
+    cfg = to_dict(compose_config([f"profile={profile}", *(overrides or [])]))
     low = dict(cfg["low"], variant="bihil")
     bs = batch or int(low["schedule"]["batch_size"])
     cam = cfg["sim"]["camera"]
@@ -134,23 +140,29 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--ticks", type=int, default=300, help="100 Hz ticks timed for inference")
     ap.add_argument("--batch", type=int, default=0, help="override the profile's batch size")
+    ap.add_argument("--variants", nargs="+", default=[""], help="override sets timed side by side")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     for profile in args.profiles:
         steps = args.paper_steps if profile == "paper" else args.steps
-        r = bench_profile(profile, steps, args.threads, args.ticks, args.batch or None)
-        print(
-            f"[{profile}] {r['params_M']:.2f}M params, image {r['image']}, batch {r['batch']}: "
-            f"train {r['samples_per_s']:.1f} samples/s ({r['ours_s_per_step']:.3f} s/step ours, "
-            f"{r['bare_s_per_step']:.3f} s/step bare torch, ours/bare = {r['overhead_ratio']:.2f}); "
-            f"100 Hz tick p50 {r['tick_p50_ms']:.3f} ms p99 {r['tick_p99_ms']:.2f} ms "
-            f"(horizon {r['horizon']}, ensembling {r['ensemble']}); "
-            f"model query p50 {r['query_p50_ms']:.2f} ms p99 {r['query_p99_ms']:.2f} ms "
-            f"(CPU time p50 {r['query_cpu_p50_ms']:.2f} ms); load average {os.getloadavg()[0]:.1f}",
-            flush=True,
-        )
+        first = None
+        for variant in args.variants:
+            r = bench_profile(profile, steps, args.threads, args.ticks, args.batch or None, variant.split())
+            first = first or r["ours_s_per_step"]
+            print(
+                f"[{profile}{' ' + variant if variant else ''}] {r['params_M']:.2f}M params, image {r['image']}, "
+                f"batch {r['batch']}: "
+                f"train {r['samples_per_s']:.1f} samples/s ({r['ours_s_per_step']:.3f} s/step ours, "
+                f"{r['bare_s_per_step']:.3f} s/step bare torch, ours/bare = {r['overhead_ratio']:.2f}); "
+                f"100 Hz tick p50 {r['tick_p50_ms']:.3f} ms p99 {r['tick_p99_ms']:.2f} ms "
+                f"(horizon {r['horizon']}, ensembling {r['ensemble']}); "
+                f"model query p50 {r['query_p50_ms']:.2f} ms p99 {r['query_p99_ms']:.2f} ms "
+                f"(CPU time p50 {r['query_cpu_p50_ms']:.2f} ms); step / first variant's "
+                f"{r['ours_s_per_step'] / first:.2f}; load average {os.getloadavg()[0]:.1f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":
