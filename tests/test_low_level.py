@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -332,14 +333,20 @@ def test_relative_angles_round_trip_and_stats_are_offsets(make_cfg, synthetic):
     assert torch.allclose(absolute_model.denormalize_actions(target, moved), same)
 
 
-def test_state_noise_only_in_training(make_cfg):
-    low = dict(make_cfg()["low"], variant="bi_act", dropout=0.0, backbone_stochastic_depth=0.0)
-    spec = _spec("bi_act")
-    batch = _batch(spec)
+def _noisy_and_clean(make_cfg, variant: str, **noise):
+    """A model with training-time input noise (`noise`: low-config keys) and the same weights without it,
+    both with no other randomness in training mode; plus a batch for the variant."""
+    low = dict(make_cfg()["low"], variant=variant, dropout=0.0, backbone_stochastic_depth=0.0)
+    spec = _spec(variant)
     torch.manual_seed(0)
-    noisy = LowLevelPolicy(dict(low, state_noise_std=1.0), spec)
+    noisy = LowLevelPolicy(dict(low, **noise), spec)
     clean = LowLevelPolicy(low, spec)
     clean.load_state_dict(noisy.state_dict())
+    return noisy, clean, _batch(spec)
+
+
+def test_state_noise_only_in_training(make_cfg):
+    noisy, clean, batch = _noisy_and_clean(make_cfg, "bi_act", state_noise_std=1.0)
     args = (batch["images"], batch["state"])
     assert torch.equal(clean(*args).actions, clean(*args).actions)  # no other randomness in training mode
     assert not torch.allclose(noisy(*args).actions, noisy(*args).actions)
@@ -348,13 +355,7 @@ def test_state_noise_only_in_training(make_cfg):
 
 
 def test_spr_jitter_only_in_training_and_only_moves_the_level(make_cfg):
-    low = dict(make_cfg()["low"], variant="bihil", dropout=0.0, backbone_stochastic_depth=0.0)
-    spec = _spec("bihil")
-    batch = _batch(spec)
-    torch.manual_seed(0)
-    jittered = LowLevelPolicy(dict(low, spr_jitter_levels=3), spec)
-    clean = LowLevelPolicy(low, spec)
-    clean.load_state_dict(jittered.state_dict())
+    jittered, clean, batch = _noisy_and_clean(make_cfg, "bihil", spr_jitter_levels=3)
     args = (batch["images"], batch["state"], batch["instruction"], batch["spr_level"])
     assert torch.equal(clean(*args).actions, clean(*args).actions)
     outs = [jittered(*args).actions for _ in range(4)]
@@ -370,7 +371,7 @@ def test_spr_jitter_only_in_training_and_only_moves_the_level(make_cfg):
     jittered.eval(), clean.eval()
     assert torch.equal(jittered(*args).actions, clean(*args).actions)  # the robot uses the high level's level
     with pytest.raises(ValueError, match="spr_jitter_levels"):
-        LowLevelPolicy(dict(low, spr_jitter_levels=n), spec)
+        LowLevelPolicy(dataclasses.replace(clean.cfg, spr_jitter_levels=n), clean.spec)
 
 
 def test_state_skip_starts_at_zero_and_passes_the_state_through_per_chunk_step(make_cfg):
