@@ -19,7 +19,6 @@ from bihil.config import compose_config, to_dict
 from bihil.data.high_level_dataset import HighLevelWindowDataset, SyntheticSpec, synthetic_episodes
 from bihil.policy.high_level import HighLevelPolicy, HighLevelStepper, LossWeights
 from bihil.train.high_level import make_loss_fn
-from bihil.train.loop import make_adam
 
 
 def bench_profile(profile: str, steps: int, ticks: int, dim: int, device: str) -> dict[str, float]:
@@ -31,7 +30,7 @@ def bench_profile(profile: str, steps: int, ticks: int, dim: int, device: str) -
     torch.manual_seed(0)
     model = HighLevelPolicy.from_config(high, emb_dim=dim, n_cameras=spec.n_cameras, n_subtasks=spec.n_subtasks)
     model.to(device).train()
-    opt = make_adam(model.parameters(), lr=high["lr"])  # what training uses
+    opt = torch.optim.Adam(model.parameters(), lr=high["lr"])
     loss_fn = make_loss_fn(LossWeights.from_config(high, 3.0))
     batch_size = high["schedule"]["batch_size"]
     loader = iter(DataLoader(data, batch_size=batch_size, shuffle=True, generator=torch.Generator().manual_seed(0)))

@@ -32,7 +32,7 @@ from bihil.config import compose_config, to_dict  # noqa: E402
 from bihil.data.low_level_dataset import load_split  # noqa: E402
 from bihil.data.low_level_synthetic import synthetic_instruction_embeddings, write_synthetic  # noqa: E402
 from bihil.policy.low_level import LowLevelRunner, cvae_loss  # noqa: E402
-from bihil.train.loop import fit, make_adam  # noqa: E402
+from bihil.train.loop import fit  # noqa: E402
 from bihil.train.low_level import build_policy, make_loss_fn  # noqa: E402
 
 # Instruction embedding size of each profile's text encoder: MiniLM-L6 (offline, quick) / SigLIP base (paper).
@@ -68,7 +68,7 @@ def bench_profile(
         torch.manual_seed(0)
         policy = build_policy(low, data)
         policy.set_normalization(data.norm_stats(low["norm_std_floor"], low["relative_position"]))
-        opt = make_adam(policy.parameters(), lr=low["lr"])  # what training uses
+        opt = torch.optim.Adam(policy.parameters(), lr=low["lr"])
         sched = {"steps": WARMUP_STEPS + steps, "batch_size": bs, "log_interval": 1, "val_interval": 0}
         sched["checkpoint_interval"] = 0
         train_cfg = {"device": "cpu", "progress": False, "log_model": False, "keep_checkpoints": 0}

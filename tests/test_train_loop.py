@@ -22,7 +22,6 @@ from bihil.train.loop import (
     fit,
     load_checkpoint,
     lr_factor,
-    make_adam,
 )
 
 SCHED = {"steps": 40, "batch_size": 8, "log_interval": 5, "val_interval": 10, "checkpoint_interval": 10}
@@ -107,27 +106,6 @@ def test_checkpoint_round_trip_and_exact_resume(tmp_path):
         "step_00000030.pt",
         "step_00000040.pt",
     ]
-
-
-def test_fused_adam_takes_the_default_adams_steps():
-    # Training uses the fused kernel for speed; it must be the same optimiser, weight decay included.
-    models = [_model(), _model()]
-    opts = [torch.optim.Adam(models[0].parameters(), lr=1e-2, weight_decay=1e-3)]
-    opts.append(make_adam(models[1].parameters(), lr=1e-2, weight_decay=1e-3))
-    x, y = _data().tensors
-    for model, opt in zip(models, opts, strict=True):
-        model.eval()  # no dropout: the two see the same function
-        for _ in range(20):
-            loss = nn.functional.mse_loss(model(x), y)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    start = _model().state_dict()
-    for name, p in models[0].state_dict().items():
-        q = models[1].state_dict()[name]
-        assert not torch.equal(p, start[name])  # both moved
-        torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-6)
-    assert opts[1].defaults["fused"] is True
 
 
 def test_lr_schedule_warmup_and_cosine():

@@ -30,7 +30,7 @@ from bihil.policy.high_level import (
     variant_name,
     with_variant,
 )
-from bihil.train.loop import FitResult, fit, make_adam
+from bihil.train.loop import FitResult, fit
 
 STAGE = "high"
 
@@ -155,7 +155,7 @@ def train_high_level(
     pos_weight = float(high["kf_pos_weight"]) if high["kf_pos_weight"] is not None else data.kf_pos_weight()
     weights = LossWeights.from_config(high, pos_weight)
     noise_std = embedding_scale(train_episodes) * float(high["emb_noise"]) if high["emb_noise"] > 0 else None
-    optimizer = make_adam(model.parameters(), lr=float(high["lr"]))
+    optimizer = torch.optim.Adam(model.parameters(), lr=float(high["lr"]))
     params = {
         "high.variant": variant,
         "high.kf_pos_weight_used": pos_weight,

@@ -189,12 +189,6 @@ def to_device(batch: Any, device: torch.device) -> Any:
     return batch
 
 
-def make_adam(params, lr: float, weight_decay: float = 0.0) -> torch.optim.Adam:
-    """Adam with torch's fused kernel: one pass over all parameters instead of a loop of small ops per
-    tensor (the quick low level has ~300 tensors; bench/low_level.py). Same update rule as the default."""
-    return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
-
-
 # --- checkpoints ---
 
 

@@ -34,7 +34,7 @@ from bihil.policy.low_level import (
     save_policy,
 )
 from bihil.train.distributed import is_main_process
-from bihil.train.loop import FitResult, fit, make_adam
+from bihil.train.loop import FitResult, fit
 
 STAGE = "low"
 POLICY_FILE = "policy.pt"
@@ -158,7 +158,7 @@ def train_low_level(
     torch.manual_seed(int(cfg["seed"]))  # the initial weights; fit seeds the rest
     policy = build_policy(low, train)
     policy.set_normalization(train.norm_stats(float(low["norm_std_floor"]), bool(low["relative_position"])))
-    optimizer = make_adam(policy.parameters(), lr=typed.lr, weight_decay=typed.weight_decay)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=typed.lr, weight_decay=typed.weight_decay)
     params = {
         "low.variant_used": variant,
         "low.n_train_samples": len(train),
