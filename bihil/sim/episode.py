@@ -173,15 +173,11 @@ class Cameras:
     def capture(self, data) -> list[bytes]:
         import cv2
 
-        self.render(data)
-        # One flip and one RGB -> BGR over the whole buffer: copying each camera's reversed-channel view to a
-        # contiguous array cost 48 us a camera, more than its JPEG. The bytes are the same.
-        bgr = cv2.cvtColor(cv2.flip(self._buf, 0), cv2.COLOR_RGB2BGR)
+        img = self.render(data)
         out = []
         for i in range(len(self._cams)):
-            ok, buf = cv2.imencode(
-                ".jpg", bgr[:, i * self.w : (i + 1) * self.w], [cv2.IMWRITE_JPEG_QUALITY, self.quality]
-            )
+            bgr = np.ascontiguousarray(img[:, i * self.w : (i + 1) * self.w, ::-1])
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
             if not ok:
                 raise RuntimeError(f"JPEG encoding failed for camera {self.names[i]}")
             out.append(buf.tobytes())
