@@ -30,8 +30,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
-# Seeds of this experiment's rollouts: SeedSequence([seed, SEED_STREAM, configuration index, i]); the
-# evaluation uses eval.seed_stream (7919), the recordings episode_seed(seed, i).
+# The rollouts' seeds: the evaluation's seeds (`eval_seed`) on a stream of their own; the evaluation uses
+# eval.seed_stream (7919), the recordings episode_seed(seed, i).
 SEED_STREAM = 104729
 VARIANT = "bihil"
 
@@ -42,17 +42,12 @@ def make_cfg(overrides: list[str]) -> dict:
     return to_dict(compose_config(["profile=quick", *overrides]))
 
 
-def rollout_seed(cfg: dict, configuration_index: int, i: int) -> int:
-    ss = np.random.SeedSequence([int(cfg["seed"]), SEED_STREAM, configuration_index, i])
-    return int(ss.generate_state(1)[0])
-
-
 def collect_one(job: tuple[list[str], str, int, int]) -> dict:
     """One rollout of the trained system, with the high level's frame embeddings and oracle labels."""
     overrides, configuration, ci, i = job
     import torch
 
-    from bihil.eval.closed_loop import TrialSpec, run_rollout
+    from bihil.eval.closed_loop import TrialSpec, eval_seed, run_rollout
     from bihil.eval.policies import OracleHighLevel, load_trained
 
     torch.set_num_threads(1)
@@ -71,7 +66,7 @@ def collect_one(job: tuple[list[str], str, int, int]) -> dict:
         return low_tick(obs)
 
     policy.low_tick = recording_low_tick
-    seed = rollout_seed(cfg, ci, i)
+    seed = eval_seed({**cfg, "eval": {**cfg["eval"], "seed_stream": SEED_STREAM}}, ci, i)
     t0 = time.perf_counter()
     rollout = run_rollout(cfg, policy, TrialSpec(VARIANT, configuration, i, seed))
     oracle = OracleHighLevel(cfg)
