@@ -29,6 +29,8 @@ from bihil.data.layout import DatasetLayout
 from bihil.paths import PROJECT_ROOT, resolve
 
 TRAINING_STAGE_NAMES = ("train_high", "train_low")  # stages that train one variant each, independent of each other
+# Stages whose output dir a retry resumes (kept for the same fingerprint, removed for another).
+RUN_DIR_STAGE_NAMES = (*TRAINING_STAGE_NAMES, "aggregate")
 RECORD_FORMAT = 1  # bump when the stage record's layout changes (old records then count as absent)
 RUN_DIR_MARKER = ".pipeline_fingerprint"  # in a training run dir: the fingerprint it was trained for
 
@@ -93,7 +95,30 @@ def _train_run_dir(cfg: Mapping[str, Any], level: str, variant: str) -> Path:
 
 def _eval_train_dirs(cfg: Mapping[str, Any]) -> list[Path]:
     high, low = training_variants(cfg)
-    return [_train_run_dir(cfg, "high", v) for v in high] + [_train_run_dir(cfg, "low", v) for v in low]
+    dirs = [_train_run_dir(cfg, "high", v) for v in high] + [_train_run_dir(cfg, "low", v) for v in low]
+    if int(cfg["aggregate"]["rounds"]) > 0:  # the evaluation reads the aggregated high levels then
+        dirs += [_aggregate_dir(cfg, v) for v in high]
+    return dirs
+
+
+def _aggregate_dir(cfg: Mapping[str, Any], variant: str) -> Path:
+    from bihil.aggregate.layout import variant_dir
+
+    return variant_dir(resolve(cfg["paths"]["runs_dir"]), cfg["task"]["name"], variant)
+
+
+def _aggregate_inputs(cfg: Mapping[str, Any], variant: str) -> list[Path]:
+    """The system's trained levels, the dataset the high level trains on, the frozen encoders."""
+    from bihil.aggregate.rounds import aggregation_systems
+    from bihil.eval.policies import get_variant
+
+    low = get_variant(aggregation_systems(cfg)[variant]).low
+    layout = _layout(cfg)
+    return [
+        _train_run_dir(cfg, "high", variant), _train_run_dir(cfg, "low", str(low)), layout.episodes_path,
+        layout.processed_dir / "labels.parquet", layout.dabi_dir, layout.processed_dir / "embeddings",
+        _encoders_dir(cfg),
+    ]  # fmt: skip
 
 
 def _raw_root(cfg: Mapping[str, Any]) -> Path:
@@ -165,8 +190,18 @@ SPECS: dict[str, StageSpec] = {
             lambda c, v: [_train_run_dir(c, "low", str(v))],
             _runs_task_dir,
         ),
+        # Rollouts of the trained system and the high level retrained on them (runs only with aggregate.rounds > 0).
         StageSpec(
-            "evaluate", "flows/evaluate.py", ("eval", "high", "low", "sim", "task", "embed", "seed"),
+            "aggregate", "flows/aggregate.py",
+            ("aggregate", "eval", "high", "low", "train", "sim", "task", "embed", "seed", "paths.runs_dir"),
+            ("bihil/aggregate", "bihil/eval", "bihil/sim", "bihil/policy", "bihil/embed", "bihil/train", "bihil/data",
+             "flows/aggregate.py"),
+            lambda c, v: _aggregate_inputs(c, str(v)),
+            lambda c, v: [_aggregate_dir(c, str(v))],
+            _runs_task_dir,
+        ),
+        StageSpec(
+            "evaluate", "flows/evaluate.py", ("eval", "aggregate", "high", "low", "sim", "task", "embed", "seed"),
             ("bihil/eval", "bihil/sim", "bihil/policy", "bihil/embed", "flows/evaluate.py"),
             lambda c, v: [*_eval_train_dirs(c), _encoders_dir(c), _layout(c).processed_dir / "embeddings"],
             lambda c, v: [_runs_task_dir(c) / "eval"],
@@ -202,9 +237,20 @@ def plan(cfg: Mapping[str, Any]) -> list[Stage]:
             out += [Stage(SPECS[name], v) for v in high]
         elif name == "train_low":
             out += [Stage(SPECS[name], v) for v in low]
+        elif name == "aggregate":  # every trained high level, so the systems compare like for like
+            out += [Stage(SPECS[name], v) for v in high]
         else:
             out.append(Stage(SPECS[name]))
     return out
+
+
+def switched_off(cfg: Mapping[str, Any], stage: Stage) -> str:
+    """Why the pipeline skips a stage ('' when it does not): its switch, or no aggregation rounds."""
+    if not cfg["pipeline"]["stages"][stage.name]:
+        return f"pipeline.stages.{stage.name}=false"
+    if stage.name == "aggregate" and int(cfg["aggregate"]["rounds"]) == 0:
+        return "aggregate.rounds=0"
+    return ""
 
 
 def check_force(cfg: Mapping[str, Any], stages: Iterable[Stage]) -> set[str]:
@@ -255,6 +301,9 @@ def stage_config(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any]:
         _drop(out["low"], "variants")
     if stage.name == "evaluate":  # the variant lists are what evaluate does; the per-level ones are not
         _drop(out["low"], "variants")
+    if stage.name == "aggregate":  # which systems are compared: not what one variant's rounds do
+        _drop(out["low"], "variants")
+        _drop(out["eval"], "variants")
     return out
 
 
@@ -459,10 +508,10 @@ def write_record(
 
 
 def prepare_run_dir(cfg: Mapping[str, Any], stage: Stage, fp: Fingerprint) -> str | None:
-    """Before a training stage runs: a run dir trained for another fingerprint is removed (training would
+    """Before a training (or aggregate) stage runs: a run dir trained for another fingerprint is removed (training would
     otherwise resume it with the old config); one for this fingerprint is kept, so a retried stage resumes
     from its last checkpoint. Returns what was done, for the log (None: nothing)."""
-    if stage.name not in TRAINING_STAGE_NAMES:
+    if stage.name not in RUN_DIR_STAGE_NAMES:
         return None
     (run_dir,) = stage.spec.outputs(cfg, stage.variant)
     marker = run_dir / RUN_DIR_MARKER

@@ -1,6 +1,7 @@
 """The full pipeline as one Prefect flow, `bihil`, served as the deployment `bihil/full-pipeline`:
 
-    record -> convert -> annotate -> augment -> embed -> train (high, low: every variant) -> evaluate
+    record -> convert -> annotate -> augment -> embed -> train (high, low: every variant)
+           -> aggregate (every trained high level; with aggregate.rounds > 0) -> evaluate
 
     bash scripts/pipeline.sh [overrides]                   the served path (local server, deployment run)
     .venv/bin/python flows/pipeline.py task=balls ...      the flow directly (a temporary Prefect server)
@@ -46,6 +47,8 @@ def _stage_callable(stage) -> Any:
         return lambda cfg: mod.train_high_flow(cfg, stage.variant)
     if stage.name == "train_low":
         return lambda cfg: mod.train_low_flow(cfg, stage.variant)
+    if stage.name == "aggregate":
+        return lambda cfg: mod.run(cfg, stage.variant)[0]
     if stage.name in ("annotate", "augment", "embed"):
         return getattr(mod, f"{stage.name}_flow")
     return mod.run  # record, convert, evaluate: the flow with the config's task runner
@@ -258,9 +261,10 @@ def run_stages(cfg: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
         i = 0
         while i < len(stages):
             stage = stages[i]
-            if not switches[stage.name]:
-                log.info("stage %s: SKIPPED, switched off (pipeline.stages.%s=false)", stage.id, stage.name)
-                outcomes.append(pl.StageOutcome(stage.id, "disabled", reason=f"pipeline.stages.{stage.name}=false"))
+            off = pl.switched_off(cfg, stage)
+            if off:
+                log.info("stage %s: SKIPPED, switched off (%s)", stage.id, off)
+                outcomes.append(pl.StageOutcome(stage.id, "disabled", reason=off))
                 i += 1
                 continue
             group = []

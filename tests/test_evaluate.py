@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from tiny_models import tiny_low_policy
 
 from bihil.eval.closed_loop import TrialSpec, eval_seed, run_rollout, training_seeds, trial_plan
 from bihil.eval.policies import EvalPolicy, HighState, LeaderCommand
@@ -233,26 +234,6 @@ def test_report_refuses_inconsistent_outcomes():
 # --- trained-policy adapters on tiny models ---
 
 
-def _tiny_low(cfg, variant, instruction_dim=8):
-    from bihil.policy.low_level import QUANTITIES_FORCE, QUANTITIES_NO_FORCE, LowLevelPolicy, NormStats, PolicySpec
-    from bihil.sim.episode import SimWorld
-
-    low = dict(cfg["low"], variant=variant)
-    force = variant != "bi_act_no_force"
-    q = list(QUANTITIES_FORCE if force else QUANTITIES_NO_FORCE)
-    dim = instruction_dim if variant in ("bihil", "command_only") else 0
-    cam = cfg["sim"]["camera"]
-    spec = PolicySpec(list(cfg["task"]["cameras"]), 5, dim, int(cam["height"]), int(cam["width"]), q)
-    torch.manual_seed(0)
-    policy = LowLevelPolicy(low, spec)
-    # Actions pinned to the start pose (tiny std): an untrained network then commands "stay home".
-    home = SimWorld(cfg, "left", 0, render=False).q_home
-    a_mean = torch.tensor(np.concatenate([home] + [np.zeros(5)] * (len(q) - 1)), dtype=torch.float32)
-    n = spec.state_dim
-    policy.set_normalization(NormStats(torch.zeros(n), torch.ones(n), a_mean, torch.full((n,), 1e-4)))
-    return policy.eval()
-
-
 @pytest.mark.parametrize("variant", ["bi_act", "bi_act_no_force"])
 def test_flat_variants_load_from_the_training_run_dir(make_cfg, variant):
     from bihil.eval.policies import low_policy_path, make_policy
@@ -263,7 +244,7 @@ def test_flat_variants_load_from_the_training_run_dir(make_cfg, variant):
     with pytest.raises(FileNotFoundError, match=f"low/{variant}/policy.pt"):
         make_policy(cfg, variant)
     assert [m.split(":")[0] for m in missing_models(cfg, [variant, "bihil", "oracle"])] == [variant, "bihil", "bihil"]
-    save_policy(low_policy_path(cfg, variant), _tiny_low(cfg, variant))
+    save_policy(low_policy_path(cfg, variant), tiny_low_policy(cfg, variant))
     policy = make_policy(cfg, variant)
     assert missing_models(cfg, [variant]) == []
     assert policy.stepper is None and policy.force is (variant == "bi_act")
@@ -278,7 +259,7 @@ def test_evaluation_can_override_the_low_levels_chunking(make_cfg):
     from bihil.policy.low_level import save_policy
 
     cfg = make_cfg("task.time_limit_s=0.3")
-    save_policy(low_policy_path(cfg, "bi_act"), _tiny_low(cfg, "bi_act"))
+    save_policy(low_policy_path(cfg, "bi_act"), tiny_low_policy(cfg, "bi_act"))
     trained = make_policy(cfg, "bi_act").low.chunker
     cfg = make_cfg("task.time_limit_s=0.3", "eval.execute_horizon=3", "eval.temporal_ensemble=true")
     policy = make_policy(cfg, "bi_act")
@@ -297,7 +278,7 @@ def test_replay_check_compares_the_policy_with_the_demonstration_it_is_shown(mak
     from bihil.sim.episode import SimWorld
 
     cfg = make_cfg("task.time_limit_s=1.5")
-    save_policy(low_policy_path(cfg, "bi_act"), _tiny_low(cfg, "bi_act"))
+    save_policy(low_policy_path(cfg, "bi_act"), tiny_low_policy(cfg, "bi_act"))
     check = replay_check(cfg, "bi_act", "right")
     n = check.n_low_ticks
     assert n == 150 and check.command_accuracy is None  # Bi-ACT has no high level
@@ -350,7 +331,7 @@ def test_hierarchy_runs_high_level_memory_and_low_level_on_live_frames(make_cfg)
         for i, s in enumerate(cfg["task"]["subtasks"])
     }
     stepper = HighLevelStepper(loaded, high_cfg, float(cfg["sim"]["camera"]["rate_hz"]))
-    runner = LowLevelRunner(_tiny_low(cfg, "bihil"))
+    runner = LowLevelRunner(tiny_low_policy(cfg, "bihil"))
     seen = []
     step = runner.step
 
@@ -454,7 +435,7 @@ def test_oracle_high_variant_runs_a_trained_low_level_under_the_demos_timing(mak
     embed_instructions_for_config(cfg)
     emb = instruction_embeddings(cfg, DatasetLayout.from_config(cfg))
     first = cfg["task"]["subtasks"][0]["instruction"]
-    save_policy(low_policy_path(cfg, "command_only"), _tiny_low(cfg, "command_only", len(emb[first])))
+    save_policy(low_policy_path(cfg, "command_only"), tiny_low_policy(cfg, "command_only", len(emb[first])))
     assert missing_models(cfg, ["oracle_high_command"]) == []  # the low level only
     policy = make_policy(cfg, "oracle_high_command")
     seen = []

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bihil import pipeline as pl
@@ -71,17 +72,19 @@ def test_fingerprints_follow_the_config_sections_each_stage_reads(make_cfg):
     base = make_cfg(*PIPELINE_OVERRIDES)
     fp = {s.id: pl.fingerprint(base, s).value for s in pl.plan(base)}
     assert set(fp) == {"record", "convert", "annotate", "augment", "embed", "train_high.bihil",
-                       "train_low.bihil", "evaluate"}  # fmt: skip
+                       "train_low.bihil", "aggregate.bihil", "evaluate"}  # fmt: skip
 
     def changed(*overrides: str) -> set[str]:
         cfg = make_cfg(*PIPELINE_OVERRIDES, *overrides)
         return {s.id for s in pl.plan(cfg) if pl.fingerprint(cfg, s).value != fp[s.id]}
 
     # Fingerprints cover a stage's own config; what it reads from earlier stages enters as file content.
-    assert changed("low.lr=0.5") == {"train_low.bihil", "evaluate"}
-    assert changed("high.lr=0.5") == {"train_high.bihil", "evaluate"}
+    assert changed("low.lr=0.5") == {"train_low.bihil", "aggregate.bihil", "evaluate"}
+    assert changed("high.lr=0.5") == {"train_high.bihil", "aggregate.bihil", "evaluate"}
     assert changed("data.dabi.n_copies=3") == {"augment"}
-    assert changed("sim.camera.jpeg_quality=50") == {"record", "evaluate"}
+    assert changed("sim.camera.jpeg_quality=50") == {"record", "aggregate.bihil", "evaluate"}
+    assert changed("aggregate.rounds=2") == {"aggregate.bihil", "evaluate"}
+    assert changed("eval.variants=[bihil,oracle]") == {"evaluate"}  # which systems: not what bihil's rounds do
     assert changed("train.progress=false", "runner.kind=thread", "mlflow.experiment_prefix=x") == set()
 
 
@@ -160,8 +163,10 @@ def test_first_run_runs_every_stage_and_tracks_it(first_run):
 
     doc, tmp = first_run["doc"], first_run["tmp"]
     assert doc["status"] == "completed"
-    assert _status(doc) == {s: "ran" for s in ("record", "convert", "annotate", "augment", "embed",
-                                                "train_high.bihil", "train_low.bihil", "evaluate")}  # fmt: skip
+    assert _status(doc) == {**{s: "ran" for s in ("record", "convert", "annotate", "augment", "embed",
+                                                   "train_high.bihil", "train_low.bihil", "evaluate")},
+                            "aggregate.bihil": "disabled"}  # fmt: skip
+    assert {s["id"]: s["reason"] for s in doc["stages"]}["aggregate.bihil"] == "aggregate.rounds=0"
     print("first run, wall s per stage:", {s["id"]: round(s["wall_s"], 1) for s in doc["stages"]})
     stages = {s["id"]: s for s in doc["stages"]}
     # The overrides reached the stages: the test profile's two episodes, in this test's tree.
@@ -171,7 +176,10 @@ def test_first_run_runs_every_stage_and_tracks_it(first_run):
     assert (tmp / "runs" / "balls" / "eval" / "bihil" / "report.md").is_file()
     summary = json.loads(Path(doc["summary_path"]).read_text())
     assert summary["overrides"] == first_run["overrides"] and _status(summary) == _status(doc)
-    for s in doc["stages"]:  # a record beside each stage's outputs
+    for s in doc["stages"]:  # a record beside each stage's outputs (a switched-off stage has none)
+        if s["status"] == "disabled":
+            assert s["record"] == ""
+            continue
         rec = json.loads(Path(s["record"]).read_text())
         assert rec["fingerprint"] == s["fingerprint"] and rec["stage"] == s["id"]
 
@@ -184,7 +192,7 @@ def test_first_run_runs_every_stage_and_tracks_it(first_run):
     (parent,) = [r for r in runs if r.data.tags.get("pipeline") == "true"]
     assert json.loads(parent.data.params["overrides"]) == first_run["overrides"]
     stage_runs = {r.data.tags["pipeline.stage_id"]: r for r in runs if "pipeline.stage_id" in r.data.tags}
-    assert set(stage_runs) == set(stages)
+    assert set(stage_runs) == set(stages) - {"aggregate.bihil"}  # a switched-off stage runs nothing
     assert all(r.data.tags["mlflow.parentRunId"] == parent.info.run_id for r in stage_runs.values())
     low = [r for r in runs if r.info.run_name == "low-bihil"]
     assert low and by_id[low[0].data.tags["mlflow.parentRunId"]].info.run_name == "stage train_low.bihil"
@@ -200,7 +208,7 @@ def test_rerun_with_nothing_changed_recomputes_nothing(first_run):
     t0 = time.perf_counter()
     doc = _flow_module("pipeline").bihil(first_run["overrides"])
     wall = time.perf_counter() - t0
-    assert set(_status(doc).values()) == {"cached"}, _status(doc)
+    assert _status(doc) == {**{k: "cached" for k in _status(doc)}, "aggregate.bihil": "disabled"}
     assert _mtimes(*roots) == before  # not one output file rewritten
     stages = {s["id"]: s for s in doc["stages"]}
     first = {s["id"]: s for s in first_run["doc"]["stages"]}
@@ -257,6 +265,52 @@ def test_switched_off_stage_is_skipped_with_a_reason(first_run):
 
 
 @pytest.mark.slow
+def test_aggregate_rolls_the_system_out_retrains_its_high_level_and_evaluation_reads_it(first_run):
+    """aggregate.rounds=1: one rollout per configuration of the trained Bi-HIL system, labelled by the
+    simulator's checks, a high level trained on demos + rollouts, and the evaluation on that high level."""
+    import mlflow
+
+    from bihil.aggregate.rollouts import load_rollout
+
+    tmp = first_run["tmp"]
+    overrides = [*first_run["overrides"], "aggregate.rounds=1", "aggregate.rollouts_per_configuration=1"]
+    doc = _flow_module("pipeline").bihil(overrides)
+    status = _status(doc)
+    assert status["aggregate.bihil"] == status["evaluate"] == "ran"
+    assert {k for k, v in status.items() if v == "cached"} == {"record", "convert", "annotate", "augment", "embed",
+                                                               "train_high.bihil", "train_low.bihil"}  # fmt: skip
+    stages = {s["id"]: s for s in doc["stages"]}
+    (rnd,) = stages["aggregate.bihil"]["report"]["rounds"]
+    assert [(r["configuration"], r["index"]) for r in rnd["rollouts"]] == [("left", 0), ("right", 0)]
+    assert rnd["rollout_rollouts"] == 2 and rnd["rollout_kept"] == 2 and rnd["demonstrations"] == 1
+    done = tmp / "runs" / "balls" / "aggregate" / "bihil" / "round_1"
+    assert sorted(p.name for p in (done / "rollouts").iterdir()) == ["left_000.npz", "right_000.npz"]
+    left = load_rollout(done / "rollouts" / "left_000.npz")
+    # Every 10th camera frame of a 3 s trial, labelled in task order (the start pose completes nothing).
+    assert len(left["t"]) == 30 and left["meta"]["seed"] == rnd["rollouts"][0]["seed"]
+    assert np.all(np.diff(left["subtask"]) >= 0) and left["spr"].min() >= 0 and left["spr"].max() <= 1
+    assert rnd["rollout_frames"] == 60 and (done / "trained.json").is_file()
+    ckpt = done / "high" / "checkpoints" / "last.pt"
+    assert ckpt.is_file()
+    # The evaluation read round 1's high level: the round's checkpoint is among its recorded inputs.
+    rec = json.loads(Path(stages["evaluate"]["record"]).read_text())
+    assert str(ckpt) in rec["input_files"]
+    # MLflow: the stage's run holds the aggregation's run, which holds the round's training run.
+    mlflow.set_tracking_uri(f"sqlite:///{tmp / 'mlflow.db'}")
+    exp = mlflow.get_experiment_by_name("bihil-balls")
+    runs = mlflow.search_runs([exp.experiment_id], output_format="list")
+    by_id = {r.info.run_id: r for r in runs}
+    agg = [r for r in runs if r.info.run_name == "aggregate-bihil"][-1]
+    assert by_id[agg.data.tags["mlflow.parentRunId"]].info.run_name == "stage aggregate.bihil"
+    assert agg.data.metrics["rollout_success_pct"] == 0.0 and agg.data.metrics["rollouts_kept"] == 2
+    (train,) = [r for r in runs if r.info.run_name == "aggregate-bihil-round1"]
+    assert train.data.tags["mlflow.parentRunId"] == agg.info.run_id
+    # Nothing changed: nothing reruns.
+    again = _flow_module("pipeline").bihil(overrides)
+    assert set(_status(again).values()) == {"cached"}
+
+
+@pytest.mark.slow
 def test_training_stages_run_side_by_side_in_worker_processes(first_run):
     """pipeline.train_workers=2: the two training stages (their config changed) train in two processes at
     once, with their records, outcomes in pipeline order and MLflow runs nested as in the serial path."""
@@ -283,7 +337,7 @@ def test_training_stages_run_side_by_side_in_worker_processes(first_run):
     assert stage_run.data.metrics["wall_s"] > 0
     # The same again: cached in the parallel path too.
     again = _flow_module("pipeline").bihil(overrides)
-    assert set(_status(again).values()) == {"cached"}
+    assert set(_status(again).values()) == {"cached", "disabled"}
 
 
 def test_deployment_is_bihil_full_pipeline_with_an_overrides_parameter(prefect_harness):

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-# The stages in pipeline order. Training stages expand to one stage per variant (`train_high.<variant>`).
-STAGE_NAMES = ("record", "convert", "annotate", "augment", "embed", "train_high", "train_low", "evaluate")
+# The stages in pipeline order. Training stages expand to one stage per variant (`train_high.<variant>`),
+# `aggregate` to one per trained high-level variant.
+STAGE_NAMES = ("record", "convert", "annotate", "augment", "embed", "train_high", "train_low", "aggregate", "evaluate")
 
 
 @dataclass
@@ -21,6 +22,7 @@ class StageSwitches:
     embed: bool = True
     train_high: bool = True
     train_low: bool = True
+    aggregate: bool = True  # runs only with aggregate.rounds > 0
     evaluate: bool = True
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from bihil.config.aggregate import AggregateConfig
 from bihil.config.convert import ConvertConfig
 from bihil.config.data import DataConfig
 from bihil.config.embed import EmbedConfig
@@ -30,6 +31,7 @@ class Config:
     high: HighLevelConfig = field(default_factory=HighLevelConfig)
     low: LowLevelConfig = field(default_factory=LowLevelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    aggregate: AggregateConfig = field(default_factory=AggregateConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     paths: PathsConfig = field(default_factory=PathsConfig)
     runner: RunnerConfig = field(default_factory=RunnerConfig)

@@ -242,6 +242,13 @@ class OraclePolicy(EvalPolicy):
 
 
 def high_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
+    """The high level the evaluation loads: `train_high`'s run dir, or with `aggregate.rounds` = R > 0 the
+    aggregate stage's round R (a rollout of round r loads round r - 1 through a config with rounds = r - 1)."""
+    from bihil.aggregate.layout import round_high_dir
+
+    rounds = int(cfg["aggregate"]["rounds"])
+    if rounds > 0:
+        return round_high_dir(resolve(cfg["eval"]["runs_dir"]), cfg["task"]["name"], variant, rounds)
     return resolve(cfg["eval"]["runs_dir"]) / cfg["task"]["name"] / "high" / variant
 
 

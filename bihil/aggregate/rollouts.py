@@ -1,0 +1,215 @@
+"""One rollout of the aggregate stage: the trained system on a seed of the aggregate stream, the frames its
+high level saw (embedded by its own frozen encoder) and their labels from the simulator's subtask checks.
+
+    round_jobs(cfg, variant, system, r) -> [RolloutJob]   round r's rollouts (seeds checked)
+    collect_rollout(cfg, job, path) -> dict               run one (worker side), write its .npz, summarise
+    load_rollout(path) -> dict                            read one back (a bad file: an error naming it)
+    to_series(rollout, ...) -> EpisodeSeries | None       what the high level trains on
+
+The labels are what `OracleHighLevel` gives at that frame: the command moves on a demonstration's lag after
+the subtask's check passed (the annotated segments end after the check, when the operator has let go), the
+SPR is the time in the subtask over the demonstration's duration of it (the scripted demonstration of the
+same seed, run without cameras). A real robot has no subtask checks; a person marking subtask boundaries in
+the rollout videos, as the annotate stage imports them for the demonstrations, would stand in for them."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bihil.data.high_level_dataset import EpisodeSeries
+from bihil.eval.policies import EvalPolicy, LeaderCommand, Observation, OracleHighLevel, TrainedHighLevel
+
+# Arrays of a rollout file, each indexed by kept frame (every embed.frame_stride-th camera frame).
+ARRAYS = ("t", "n_completed", "embeddings", "subtask", "spr", "t_in")
+FORMAT = 1
+
+
+@dataclass(frozen=True)
+class RolloutJob:
+    variant: str  # the high-level variant being aggregated
+    system: str  # the evaluated system it belongs to (bihil.eval.policies.VARIANTS): its low level drives
+    round_index: int  # 1-based; the rollout runs round r - 1's high level (0: train_high's)
+    configuration: str
+    index: int  # rollout index within the configuration, over all rounds
+    seed: int
+
+
+def with_rounds(cfg: Mapping[str, Any], rounds: int) -> dict[str, Any]:
+    """A copy of the config whose `aggregate.rounds` is `rounds`: its evaluation loads that round's high level."""
+    return {**cfg, "aggregate": {**cfg["aggregate"], "rounds": int(rounds)}}
+
+
+def rollout_seed(cfg: Mapping[str, Any], configuration_index: int, index: int) -> int:
+    """The evaluation's seed derivation on the aggregate stream."""
+    from bihil.eval.closed_loop import eval_seed
+
+    stream = int(cfg["aggregate"]["seed_stream"])
+    return eval_seed({**cfg, "eval": {**cfg["eval"], "seed_stream": stream}}, configuration_index, index)
+
+
+def round_jobs(cfg: Mapping[str, Any], variant: str, system: str, round_index: int) -> list[RolloutJob]:
+    """Round r's rollouts: indices (r-1)*n .. r*n-1 of every configuration of the task. A seed that a
+    recording or one of the system's evaluation trials uses is refused: the rollouts must be new states."""
+    from bihil.eval.closed_loop import training_seeds, trial_plan
+
+    n = int(cfg["aggregate"]["rollouts_per_configuration"])
+    forbidden = training_seeds(cfg) | {t.seed for t in trial_plan(cfg, system)}
+    jobs = []
+    for ci, conf in enumerate(cfg["task"]["configurations"]):
+        for i in range((round_index - 1) * n, round_index * n):
+            seed = rollout_seed(cfg, ci, i)
+            if seed in forbidden:
+                raise ValueError(
+                    f"aggregate: rollout {conf}/{i} has seed {seed}, which a recording or an evaluation trial "
+                    "uses; change aggregate.seed_stream"
+                )
+            jobs.append(RolloutJob(variant, system, round_index, conf, i, seed))
+    return jobs
+
+
+class FrameRecorder(EvalPolicy):
+    """A trained hierarchical policy, unchanged, that also keeps what its high level would see at every
+    `stride`-th camera frame: (t, subtasks completed, the frames' embeddings by the high level's encoder).
+    Rendering here changes nothing in the rollout: the frames are rendered once per step and the policy's
+    own query at that step reuses them."""
+
+    needs_images = True
+
+    def __init__(self, policy: EvalPolicy, stride: int):
+        high = getattr(policy, "high", None)
+        if not isinstance(high, TrainedHighLevel):
+            raise ValueError(f"aggregate: system {getattr(policy, 'name', policy)} has no trained high level")
+        if stride < 1:
+            raise ValueError(f"aggregate: frame stride {stride} must be >= 1")
+        self.policy, self.encoder, self.stride = policy, high.encoder, int(stride)
+        self.force = policy.force
+        self.seen: list[tuple[float, int, np.ndarray]] = []
+
+    def reset(self, configuration: str, seed: int) -> None:
+        self.seen = []
+        self.policy.reset(configuration, seed)
+
+    def high_tick(self, obs: Observation):
+        return self.policy.high_tick(obs)
+
+    def low_tick(self, obs: Observation) -> LeaderCommand:
+        if obs.frame_index % self.stride == 0:
+            self.seen.append((obs.t, obs.n_completed, self.encoder.embed_jpegs(obs.frames.jpegs())))
+        return self.policy.low_tick(obs)
+
+    def close(self) -> None:
+        self.policy.close()
+
+
+def oracle_labels(
+    oracle: OracleHighLevel, times: Sequence[float], n_completed: Sequence[int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(subtask, SPR, time in the subtask over the demonstration's duration of it) at each kept frame, as
+    the oracle high level (timing already set, `reset` or `set_timing`) reads the simulator's checks."""
+    subtask, spr, t_in = [], [], []
+    start, current = 0.0, 0
+    for t, done in zip(times, n_completed, strict=True):
+        state = oracle.tick(Observation(float(t), 0, 0, 0, {}, None, int(done)))
+        if state.subtask_index != current:
+            start, current = float(t), state.subtask_index
+        subtask.append(state.subtask_index)
+        spr.append(state.spr)
+        t_in.append((float(t) - start) / oracle.duration[state.subtask_index])
+    return np.array(subtask, np.int64), np.array(spr, np.float32), np.array(t_in, np.float32)
+
+
+def collect_rollout(cfg: Mapping[str, Any], job: RolloutJob, path: str | Path) -> dict[str, Any]:
+    """Run the job's rollout, label its frames, write them to `path` (.npz, atomically); its summary."""
+    from bihil.eval.closed_loop import TrialSpec, run_rollout
+    from bihil.eval.stage import policy_for
+
+    prev = with_rounds(cfg, job.round_index - 1)
+    recorder = FrameRecorder(policy_for(prev, job.system), int(cfg["embed"]["frame_stride"]))
+    r = run_rollout(prev, recorder, TrialSpec(job.system, job.configuration, job.index, job.seed))
+    if len(recorder.seen) == 0:
+        raise RuntimeError(f"aggregate: rollout {job.configuration}/{job.index} kept no frames")
+    oracle = OracleHighLevel(cfg)
+    oracle.reset(job.configuration, job.seed)  # the scripted demonstration of this seed, for its timing
+    times = np.array([t for t, _, _ in recorder.seen], np.float64)
+    done = np.array([n for _, n, _ in recorder.seen], np.int64)
+    subtask, spr, t_in = oracle_labels(oracle, times, done)
+    summary = {
+        **asdict(job),
+        "n_completed_end": r.n_completed,
+        "n_subtasks": r.n_subtasks,
+        "end": r.end,
+        "success": r.success,
+        "sim_s": round(r.sim_s, 3),
+        "wall_s": round(r.wall_s, 3),
+        "n_frames": len(times),
+    }
+    arrays = {"t": times, "n_completed": done, "subtask": subtask, "spr": spr, "t_in": t_in,
+              "embeddings": np.stack([e for _, _, e in recorder.seen]).astype(np.float32)}  # fmt: skip
+    write_rollout(path, arrays, summary)
+    return {**summary, "path": str(path)}
+
+
+def write_rollout(path: str | Path, arrays: Mapping[str, np.ndarray], summary: Mapping[str, Any]) -> None:
+    """One rollout file (.npz): the `ARRAYS` and the summary as JSON; written under a temporary name first."""
+    from bihil.atomic import atomic_path
+
+    missing = [k for k in ARRAYS if k not in arrays]
+    if missing:
+        raise ValueError(f"{path}: rollout arrays {missing} missing")
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(
+            f, **{k: np.asarray(arrays[k]) for k in ARRAYS}, meta=np.array(json.dumps({"format": FORMAT, **summary}))
+        )
+
+
+def load_rollout(path: str | Path) -> dict[str, Any]:
+    """A rollout file back: its arrays and its summary (`meta`). A file that is not one is an error that
+    names it and what is wrong."""
+    import zipfile
+
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+        raise ValueError(f"{path}: not a readable rollout file ({err}); delete it to collect it again") from err
+    missing = [k for k in (*ARRAYS, "meta") if k not in data]
+    if missing:
+        raise ValueError(f"{path}: rollout file lacks {missing}; delete it to collect it again")
+    meta = json.loads(str(data.pop("meta")))
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: rollout format {meta.get('format')}, expected {FORMAT}")
+    n = len(data["t"])
+    bad = [k for k in ARRAYS if len(data[k]) != n]
+    if n == 0 or bad:
+        raise ValueError(f"{path}: {n} frames, but {bad or 'none'} of other lengths")
+    if data["embeddings"].ndim != 3:
+        raise ValueError(f"{path}: embeddings of shape {data['embeddings'].shape}, expected (frames, cameras, dim)")
+    return {**data, "meta": meta}
+
+
+def to_series(
+    rollout: Mapping[str, Any], stall_factor: float, min_frames: int, frame_rate_hz: float
+) -> EpisodeSeries | None:
+    """The rollout up to the first frame whose time in its subtask passes `stall_factor` times the
+    demonstration's duration of that subtask (the arm is stuck from there on), as a high-level training
+    episode; None when fewer than `min_frames` frames are left."""
+    over = np.flatnonzero(np.asarray(rollout["t_in"]) > stall_factor)
+    n = int(over[0]) if len(over) else len(rollout["t"])
+    if n < min_frames:
+        return None
+    meta = rollout["meta"]
+    return EpisodeSeries(
+        f"rollout_r{meta['round_index']}_{meta['configuration']}_{meta['index']:03d}",
+        np.asarray(rollout["embeddings"][:n], np.float32),
+        np.asarray(rollout["subtask"][:n], np.int64),
+        np.asarray(rollout["spr"][:n], np.float32),
+        float(frame_rate_hz),
+        str(meta["configuration"]),
+    )
