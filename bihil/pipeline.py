@@ -514,18 +514,30 @@ def prepare_run_dir(cfg: Mapping[str, Any], stage: Stage, fp: Fingerprint) -> st
     if stage.name not in RUN_DIR_STAGE_NAMES:
         return None
     (run_dir,) = stage.spec.outputs(cfg, stage.variant)
+    key = run_dir_key(stage, fp)
     marker = run_dir / RUN_DIR_MARKER
     note = None
     if run_dir.exists():
         old = marker.read_text().strip() if marker.is_file() else ""
-        if old != fp.value:
+        if old != key:
             shutil.rmtree(run_dir)
             note = f"removed {run_dir}: trained for {'another config' if old else 'an unknown config'}"
         else:
             note = f"resuming {run_dir} (same fingerprint)"
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(marker, fp.value)
+    atomic_write_text(marker, key)
     return note
+
+
+def run_dir_key(stage: Stage, fp: Fingerprint) -> str:
+    """What a kept run dir must have been made for: the stage's fingerprint, except that the aggregate
+    stage's leaves out `aggregate.rounds` (round r depends on rounds 1..r only, so one more round keeps the
+    rounds already done)."""
+    if stage.name != "aggregate":
+        return fp.value
+    parts = json.loads(json.dumps(fp.parts))
+    parts["config"]["aggregate"].pop("rounds", None)
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
 
 
 @dataclass

@@ -134,6 +134,21 @@ def test_training_run_dir_is_reset_for_another_config_and_kept_for_a_retry(make_
     assert (run_dir / pl.RUN_DIR_MARKER).read_text() == fp2.value
 
 
+def test_aggregate_dir_is_kept_for_more_rounds_and_reset_for_another_config(make_cfg):
+    cfg = make_cfg(*PIPELINE_OVERRIDES, "aggregate.rounds=1")
+    stage = _stage("aggregate", "bihil")
+    (out,) = stage.spec.outputs(cfg, stage.variant)
+    pl.prepare_run_dir(cfg, stage, pl.fingerprint(cfg, stage))
+    (out / "round_1").mkdir()
+    more = make_cfg(*PIPELINE_OVERRIDES, "aggregate.rounds=3")
+    assert pl.fingerprint(more, stage).value != pl.fingerprint(cfg, stage).value  # the stage reruns ...
+    assert "resuming" in pl.prepare_run_dir(more, stage, pl.fingerprint(more, stage))
+    assert (out / "round_1").is_dir()  # ... from the rounds it has
+    other = make_cfg(*PIPELINE_OVERRIDES, "aggregate.rounds=3", "aggregate.stall_factor=3")
+    assert "removed" in pl.prepare_run_dir(other, stage, pl.fingerprint(other, stage))
+    assert not (out / "round_1").exists()
+
+
 # --- the flow, end to end through Prefect's test harness ---
 
 
@@ -308,6 +323,20 @@ def test_aggregate_rolls_the_system_out_retrains_its_high_level_and_evaluation_r
     # Nothing changed: nothing reruns.
     again = _flow_module("pipeline").bihil(overrides)
     assert set(_status(again).values()) == {"cached"}
+    # One more round keeps round 1 (its rollouts and model are what round 2 starts from) and adds round 2.
+    kept = _mtimes(done)
+    more = _flow_module("pipeline").bihil([*overrides, "aggregate.rounds=2"])
+    status = _status(more)
+    assert status["aggregate.bihil"] == status["evaluate"] == "ran"
+    assert _mtimes(done) == kept
+    (r1, r2) = {s["id"]: s for s in more["stages"]}["aggregate.bihil"]["report"]["rounds"]
+    assert r1["rollouts"] == [] and [(r["configuration"], r["index"]) for r in r2["rollouts"]] == [
+        ("left", 1),
+        ("right", 1),
+    ]
+    assert r2["rollout_rollouts"] == 4  # round 2 trains on both rounds' rollouts
+    second = json.loads(Path({s["id"]: s for s in more["stages"]}["evaluate"]["record"]).read_text())
+    assert str(done.parent / "round_2" / "high" / "checkpoints" / "last.pt") in second["input_files"]
 
 
 @pytest.mark.slow
