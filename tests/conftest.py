@@ -35,6 +35,19 @@ def make_cfg(data_dirs):
     return _make
 
 
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread for the test (modules opt in with `pytestmark`): conv-heavy tests and closed-loop
+    rollouts on a shared machine, where OpenMP threads contend (the test profile's train.num_threads does
+    the same inside fit)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def prefect_harness():
     """One Prefect test server for the whole session (it takes ~20 s to start)."""

@@ -18,13 +18,7 @@ from bihil.aggregate.rollouts import (
     write_rollout,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_rollout_seeds_are_new_states_and_rounds_do_not_share_them(make_cfg):

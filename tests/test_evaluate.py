@@ -15,13 +15,7 @@ from bihil.eval.policies import EvalPolicy, HighState, LeaderCommand
 from bihil.eval.report import ALL, outcomes_csv, read_outcomes_csv, result_table, wilson_interval
 from bihil.eval.schedule import CommandInterpolator, HierarchySchedule, steps_per_tick
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # --- schedule ---

@@ -33,15 +33,7 @@ from bihil.policy.low_level import (
     masked_l1,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Conv-heavy tests on a shared machine: one thread avoids OpenMP contention (the test profile's
-    train.num_threads does the same inside fit)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # torchvision efficientnet_b0, from its documented architecture (MBConv table of the EfficientNet paper,
