@@ -3,8 +3,10 @@
     .venv/bin/python bench/record.py [hydra overrides...]      (default profile: quick)
 
 Prints, measured in this one run on one core: the recording's real-time factor (simulated seconds per
-wall second, cameras on, MCAP written), the same without cameras, bare `mj_step` of the same scene for
-the same number of steps, and the ratios. Target: >= 10x real time at the quick profile."""
+wall second, cameras on, MCAP written), the same episode with its cameras rendered inside the control loop
+instead of after it, without cameras, bare `mj_step` of the same scene for the same number of steps, and
+the ratios. Target: >= 10x real time at the quick profile. Pin it to one core for the target's figure:
+`taskset -c 0 .venv/bin/python bench/record.py`."""
 
 from __future__ import annotations
 
@@ -29,6 +31,10 @@ def main(overrides: list[str]) -> None:
         summary = record_episode(cfg, 0)  # simulate + render + JPEG + MCAP
         rec_wall = time.perf_counter() - t0
         sim_s = summary.duration_s
+
+        t0 = time.perf_counter()
+        run_episode(cfg, "bench", summary.configuration, summary.seed, render_inline=True)
+        inline_wall = time.perf_counter() - t0  # simulation and cameras only: no MCAP
 
         t0 = time.perf_counter()
         run_episode(cfg, "bench", summary.configuration, summary.seed, render=False)
@@ -57,6 +63,10 @@ def main(overrides: list[str]) -> None:
         f"{summary.subtasks_completed}/{summary.n_subtasks} subtasks (seed {episode_seed(cfg['seed'], 0)})"
     )
     print(f"recording (cameras, MCAP): {rec_wall:7.2f} s wall  real-time factor {sim_s / rec_wall:6.1f}x")
+    print(
+        f"simulation, cameras inside the loop (no MCAP): {inline_wall:7.2f} s wall; the recording's simulation with "
+        f"the cameras after the loop: {summary.wall_s:7.2f} s (x{summary.wall_s / inline_wall:.2f})"
+    )
     print(f"simulation, no cameras:    {nocam_wall:7.2f} s wall  real-time factor {sim_s / nocam_wall:6.1f}x")
     print(f"bare mj_step:              {bare_wall:7.2f} s wall  real-time factor {sim_s / bare_wall:6.1f}x")
     print(

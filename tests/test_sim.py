@@ -384,3 +384,22 @@ def test_a_rendering_world_needs_no_mujoco_gl_in_the_environment(make_cfg):
     assert backend == cfg["sim"]["render_backend"]
     assert (int(h), int(w)) == (cam["height"], cam["width"] * len(cfg["task"]["cameras"]))
     assert int(peak) > 0  # something was drawn
+
+
+def test_frames_rendered_after_the_loop_are_the_ones_rendered_in_it(make_cfg):
+    """The recording renders its frames after the control loop, from the positions saved at each camera
+    step. They must be the bytes the cameras gave inside the loop, frame for frame: one step late or early
+    would show the moving arm elsewhere."""
+    cfg = make_cfg("task.time_limit_s=3")
+    seed = episode_seed(0, 0)
+    after = run_episode(cfg, "t", "left", seed)
+    inline = run_episode(cfg, "t", "left", seed, render_inline=True)
+    np.testing.assert_array_equal(after.frame_t, inline.frame_t)
+    for arm in ("leader", "follower"):
+        np.testing.assert_array_equal(after.joints[arm]["position"], inline.joints[arm]["position"])
+    for cam in cfg["task"]["cameras"]:
+        frames, ref = after.frames[cam], inline.frames[cam]
+        assert len(frames) == len(after.frame_t) == 300
+        assert frames == ref
+        # The check can fail: the pictures change from one camera step to the next while the arm moves.
+        assert sum(a != b for a, b in zip(ref, ref[1:], strict=False)) >= 50

@@ -251,6 +251,25 @@ class SimWorld:
             self.cameras.close()
 
 
+def render_frames(world: SimWorld, shown_q: list[np.ndarray]) -> list[list[bytes]]:
+    """Each camera's JPEGs of the scene at these positions, camera by camera. The kinematics are
+    recomputed in a scratch MjData (mj_kinematics, mj_comPos, mj_camlight are what mj_step's forward pass
+    computes from qpos for the scene's bodies, geoms, cameras and lights), so the pictures are those the
+    simulation showed."""
+    import mujoco
+
+    model, scratch = world.model, mujoco.MjData(world.model)
+    out: list[list[bytes]] = [[] for _ in world.cameras.names]
+    for q in shown_q:
+        scratch.qpos[:] = q
+        mujoco.mj_kinematics(model, scratch)
+        mujoco.mj_comPos(model, scratch)
+        mujoco.mj_camlight(model, scratch)
+        for jpgs, jpg in zip(out, world.cameras.capture(scratch), strict=True):
+            jpgs.append(jpg)
+    return out
+
+
 # Velocity scale of the smoothed Coulomb friction in the identified model [rad/s].
 FRICTION_SMOOTHING = 1e-3
 
@@ -262,9 +281,15 @@ def run_episode(
     seed: int,
     *,
     render: bool = True,
+    render_inline: bool = False,
     diagnostics: bool = False,
 ) -> EpisodeResult:
-    """Simulate one teleoperated demonstration. `cfg` is the plain-dict project config."""
+    """Simulate one teleoperated demonstration. `cfg` is the plain-dict project config.
+
+    The cameras render after the control loop, from the positions saved at each camera step: nothing in
+    the loop reads an image, and rendering in one pass is cheaper than interleaving it with the physics
+    (bench/record.py). The frames are the same bytes as rendering inside the loop (`render_inline=True`),
+    because the scene is drawn from the same kinematics (tests/test_sim.py)."""
     wall0 = time.perf_counter()
     task, sim = cfg["task"], cfg["sim"]
     world = SimWorld(cfg, configuration, seed, render=render)  # picks the GL backend before mujoco loads
@@ -299,6 +324,10 @@ def run_episode(
     failure = None
     done_at = None
     obs = ctrl.obs
+    # After SimWorld's mj_forward, the data's kinematics are those of the start qpos; after each mj_step,
+    # those of the qpos it started from. `kin_q` tracks that qpos at camera steps.
+    kin_q = data.qpos.copy()
+    shown_q: list[np.ndarray] = []
     qpos, qfrc_bias, ctrl_arr, qfrc_applied = data.qpos, data.qfrc_bias, data.ctrl, data.qfrc_applied
     k = 0
     for k in range(n_max):  # noqa: B007 (k is the episode length afterwards)
@@ -315,8 +344,11 @@ def run_episode(
         row[2] = obs.tau_reac
         if k % cam_every == 0:
             if cams is not None:
-                for c, jpg in zip(task["cameras"], cams.capture(data), strict=True):
-                    frames[c].append(jpg)
+                if render_inline:
+                    for c, jpg in zip(task["cameras"], cams.capture(data), strict=True):
+                        frames[c].append(jpg)
+                else:
+                    shown_q.append(kin_q.copy())
             frame_t.append(t)
             tracker.update(t, data)
             failure = failed(data)
@@ -326,11 +358,16 @@ def run_episode(
                 done_at = k
             if done_at is not None and k - done_at >= settle_steps:
                 break
+        if (k + 1) % cam_every == 0 and cams is not None and not render_inline:
+            kin_q[:] = qpos  # mj_step computes the kinematics of this qpos: what the next camera step shows
         mujoco.mj_step(model, data)
         if diagnostics:
             diag_contact[k] = contact_joint_torque(model, data, truth_dofs) @ truth_map
             diag_hand[k] = hand
     n = k + 1
+    if shown_q:
+        for c, jpgs in zip(task["cameras"], render_frames(world, shown_q), strict=True):
+            frames[c].extend(jpgs)
     world.close()
     log = log[:n]
     joints = {
