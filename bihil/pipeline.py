@@ -303,7 +303,11 @@ def stage_config(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any]:
         _drop(out["low"], "variants")
     if stage.name == "aggregate":  # which systems are compared: not what one variant's rounds do
         _drop(out["low"], "variants")
-        _drop(out["eval"], "variants")
+        # Nor which trials the evaluation runs: those keys only name seeds that the rollouts must not share,
+        # and the evaluation's trial plan refuses a rollout's seed itself. More trials, or other seeds, do
+        # not roll the systems out again.
+        for key in ("variants", "trials_per_configuration", "configurations", "seed_stream", "video"):
+            _drop(out["eval"], key)
     return out
 
 

@@ -36,6 +36,12 @@ def test_rollout_seeds_are_new_states_and_rounds_do_not_share_them(make_cfg):
     same = make_cfg("aggregate.seed_stream=7919", "eval.seed_stream=7919")
     with pytest.raises(ValueError, match="change aggregate.seed_stream"):
         round_jobs(same, "bihil", "bihil", 1)
+    # The evaluation refuses them too, whichever stage reads the seeds first (the aggregate stage's
+    # fingerprint leaves the trial plan out, so a cached aggregation does not check a new one).
+    trial_plan(make_cfg("aggregate.rounds=1", "aggregate.seed_stream=31337"), "bihil")  # other streams: fine
+    clash = make_cfg("aggregate.rounds=1", "aggregate.seed_stream=7919", "eval.seed_stream=7919")
+    with pytest.raises(ValueError, match="aggregation rollout's seed; change eval.seed_stream"):
+        trial_plan(clash, "bihil")
 
 
 def test_oracle_labels_follow_the_checks_with_the_demos_lag(make_cfg):

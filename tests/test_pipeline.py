@@ -85,6 +85,9 @@ def test_fingerprints_follow_the_config_sections_each_stage_reads(make_cfg):
     assert changed("sim.camera.jpeg_quality=50") == {"record", "aggregate.bihil", "evaluate"}
     assert changed("aggregate.rounds=2") == {"aggregate.bihil", "evaluate"}
     assert changed("eval.variants=[bihil,oracle]") == {"evaluate"}  # which systems: not what bihil's rounds do
+    # Which trials: more of them, or fresh seeds, do not roll the systems out again; how a trial runs does.
+    assert changed("eval.trials_per_configuration=7", "eval.seed_stream=31337") == {"evaluate"}
+    assert changed("eval.time_limit_s=50") == {"aggregate.bihil", "evaluate"}
     assert changed("train.progress=false", "runner.kind=thread", "mlflow.experiment_prefix=x") == set()
 
 

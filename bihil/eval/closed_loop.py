@@ -101,9 +101,19 @@ def training_seeds(cfg: Mapping[str, Any]) -> set[int]:
     return {episode_seed(int(cfg["seed"]), i) for i in range(int(cfg["n_episodes"]))}
 
 
+def aggregate_seeds(cfg: Mapping[str, Any]) -> set[int]:
+    """The seeds that the aggregate stage's rounds 1..`aggregate.rounds` roll out on (empty when it is off)."""
+    from bihil.aggregate.rollouts import rollout_seed
+
+    agg = cfg.get("aggregate") or {}
+    n = int(agg.get("rounds", 0)) * int(agg.get("rollouts_per_configuration", 0))
+    return {rollout_seed(cfg, ci, i) for ci in range(len(cfg["task"]["configurations"])) for i in range(n)}
+
+
 def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
     """`eval.trials_per_configuration` trials of every configuration (`eval.configurations`, default the
-    task's), on seeds of the eval stream; a seed that a recorded demo used is refused."""
+    task's), on seeds of the eval stream. A seed that a recorded demo or an aggregation rollout used is
+    refused: the trials are states no model was trained on."""
     ev, task = cfg["eval"], cfg["task"]
     confs = list(ev["configurations"] or task["configurations"])
     unknown = [c for c in confs if c not in task["configurations"]]
@@ -113,7 +123,7 @@ def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
     if n < 1:
         raise ValueError(f"eval.trials_per_configuration={n}: must be >= 1")
     film = int(ev["video"]["trial"]) if ev["video"]["enabled"] else -1
-    train = training_seeds(cfg)
+    train, rollouts = training_seeds(cfg), aggregate_seeds(cfg)
     plan = []
     for conf in confs:
         ci = list(task["configurations"]).index(conf)
@@ -121,6 +131,10 @@ def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
             seed = eval_seed(cfg, ci, k)
             if seed in train:
                 raise ValueError(f"eval: seed {seed} of trial {conf}/{k} is a recording seed; change eval.seed_stream")
+            if seed in rollouts:
+                raise ValueError(
+                    f"eval: seed {seed} of trial {conf}/{k} is an aggregation rollout's seed; change eval.seed_stream"
+                )
             plan.append(TrialSpec(variant, conf, k, seed, film=k == film))
     return plan
 
