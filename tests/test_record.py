@@ -87,6 +87,19 @@ def test_rerun_records_nothing_and_a_changed_config_records_again(recorded, tmp_
     assert not record_episode(changed, 0).skipped
 
 
+def test_the_metadata_names_retried_subtasks_only_when_the_operator_may_retry(recorded, tmp_path):
+    from bihil.record.reader import read_metadata
+
+    cfg, summary = recorded
+    assert "operator_retried" not in read_metadata(summary.path)  # the default: recordings as they were
+    ready = json.loads(json.dumps(cfg))
+    ready["sim"]["operator"]["retries"] = 1
+    ready["paths"]["raw_dir"] = str(tmp_path)
+    rec = record_episode(ready, 0)
+    assert read_metadata(rec.path)["operator_retried"] == [] and rec.retried == 0  # 2 s: nothing to retry yet
+    assert record_episode(ready, 0).skipped
+
+
 def test_a_killed_recording_leaves_no_file_under_its_final_name(make_cfg, monkeypatch):
     import bihil.record.writer as writer
 

@@ -267,7 +267,7 @@ def test_a_demo_with_the_default_wobbling_hand_succeeds(make_cfg, configuration)
     assert r.success and len(r.completed) == 12
 
 
-def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3):
+def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int = 0, missed=None):
     """An operator whose plan is one 4 s free move with the gripper open, then one with it closed."""
     from bihil.sim.episode import HOME_TCP
     from bihil.sim.operator import ScriptedOperator
@@ -280,8 +280,8 @@ def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3):
         SubtaskPlan("a", "a", [Waypoint((x + 0.05, y, z, p), GRIP_OPEN, 4.0)]),
         SubtaskPlan("b", "b", [Waypoint((x, y, z, p), GRIP_CLOSE, 4.0)]),
     ]
-    op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=wobble_rad, pause_s=[0.1, 0.1])
-    return ScriptedOperator(plan, arm, op_cfg, np.random.default_rng(seed), q0, 0.001), q0
+    op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=wobble_rad, pause_s=[0.1, 0.1], retries=retries)
+    return ScriptedOperator(plan, arm, op_cfg, np.random.default_rng(seed), q0, 0.001, missed=missed), q0
 
 
 def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
@@ -403,3 +403,48 @@ def test_frames_rendered_after_the_loop_are_the_ones_rendered_in_it(make_cfg):
         assert frames == ref
         # The check can fail: the pictures change from one camera step to the next while the arm moves.
         assert sum(a != b for a, b in zip(ref, ref[1:], strict=False)) >= 50
+
+
+def _spans_of(op, q0, seconds: float = 40.0) -> list[tuple[str, float, float]]:
+    """Drive the operator with the leader frozen at q0 (each move then ends at the patience timeout)."""
+    for i in range(int(seconds / 0.001)):
+        op.torque(i * 0.001, q0, np.zeros(5))
+        if op.done:
+            break
+    return [(sp.name, sp.start_s, sp.end_s) for sp in op.spans]
+
+
+def test_the_operator_tries_a_missed_subtask_again_and_only_that(make_cfg):
+    asked: list[int] = []
+
+    def missed_a_once(k: int) -> bool:
+        asked.append(k)
+        return k == 0 and asked.count(0) == 1
+
+    plain, q0 = _two_move_operator(make_cfg, 0.0)
+    once, _ = _two_move_operator(make_cfg, 0.0, retries=2, missed=missed_a_once)
+    (a0, b0), (a1, b1) = _spans_of(plain, q0), _spans_of(once, q0)
+    assert [a1[0], b1[0]] == ["a", "b"] and once.done
+    # Subtask a's moves ran twice (one annotated segment covers both attempts), b's once: a second "missed"
+    # answer of False ends the retries although one more was allowed.
+    assert [name for name, _ in once.retried] == ["a"]
+    attempt = a0[2] - a0[1] - 0.1  # a's moves without the pause before them
+    assert a1[2] - a1[1] == pytest.approx(a0[2] - a0[1] + attempt, abs=0.01)
+    assert b1[2] - b1[1] == pytest.approx(b0[2] - b0[1], abs=0.01)
+    assert asked == [0, 0, 1]
+    # Without retries the checks are never asked, and retries need them.
+    never, _ = _two_move_operator(make_cfg, 0.0, missed=lambda k: pytest.fail("asked"))
+    assert _spans_of(never, q0) == [(a0[0], a0[1], a0[2]), (b0[0], b0[1], b0[2])]
+    with pytest.raises(ValueError, match="needs the subtask checks"):
+        _two_move_operator(make_cfg, 0.0, retries=1)
+
+
+def test_retries_leave_a_demonstration_without_a_miss_as_it_was(make_cfg):
+    seed = episode_seed(0, 1)
+    plain = run_episode(make_cfg(), "t", "left", seed, render=False)
+    ready = run_episode(make_cfg("sim.operator.retries=1"), "t", "left", seed, render=False)
+    assert plain.success and ready.retried == []
+    for arm in ("leader", "follower"):
+        for q in ("position", "velocity", "effort"):
+            np.testing.assert_array_equal(plain.joints[arm][q], ready.joints[arm][q])
+    assert [(s.name, s.end_s) for s in plain.spans] == [(s.name, s.end_s) for s in ready.spans]

@@ -70,6 +70,11 @@ class OperatorConfig:
     # before; 43 of 44 seeded demonstrations succeeded at 0.03 rad, 5 of 8 at 0.05 rad.
     wobble_rad: float = 0.03
     wobble_tau_s: float = 0.3
+    # A person who sees that a subtask did not work (the drawer still shut after the pull, the ball still on the
+    # table) tries it again: this many more times per subtask, the subtask's moves from the start, while every
+    # earlier subtask is done (0: never; the demonstration goes on as if it had worked). A subtask that works
+    # the first time is not touched, so a recording without a miss is the same either way.
+    retries: int = 0
 
 
 @dataclass

@@ -40,6 +40,7 @@ class EpisodeSummary:
     bytes: int
     wall_s: float
     skipped: bool = False  # an identical recording was already there
+    retried: int = 0  # subtasks the operator tried again (sim.operator.retries)
 
 
 def episode_id(task: str, index: int) -> str:
@@ -109,6 +110,8 @@ def to_recording(cfg: dict[str, Any], result: EpisodeResult, key: str) -> Episod
         "scene": result.scene_facts,
         "effort": "RFOB reaction-torque estimate (N m; N for the gripper)",
     }
+    if int(sim["operator"]["retries"]) > 0:  # only then: without retries the recordings stay as they were
+        metadata["operator_retried"] = [name for name, _ in result.retried]
     return EpisodeRecording(
         episode_id=result.episode_id,
         metadata=metadata,
@@ -152,6 +155,7 @@ def record_episode(cfg: dict[str, Any], index: int) -> EpisodeSummary:
             path.stat().st_size,
             0.0,
             skipped=True,
+            retried=len(meta.get("operator_retried", [])),
         )
     result = run_episode(cfg, ep_id, configuration, seed)
     rec = to_recording(cfg, result, key)
@@ -171,6 +175,7 @@ def record_episode(cfg: dict[str, Any], index: int) -> EpisodeSummary:
         result.failure,
         size,
         result.wall_s,
+        retried=len(result.retried),
     )
 
 
@@ -181,6 +186,7 @@ def summary_table(summaries: list[EpisodeSummary]) -> dict[str, Any]:
         "recorded": sum(not s.skipped for s in summaries),
         "skipped": sum(s.skipped for s in summaries),
         "successful": sum(s.success for s in summaries),
+        "retried": sum(s.retried for s in summaries),
         "duration_s": round(sum(s.duration_s for s in summaries), 2),
         "bytes": sum(s.bytes for s in summaries),
         "rows": [asdict(s) for s in summaries],

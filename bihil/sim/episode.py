@@ -65,6 +65,7 @@ class EpisodeResult:
     # contacts, and the operator's hand torque, at the control rate.
     true_contact_torque: np.ndarray | None = None
     hand_torque: np.ndarray | None = None
+    retried: list[tuple[str, float]] = field(default_factory=list)  # subtasks the operator tried again, when
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -311,8 +312,8 @@ def run_episode(
         truth_map = np.vstack([np.eye(len(fi.dof)), np.eye(len(fi.dof))[-1]])
 
     plan = mod.make_plan(scene, task["subtasks"], sim["operator"], rng)
-    op = ScriptedOperator(plan, arm, sim["operator"], rng, q_home, dt)
     tracker, failed, cams = world.tracker, world.failed, world.cameras
+    op = ScriptedOperator(plan, arm, sim["operator"], rng, q_home, dt, missed=lambda k: len(tracker.completed) == k)
     cam_every, n_max = world.camera_every, world.max_steps
     n_j = len(ARM_JOINTS)
     log = np.zeros((n_max, 3, 2 * n_j))  # position, velocity, effort of [leader | follower]
@@ -398,4 +399,5 @@ def run_episode(
         wall_s=time.perf_counter() - wall0,
         true_contact_torque=diag_contact[:n] if diagnostics else None,
         hand_torque=diag_hand[:n] if diagnostics else None,
+        retried=list(op.retried),
     )

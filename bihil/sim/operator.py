@@ -10,6 +10,7 @@ bilateral controller makes it. Like a person, it moves on once the leader has co
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,7 +58,10 @@ class ScriptedOperator:
         rng: np.random.Generator,
         theta0: np.ndarray,
         dt: float,
+        missed: Callable[[int], bool] | None = None,
     ):
+        """`missed(k)`: whether subtask k is not done although every subtask before it is (what the person
+        sees at the end of its moves); needed when `op_cfg["retries"]` > 0."""
         self.plan = plan
         self.arm = arm
         self.dt = dt
@@ -74,6 +78,14 @@ class ScriptedOperator:
         if self.wobble_rad < 0 or self.wobble_tau <= 0:
             raise ValueError(f"sim.operator: wobble_rad {self.wobble_rad} must be >= 0 and wobble_tau_s > 0")
         self.wobble = np.zeros(4)  # the hand's current offset from the plan [rad]
+        self.retries = int(op_cfg.get("retries", 0))
+        if self.retries < 0:
+            raise ValueError(f"sim.operator.retries={self.retries}: must be >= 0")
+        if self.retries and missed is None:
+            raise ValueError("sim.operator.retries > 0 needs the subtask checks (missed=...)")
+        self.missed = missed
+        self._retries_left = self.retries
+        self.retried: list[tuple[str, float]] = []  # (subtask, time the retry began)
         # Where the hand "means" to be: the plan's last target, starting from the leader's pose.
         self._pose = forward_kinematics(arm, theta0[:4])
         self._sub = 0
@@ -131,6 +143,13 @@ class ScriptedOperator:
         if self._wp < len(sub.waypoints):
             self._start_waypoint(t, sub.waypoints[self._wp])
             return
+        if self._retries_left > 0 and self.missed is not None and self.missed(self._sub):
+            self._retries_left -= 1
+            self.retried.append((sub.name, t))
+            self._wp = 0
+            self._start_waypoint(t, sub.waypoints[0])
+            return
+        self._retries_left = self.retries
         self.spans.append(SubtaskSpan(sub.name, sub.instruction, self._span_start, t))
         self._span_start = t
         self._sub += 1
