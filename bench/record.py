@@ -5,8 +5,8 @@
 Prints, measured in this one run on one core: the recording's real-time factor (simulated seconds per
 wall second, cameras on, MCAP written), the same episode with its cameras rendered inside the control loop
 instead of after it, without cameras, bare `mj_step` of the same scene for the same number of steps, and
-the ratios. Target: >= 10x real time at the quick profile. Pin it to one core for the target's figure:
-`taskset -c 0 .venv/bin/python bench/record.py`."""
+the ratios. Target: >= 10x real time at the quick profile on one core: the bench pins itself to the first
+core it may use (Mesa's software GL renders in the calling thread, `sim.software_gl_threads=0`)."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def main(overrides: list[str]) -> None:
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # one core, as the target says
     import mujoco
 
     from bihil.config import compose_config, to_dict
@@ -79,7 +80,10 @@ def main(overrides: list[str]) -> None:
         f"wall, {1e3 * cam_wall / frames:.2f} ms a frame; with the bare physics the best real-time factor is "
         f"{sim_s / (cam_wall + bare_wall):.1f}x"
     )
-    print(f"target >= 10x real time: {'met' if sim_s / rec_wall >= 10 else 'NOT met'}")
+    print(
+        f"target >= 10x real time on one core (core {min(os.sched_getaffinity(0))}): "
+        f"{'met' if sim_s / rec_wall >= 10 else 'NOT met'}"
+    )
 
 
 if __name__ == "__main__":
