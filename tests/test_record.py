@@ -87,17 +87,21 @@ def test_rerun_records_nothing_and_a_changed_config_records_again(recorded, tmp_
     assert not record_episode(changed, 0).skipped
 
 
-def test_the_metadata_names_retried_subtasks_only_when_the_operator_may_retry(recorded, tmp_path):
+def test_the_metadata_names_retried_subtasks_only_where_there_were_any(recorded, tmp_path):
     from bihil.record.reader import read_metadata
+    from bihil.record.recorder import to_recording
+    from bihil.sim.episode import run_episode
 
     cfg, summary = recorded
-    assert "operator_retried" not in read_metadata(summary.path)  # the default: recordings as they were
+    assert "operator_retried" not in read_metadata(summary.path)
     ready = json.loads(json.dumps(cfg))
     ready["sim"]["operator"]["retries"] = 1
     ready["paths"]["raw_dir"] = str(tmp_path)
-    rec = record_episode(ready, 0)
-    assert read_metadata(rec.path)["operator_retried"] == [] and rec.retried == 0  # 2 s: nothing to retry yet
-    assert record_episode(ready, 0).skipped
+    rec = record_episode(ready, 0)  # 2 s: nothing to try again yet, so the recording is as without retries
+    assert "operator_retried" not in read_metadata(rec.path) and rec.retried == 0
+    result = run_episode(ready, "t", "left", 0, render=False)
+    result.retried = [("open_top_drawer", 1.5)]
+    assert to_recording(ready, result, "key").metadata["operator_retried"] == ["open_top_drawer"]
 
 
 def test_a_killed_recording_leaves_no_file_under_its_final_name(make_cfg, monkeypatch):

@@ -110,7 +110,7 @@ def to_recording(cfg: dict[str, Any], result: EpisodeResult, key: str) -> Episod
         "scene": result.scene_facts,
         "effort": "RFOB reaction-torque estimate (N m; N for the gripper)",
     }
-    if int(sim["operator"]["retries"]) > 0:  # only then: without retries the recordings stay as they were
+    if result.retried:  # only then: a recording without a retry is the same whether retries are on or off
         metadata["operator_retried"] = [name for name, _ in result.retried]
     return EpisodeRecording(
         episode_id=result.episode_id,
