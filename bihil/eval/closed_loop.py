@@ -105,8 +105,8 @@ def aggregate_seeds(cfg: Mapping[str, Any]) -> set[int]:
     """The seeds that the aggregate stage's rounds 1..`aggregate.rounds` roll out on (empty when it is off)."""
     from bihil.aggregate.rollouts import rollout_seed
 
-    agg = cfg.get("aggregate") or {}
-    n = int(agg.get("rounds", 0)) * int(agg.get("rollouts_per_configuration", 0))
+    agg = cfg["aggregate"]
+    n = int(agg["rounds"]) * int(agg["rollouts_per_configuration"])
     return {rollout_seed(cfg, ci, i) for ci in range(len(cfg["task"]["configurations"])) for i in range(n)}
 
 

@@ -65,7 +65,7 @@ class EpisodeResult:
     # contacts, and the operator's hand torque, at the control rate.
     true_contact_torque: np.ndarray | None = None
     hand_torque: np.ndarray | None = None
-    retried: list[tuple[str, float]] = field(default_factory=list)  # subtasks the operator tried again, when
+    retried: list[tuple[str, float]] = field(default_factory=list)  # (subtask, time) of each retry by the operator
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -329,6 +329,7 @@ def run_episode(
     # those of the qpos it started from. `kin_q` tracks that qpos at camera steps.
     kin_q = data.qpos.copy()
     shown_q: list[np.ndarray] = []
+    deferred = cams is not None and not render_inline  # the cameras render after the loop, from shown_q
     qpos, qfrc_bias, ctrl_arr, qfrc_applied = data.qpos, data.qfrc_bias, data.ctrl, data.qfrc_applied
     k = 0
     for k in range(n_max):  # noqa: B007 (k is the episode length afterwards)
@@ -344,12 +345,11 @@ def run_episode(
         row[1] = obs.w
         row[2] = obs.tau_reac
         if k % cam_every == 0:
-            if cams is not None:
-                if render_inline:
-                    for c, jpg in zip(task["cameras"], cams.capture(data), strict=True):
-                        frames[c].append(jpg)
-                else:
-                    shown_q.append(kin_q.copy())
+            if deferred:
+                shown_q.append(kin_q.copy())
+            elif cams is not None:
+                for c, jpg in zip(task["cameras"], cams.capture(data), strict=True):
+                    frames[c].append(jpg)
             frame_t.append(t)
             tracker.update(t, data)
             failure = failed(data)
@@ -359,7 +359,7 @@ def run_episode(
                 done_at = k
             if done_at is not None and k - done_at >= settle_steps:
                 break
-        if (k + 1) % cam_every == 0 and cams is not None and not render_inline:
+        if deferred and (k + 1) % cam_every == 0:
             kin_q[:] = qpos  # mj_step computes the kinematics of this qpos: what the next camera step shows
         mujoco.mj_step(model, data)
         if diagnostics:

@@ -143,7 +143,7 @@ class ScriptedOperator:
         if self._wp < len(sub.waypoints):
             self._start_waypoint(t, sub.waypoints[self._wp])
             return
-        if self._retries_left > 0 and self.missed is not None and self.missed(self._sub):
+        if self._retries_left > 0 and self.missed(self._sub):  # retries > 0 needs `missed` (__init__)
             self._retries_left -= 1
             self.retried.append((sub.name, t))
             self._wp = 0
