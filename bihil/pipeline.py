@@ -1,7 +1,8 @@
 """The full pipeline's stage graph and its cache: which stages run, in which order, and which can be skipped.
 
 A stage's fingerprint is a hash of what decides its outputs: the config sections it reads, the content of
-the files it reads (its inputs) and the source of the code that computes it. After a stage completes, a
+the files it reads (its inputs) and the source of the code that computes it: its flow file and every module
+that file imports, found in the package's import graph (bihil/stage_code.py). After a stage completes, a
 *stage record* is written beside its outputs (`<pipeline.record_dir>/<stage id>.json`): the fingerprint,
 the digest of its outputs, its report and wall time. A later pipeline run skips a stage when the record's
 fingerprint equals the current one and its outputs still hash to what was recorded; anything else reruns
@@ -26,12 +27,14 @@ from typing import Any
 from bihil.atomic import atomic_write_text
 from bihil.config.pipeline import STAGE_NAMES
 from bihil.data.layout import DatasetLayout
-from bihil.paths import PROJECT_ROOT, resolve
+from bihil.paths import resolve
+from bihil.stage_code import ImportGraph, StageCode
+from bihil.stage_code import stage_code as derive_stage_code
 
 TRAINING_STAGE_NAMES = ("train_high", "train_low")  # stages that train one variant each, independent of each other
 # Stages whose output dir a retry resumes (kept for the same fingerprint, removed for another).
 RUN_DIR_STAGE_NAMES = (*TRAINING_STAGE_NAMES, "aggregate")
-RECORD_FORMAT = 1  # bump when the stage record's layout changes (old records then count as absent)
+RECORD_FORMAT = 2  # bump when the stage record's layout changes (old records then count as absent)
 RUN_DIR_MARKER = ".pipeline_fingerprint"  # in a training run dir: the fingerprint it was trained for
 
 # Config keys that never change a stage's outputs (display, where logs go, how work is spread).
@@ -47,10 +50,11 @@ class StageSpec:
     name: str  # also the switch in `pipeline.stages`
     flow_file: str  # flows/<name>.py, relative to the project root
     sections: tuple[str, ...]  # dotted config keys the stage reads
-    code: tuple[str, ...]  # source paths (relative to the project root) whose edits change its outputs
     inputs: Callable[[Mapping[str, Any], str | None], list[Path]]  # files / folders it reads
     outputs: Callable[[Mapping[str, Any], str | None], list[Path]]  # files / folders it writes
     record_root: Callable[[Mapping[str, Any]], Path]  # where its stage records go
+    # Whether the code its flow file runs is part of its fingerprint (bihil/stage_code.py): all but `record`.
+    hash_code: bool = True
 
 
 @dataclass(frozen=True)
@@ -135,26 +139,23 @@ SPECS: dict[str, StageSpec] = {
         # The recorder keys each episode by task, sim config, seed and version (bihil.record.recorder), not
         # by code: a re-run after a simulator edit keeps existing recordings, so code is not hashed here.
         StageSpec(
-            "record", "flows/record.py", ("task", "sim", "seed", "n_episodes", "paths.raw_dir"), (),
-            lambda c, v: [], lambda c, v: [_layout(c).raw_dir], _raw_root,
+            "record", "flows/record.py", ("task", "sim", "seed", "n_episodes", "paths.raw_dir"),
+            lambda c, v: [], lambda c, v: [_layout(c).raw_dir], _raw_root, hash_code=False,
         ),
         StageSpec(
             "convert", "flows/convert.py", ("convert", "task.name", "paths.raw_dir", "paths.processed_dir"),
-            ("bihil/data", "bihil/record", "flows/convert.py"),
             lambda c, v: _layout(c).mcap_files(),
             lambda c, v: [_layout(c).episodes_path, _layout(c).joints_dir, _layout(c).frames_dir],
             _processed_root,
         ),
         StageSpec(
             "annotate", "flows/annotate.py", ("data.annotate", "data.labels", "task.subtasks", "task.name"),
-            ("bihil/data", "flows/annotate.py"),
             lambda c, v: [_layout(c).episodes_path, _layout(c).frames_dir, *_annotation_sources(c)],
             lambda c, v: [_layout(c).annotations_path, _layout(c).processed_dir / "labels.parquet"],
             _processed_root,
         ),
         StageSpec(
             "augment", "flows/augment.py", ("data.dabi", "data.split", "data.labels", "seed"),
-            ("bihil/data", "flows/augment.py"),
             lambda c, v: [
                 _layout(c).episodes_path, _layout(c).joints_dir, _layout(c).frames_dir, _layout(c).annotations_path
             ],
@@ -163,7 +164,6 @@ SPECS: dict[str, StageSpec] = {
         ),
         StageSpec(
             "embed", "flows/embed.py", ("embed", "task.subtasks", "paths.processed_dir"),
-            ("bihil/embed", "flows/embed.py"),
             lambda c, v: [_layout(c).frames_dir],
             lambda c, v: [_layout(c).processed_dir / "embeddings", _encoders_dir(c)],
             _processed_root,
@@ -172,7 +172,6 @@ SPECS: dict[str, StageSpec] = {
             "train_high", "flows/train.py",
             ("high", "train", "seed", "task.subtasks", "embed.image", "embed.text", "embed.frame_stride",
              "paths.runs_dir"),
-            ("bihil/train", "bihil/policy", "bihil/data", "bihil/eval/high_level_rollout.py", "flows/train.py"),
             lambda c, v: [
                 _layout(c).episodes_path, _layout(c).processed_dir / "labels.parquet", _layout(c).dabi_dir,
                 _layout(c).processed_dir / "embeddings",
@@ -182,7 +181,6 @@ SPECS: dict[str, StageSpec] = {
         ),
         StageSpec(
             "train_low", "flows/train.py", ("low", "train", "seed", "embed.text", "data.labels", "paths.runs_dir"),
-            ("bihil/train", "bihil/policy", "bihil/data", "flows/train.py"),
             lambda c, v: [
                 _layout(c).episodes_path, _layout(c).dabi_dir, _layout(c).frames_dir,
                 _layout(c).processed_dir / "embeddings",
@@ -194,15 +192,12 @@ SPECS: dict[str, StageSpec] = {
         StageSpec(
             "aggregate", "flows/aggregate.py",
             ("aggregate", "eval", "high", "low", "train", "sim", "task", "embed", "seed", "paths.runs_dir"),
-            ("bihil/aggregate", "bihil/eval", "bihil/sim", "bihil/policy", "bihil/embed", "bihil/train", "bihil/data",
-             "flows/aggregate.py"),
             lambda c, v: _aggregate_inputs(c, str(v)),
             lambda c, v: [_aggregate_dir(c, str(v))],
             _runs_task_dir,
         ),
         StageSpec(
             "evaluate", "flows/evaluate.py", ("eval", "aggregate", "high", "low", "sim", "task", "embed", "seed"),
-            ("bihil/eval", "bihil/sim", "bihil/policy", "bihil/embed", "flows/evaluate.py"),
             lambda c, v: [*_eval_train_dirs(c), _encoders_dir(c), _layout(c).processed_dir / "embeddings"],
             lambda c, v: [_runs_task_dir(c) / "eval"],
             _runs_task_dir,
@@ -322,24 +317,31 @@ def variant_config(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any]:
     return dict(cfg)
 
 
-_code_cache: dict[tuple[str, ...], str] = {}
+_graph: ImportGraph | None = None  # the package's import graph, built once per pipeline run (clear_code_cache)
+_code_cache: dict[tuple[str, str], StageCode] = {}
 
 
-def code_digest(paths: tuple[str, ...]) -> str:
-    """sha256 over the Python sources under `paths` (relative to the project root), in name order."""
-    if paths not in _code_cache:
-        h = hashlib.sha256()
-        for rel in paths:
-            p = PROJECT_ROOT / rel
-            files = sorted(p.rglob("*.py")) if p.is_dir() else [p] if p.is_file() else []
-            for f in files:
-                h.update(str(f.relative_to(PROJECT_ROOT)).encode())
-                h.update(hashlib.sha256(f.read_bytes()).digest())
-        _code_cache[paths] = h.hexdigest()
-    return _code_cache[paths]
+def stage_code(cfg: Mapping[str, Any], stage: Stage) -> StageCode | None:
+    """The source files the stage's flow file runs and their hashes (bihil/stage_code.py), or None for a stage
+    whose code is not part of its fingerprint. The task's simulation module is loaded by its name in the
+    config, so it is added where the module that loads it is imported."""
+    global _graph
+    if not stage.spec.hash_code:
+        return None
+    if _graph is None:
+        _graph = ImportGraph()
+    sim_module = str(cfg["task"]["sim_module"])
+    key = (stage.spec.flow_file, sim_module)
+    if key not in _code_cache:
+        _code_cache[key] = derive_stage_code(stage.spec.flow_file, _graph, {"bihil.sim.task": [sim_module]})
+    return _code_cache[key]
 
 
 def clear_code_cache() -> None:
+    """Forget the import graph and the source hashes: a served process runs many pipelines, and the sources
+    may change between them."""
+    global _graph
+    _graph = None
     _code_cache.clear()
 
 
@@ -396,11 +398,13 @@ class Fingerprint:
 
 def fingerprint(cfg: Mapping[str, Any], stage: Stage, cache: Mapping[str, list[Any]] | None = None) -> Fingerprint:
     inputs = digest_paths(stage.spec.inputs(cfg, stage.variant), cache)
+    code = stage_code(cfg, stage)
     parts = {
         "stage": stage.id,
         "config": stage_config(cfg, stage),
         "inputs": inputs.value,
-        "code": code_digest(stage.spec.code),
+        "code": code.digest if code else "",
+        "code_files": code.digests if code else {},  # which file changed, for explain()
         "version": version("bihil"),
     }
     value = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
@@ -419,9 +423,15 @@ def explain(old: Mapping[str, Any] | None, new: Mapping[str, Any]) -> str:
     if changed:
         shown = ", ".join(changed[:5]) + (f" (+{len(changed) - 5} more)" if len(changed) > 5 else "")
         reasons.append(f"config changed: {shown}")
-    for what in ("inputs", "code", "version"):
-        if old.get(what) != new.get(what):
-            reasons.append(f"{what} changed")
+    if old.get("inputs") != new.get("inputs"):
+        reasons.append("inputs changed")
+    if old.get("code") != new.get("code"):
+        a, b = old.get("code_files") or {}, new.get("code_files") or {}
+        files = sorted(f for f in set(a) | set(b) if a.get(f) != b.get(f))
+        shown = ", ".join(files[:3]) + (f" (+{len(files) - 3} more)" if len(files) > 3 else "")
+        reasons.append(f"code changed: {shown}" if files else "code changed")
+    if old.get("version") != new.get("version"):
+        reasons.append("version changed")
     return "; ".join(reasons) or "fingerprint changed"
 
 

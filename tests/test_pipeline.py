@@ -119,6 +119,10 @@ def test_explain_names_the_changed_keys():
     new = {"config": {"data.dabi": {"n_copies": 3}}, "inputs": "b", "code": "c", "version": "1"}
     assert pl.explain(old, new) == "config changed: data.dabi.n_copies; inputs changed"
     assert pl.explain(None, new) == "no earlier record"
+    edited = {**new, "inputs": "a", "code": "d", "code_files": {"bihil/a.py": "1", "bihil/b.py": "3"}}
+    assert pl.explain({**old, "code_files": {"bihil/a.py": "1", "bihil/b.py": "2"}}, edited) == (
+        "config changed: data.dabi.n_copies; code changed: bihil/b.py"
+    )
 
 
 def test_training_run_dir_is_reset_for_another_config_and_kept_for_a_retry(make_cfg):
