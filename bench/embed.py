@@ -60,8 +60,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="repeats of the interleaved comparison")
     args, overrides = ap.parse_known_args()
 
+    from bihil.data.images import decode_jpeg
     from bihil.embed.cache import embed_episode, frame_cache_path
-    from bihil.embed.encoders import decode_jpeg
     from bihil.embed.stage import embed_frames_for_config, image_encoder
 
     with tempfile.TemporaryDirectory(prefix="bihil-bench-embed-") as tmp:

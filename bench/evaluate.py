@@ -70,7 +70,8 @@ def get_policy(cfg, kind: str):
 
 
 def one_trial(cfg, kind: str, index: int) -> dict:
-    from bihil.eval.closed_loop import TrialSpec, eval_seed, run_rollout
+    from bihil.eval.closed_loop import TrialSpec, run_rollout
+    from bihil.seeds import eval_seed
 
     policy = get_policy(cfg, kind)
     conf = cfg["task"]["configurations"][index % len(cfg["task"]["configurations"])]

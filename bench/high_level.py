@@ -16,9 +16,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from bihil.config import compose_config, to_dict
-from bihil.data.high_level_dataset import HighLevelWindowDataset, SyntheticSpec, synthetic_episodes
 from bihil.policy.high_level import HighLevelPolicy, HighLevelStepper, LossWeights
 from bihil.train.high_level import make_loss_fn
+from bihil.train.high_level_dataset import HighLevelWindowDataset, SyntheticSpec, synthetic_episodes
 
 
 def bench_profile(profile: str, steps: int, ticks: int, dim: int, device: str) -> dict[str, float]:

@@ -29,11 +29,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bihil.config import compose_config, to_dict  # noqa: E402
-from bihil.data.low_level_dataset import load_split  # noqa: E402
 from bihil.data.low_level_synthetic import synthetic_instruction_embeddings, write_synthetic  # noqa: E402
 from bihil.policy.low_level import LowLevelRunner, cvae_loss  # noqa: E402
 from bihil.train.loop import fit  # noqa: E402
 from bihil.train.low_level import build_policy, make_loss_fn  # noqa: E402
+from bihil.train.low_level_dataset import load_split  # noqa: E402
 
 # Instruction embedding size of each profile's text encoder: MiniLM-L6 (offline, quick) / SigLIP base (paper).
 TEXT_DIM = {"test": 384, "quick": 384, "paper": 768}

@@ -24,10 +24,12 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
+from bihil import variants
 from bihil.atomic import atomic_write_text
 from bihil.config.pipeline import STAGE_NAMES
 from bihil.data.layout import DatasetLayout
 from bihil.paths import resolve
+from bihil.runs_layout import RunsLayout
 from bihil.stage_code import ImportGraph, StageCode
 from bihil.stage_code import stage_code as derive_stage_code
 
@@ -49,6 +51,7 @@ class PipelineError(RuntimeError):
 class StageSpec:
     name: str  # also the switch in `pipeline.stages`
     flow_file: str  # flows/<name>.py, relative to the project root
+    entry: str  # the function in flow_file the pipeline calls: entry(cfg), or entry(cfg, variant) per variant
     sections: tuple[str, ...]  # dotted config keys the stage reads
     inputs: Callable[[Mapping[str, Any], str | None], list[Path]]  # files / folders it reads
     outputs: Callable[[Mapping[str, Any], str | None], list[Path]]  # files / folders it writes
@@ -78,8 +81,12 @@ def _layout(cfg: Mapping[str, Any]) -> DatasetLayout:
     return DatasetLayout.from_config(cfg)
 
 
+def _runs(cfg: Mapping[str, Any]) -> RunsLayout:
+    return RunsLayout.from_config(cfg)
+
+
 def _runs_task_dir(cfg: Mapping[str, Any]) -> Path:
-    return resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"]
+    return _runs(cfg).task_dir
 
 
 def _encoders_dir(cfg: Mapping[str, Any]) -> Path:
@@ -94,7 +101,7 @@ def _annotation_sources(cfg: Mapping[str, Any]) -> list[Path]:
 
 
 def _train_run_dir(cfg: Mapping[str, Any], level: str, variant: str) -> Path:
-    return _runs_task_dir(cfg) / level / variant
+    return _runs(cfg).train_dir(level, variant)
 
 
 def _eval_train_dirs(cfg: Mapping[str, Any]) -> list[Path]:
@@ -106,17 +113,14 @@ def _eval_train_dirs(cfg: Mapping[str, Any]) -> list[Path]:
 
 
 def _aggregate_dir(cfg: Mapping[str, Any], variant: str) -> Path:
-    from bihil.aggregate.layout import variant_dir
-
-    return variant_dir(resolve(cfg["paths"]["runs_dir"]), cfg["task"]["name"], variant)
+    return _runs(cfg).aggregate_dir(variant)
 
 
 def _aggregate_inputs(cfg: Mapping[str, Any], variant: str) -> list[Path]:
     """The system's trained levels, the dataset the high level trains on, the frozen encoders."""
     from bihil.aggregate.rounds import aggregation_systems
-    from bihil.eval.policies import get_variant
 
-    low = get_variant(aggregation_systems(cfg)[variant]).low
+    low = variants.get_system(aggregation_systems(cfg)[variant]).low
     layout = _layout(cfg)
     return [
         _train_run_dir(cfg, "high", variant), _train_run_dir(cfg, "low", str(low)), layout.episodes_path,
@@ -139,23 +143,23 @@ SPECS: dict[str, StageSpec] = {
         # The recorder keys each episode by task, sim config, seed and version (bihil.record.recorder), not
         # by code: a re-run after a simulator edit keeps existing recordings, so code is not hashed here.
         StageSpec(
-            "record", "flows/record.py", ("task", "sim", "seed", "n_episodes", "paths.raw_dir"),
+            "record", "flows/record.py", "run", ("task", "sim", "seed", "n_episodes", "paths.raw_dir"),
             lambda c, v: [], lambda c, v: [_layout(c).raw_dir], _raw_root, hash_code=False,
         ),
         StageSpec(
-            "convert", "flows/convert.py", ("convert", "task.name", "paths.raw_dir", "paths.processed_dir"),
+            "convert", "flows/convert.py", "run", ("convert", "task.name", "paths.raw_dir", "paths.processed_dir"),
             lambda c, v: _layout(c).mcap_files(),
             lambda c, v: [_layout(c).episodes_path, _layout(c).joints_dir, _layout(c).frames_dir],
             _processed_root,
         ),
         StageSpec(
-            "annotate", "flows/annotate.py", ("data.annotate", "data.labels", "task.subtasks", "task.name"),
+            "annotate", "flows/annotate.py", "annotate_flow", ("data.annotate", "data.labels", "task.subtasks", "task.name"),
             lambda c, v: [_layout(c).episodes_path, _layout(c).frames_dir, *_annotation_sources(c)],
             lambda c, v: [_layout(c).annotations_path, _layout(c).processed_dir / "labels.parquet"],
             _processed_root,
         ),
         StageSpec(
-            "augment", "flows/augment.py", ("data.dabi", "data.split", "data.labels", "seed"),
+            "augment", "flows/augment.py", "augment_flow", ("data.dabi", "data.split", "data.labels", "seed"),
             lambda c, v: [
                 _layout(c).episodes_path, _layout(c).joints_dir, _layout(c).frames_dir, _layout(c).annotations_path
             ],
@@ -163,13 +167,13 @@ SPECS: dict[str, StageSpec] = {
             _processed_root,
         ),
         StageSpec(
-            "embed", "flows/embed.py", ("embed", "task.subtasks", "paths.processed_dir"),
+            "embed", "flows/embed.py", "embed_flow", ("embed", "task.subtasks", "paths.processed_dir"),
             lambda c, v: [_layout(c).frames_dir],
             lambda c, v: [_layout(c).processed_dir / "embeddings", _encoders_dir(c)],
             _processed_root,
         ),
         StageSpec(
-            "train_high", "flows/train.py",
+            "train_high", "flows/train.py", "train_high_flow",
             ("high", "train", "seed", "task.subtasks", "embed.image", "embed.text", "embed.frame_stride",
              "paths.runs_dir"),
             lambda c, v: [
@@ -180,7 +184,7 @@ SPECS: dict[str, StageSpec] = {
             _runs_task_dir,
         ),
         StageSpec(
-            "train_low", "flows/train.py", ("low", "train", "seed", "embed.text", "data.labels", "paths.runs_dir"),
+            "train_low", "flows/train.py", "train_low_flow", ("low", "train", "seed", "embed.text", "data.labels", "paths.runs_dir"),
             lambda c, v: [
                 _layout(c).episodes_path, _layout(c).dabi_dir, _layout(c).frames_dir,
                 _layout(c).processed_dir / "embeddings",
@@ -190,16 +194,16 @@ SPECS: dict[str, StageSpec] = {
         ),
         # Rollouts of the trained system and the high level retrained on them (runs only with aggregate.rounds > 0).
         StageSpec(
-            "aggregate", "flows/aggregate.py",
+            "aggregate", "flows/aggregate.py", "aggregate_stage",
             ("aggregate", "eval", "high", "low", "train", "sim", "task", "embed", "seed", "paths.runs_dir"),
             lambda c, v: _aggregate_inputs(c, str(v)),
             lambda c, v: [_aggregate_dir(c, str(v))],
             _runs_task_dir,
         ),
         StageSpec(
-            "evaluate", "flows/evaluate.py", ("eval", "aggregate", "high", "low", "sim", "task", "embed", "seed"),
+            "evaluate", "flows/evaluate.py", "run", ("eval", "aggregate", "high", "low", "sim", "task", "embed", "seed"),
             lambda c, v: [*_eval_train_dirs(c), _encoders_dir(c), _layout(c).processed_dir / "embeddings"],
-            lambda c, v: [_runs_task_dir(c) / "eval"],
+            lambda c, v: [_runs(c).eval_dir()],
             _runs_task_dir,
         ),
     )
@@ -208,19 +212,8 @@ assert tuple(SPECS) == STAGE_NAMES, "bihil/config/pipeline.py STAGE_NAMES and SP
 
 
 def training_variants(cfg: Mapping[str, Any]) -> tuple[list[str], list[str]]:
-    """(high-level, low-level) variants the systems in `eval.variants` need, in first-use order: the
-    config's one list of what to compare decides what to train (bihil.eval.policies.VARIANTS)."""
-    from bihil.eval.policies import ORACLE_HIGH, get_variant
-
-    high: list[str] = []
-    low: list[str] = []
-    for name in cfg["eval"]["variants"]:
-        spec = get_variant(name)
-        if spec.high and spec.high != ORACLE_HIGH and spec.high not in high:  # the oracle is not trained
-            high.append(spec.high)
-        if spec.low and spec.low not in low:
-            low.append(spec.low)
-    return high, low
+    """(high-level, low-level) variants the systems in `eval.variants` need (bihil/variants.py)."""
+    return variants.training_variants(cfg["eval"]["variants"])
 
 
 def plan(cfg: Mapping[str, Any]) -> list[Stage]:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,15 @@ DEFAULT_DB_NAME = "mlflow.db"
 ARTIFACT_DIR = "mlartifacts"  # beside a sqlite store: the artifacts of its experiments
 RUN_ID_FILE = "mlflow_run_id"  # written into a run directory so a resumed training continues its run
 MAX_PARAM_CHARS = 6000  # MLflow's limit on a param value
+
+
+def is_main_process() -> bool:
+    """Whether this process tracks (and writes shared files): rank 0 under torchrun, or a single process."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank() == 0
+    return int(os.environ.get("RANK", "0")) == 0
 
 
 def _mlflow_section(cfg: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -113,8 +123,6 @@ def start_run(
     `nested=True` states that intent where no parent is active yet. With `run_dir`, the run id is
     stored there and a later call with the same directory (a resumed training, `train.resume`) continues
     that run instead of starting another. Under torchrun only rank 0 tracks: other ranks get None."""
-    from bihil.train.distributed import is_main_process
-
     if not is_main_process():
         yield None
         return

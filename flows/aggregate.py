@@ -49,8 +49,8 @@ def aggregate_flow(cfg: dict[str, Any], variant: str) -> dict[str, Any]:
     import mlflow
     from prefect import get_run_logger
 
-    from bihil.aggregate.layout import round_high_dir
-    from bihil.aggregate.rounds import STAGE, aggregation_systems, check_config, pending_jobs, runs_root, trained_report
+    from bihil.aggregate.rounds import STAGE, aggregation_systems, check_config, pending_jobs, trained_report
+    from bihil.runs_layout import RunsLayout
     from bihil.tracking import start_run
 
     log = get_run_logger()
@@ -85,8 +85,13 @@ def aggregate_flow(cfg: dict[str, Any], variant: str) -> dict[str, Any]:
             )  # fmt: skip
             mlflow.log_metrics(_round_metrics(results, trained), step=r)
             rounds.append({**trained, "rollouts": results})
-    final = round_high_dir(runs_root(cfg), cfg["task"]["name"], variant, n_rounds) if n_rounds else None
+    final = RunsLayout.from_config(cfg).round_high_dir(variant, n_rounds) if n_rounds else None
     return {"variant": variant, "system": system, "rounds": rounds, "high_dir": str(final) if final else None}
+
+
+def aggregate_stage(cfg: dict[str, Any], variant: str) -> dict[str, Any]:
+    """The pipeline's stage `aggregate.<variant>`: one trained high level's rounds, on the config's task runner."""
+    return run(cfg, variant)[0]
 
 
 def run(cfg: dict[str, Any], variant: str | None = None) -> list[dict[str, Any]]:

@@ -98,12 +98,12 @@ def replay(cfg: dict[str, Any]) -> str:
     configuration (bihil/eval/replay_check.py): how far its actions and commands are from the operator's."""
     import json
 
-    from bihil.eval.policies import get_variant
     from bihil.eval.replay_check import replay_check
+    from bihil.variants import get_system
 
     lines = []
     for v in cfg["eval"]["variants"]:
-        if get_variant(v).kind != "trained":
+        if get_system(v).kind != "trained":
             continue
         for conf in cfg["eval"]["configurations"] or cfg["task"]["configurations"]:
             lines.append(json.dumps(replay_check(cfg, v, conf).summary()))

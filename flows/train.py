@@ -36,8 +36,8 @@ def _fit_summary(fit: Any) -> dict[str, Any]:
 @flow(name="bihil-train-high")
 def train_high_flow(cfg: dict[str, Any], variant: str | None = None) -> dict[str, Any]:
     """One high-level variant (None: as the config's `high.use_keyframes` / `high.use_spr` say)."""
-    from bihil.policy.high_level import variant_name
     from bihil.train.high_level import default_run_dir, train_high_level_from_dataset
+    from bihil.variants import high_variant_name as variant_name
 
     res = train_high_level_from_dataset(cfg, variant)
     name = variant or variant_name(cfg["high"]["use_keyframes"], cfg["high"]["use_spr"])
@@ -71,9 +71,9 @@ def train_low_flow(cfg: dict[str, Any], variant: str | None = None) -> dict[str,
 @flow(name="bihil-train")
 def train_flow(cfg: dict[str, Any]) -> list[dict[str, Any]]:
     """Every variant the systems in `eval.variants` need: high-level ones, then low-level ones."""
-    from bihil.pipeline import training_variants
+    from bihil.variants import training_variants
 
-    high, low = training_variants(cfg)
+    high, low = training_variants(cfg["eval"]["variants"])
     return [train_high_flow(cfg, v) for v in high] + [train_low_flow(cfg, v) for v in low]
 
 
@@ -93,9 +93,9 @@ def run(cfg: dict[str, Any], level: str = "all") -> list[dict[str, Any]]:
         return [low(cfg)]
     if level == "all":
         if under_torchrun():
-            from bihil.pipeline import training_variants
+            from bihil.variants import training_variants
 
-            hv, lv = training_variants(cfg)
+            hv, lv = training_variants(cfg["eval"]["variants"])
             return [high(cfg, v) for v in hv] + [low(cfg, v) for v in lv]
         return train_flow(cfg)
     raise ValueError(f"flows/train.py: level {level!r}: expected one of {(*LEVELS, 'all')}")

@@ -22,7 +22,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_rollout_seeds_are_new_states_and_rounds_do_not_share_them(make_cfg):
-    from bihil.eval.closed_loop import training_seeds, trial_plan
+    from bihil.eval.closed_loop import trial_plan
+    from bihil.seeds import training_seeds
 
     cfg = make_cfg("aggregate.rollouts_per_configuration=3", "eval.trials_per_configuration=5")
     r1, r2 = round_jobs(cfg, "bihil", "bihil", 1), round_jobs(cfg, "bihil", "bihil", 2)
@@ -40,7 +41,7 @@ def test_rollout_seeds_are_new_states_and_rounds_do_not_share_them(make_cfg):
     # fingerprint leaves the trial plan out, so a cached aggregation does not check a new one).
     trial_plan(make_cfg("aggregate.rounds=1", "aggregate.seed_stream=31337"), "bihil")  # other streams: fine
     clash = make_cfg("aggregate.rounds=1", "aggregate.seed_stream=7919", "eval.seed_stream=7919")
-    with pytest.raises(ValueError, match="aggregation rollout's seed; change eval.seed_stream"):
+    with pytest.raises(ValueError, match="which an aggregation rollout uses; change eval.seed_stream"):
         trial_plan(clash, "bihil")
 
 

@@ -25,7 +25,7 @@ from bihil.data.dabi import (
 )
 from bihil.data.labels import frame_times, read_segments, step_labels
 from bihil.data.layout import DatasetLayout
-from bihil.data.splits import read_splits, split_episodes, write_splits
+from bihil.data.splits import read_splits, split_episode_ids, split_episodes, write_splits
 
 
 @pytest.fixture
@@ -149,7 +149,7 @@ def test_split_is_by_parent_episode_without_leakage(built):
     doc = read_splits(layout)
     train, val = set(doc["episodes"]["train"]), set(doc["episodes"]["val"])
     assert train and val and not train & val and train | val == set(syn.episodes)
-    tr, va = read_dabi(layout, "train"), read_dabi(layout, "val")
+    tr, va = read_dabi(layout, split_episode_ids(layout, "train")), read_dabi(layout, split_episode_ids(layout, "val"))
     assert set(tr["parent_episode"].to_pylist()) == train and set(va["parent_episode"].to_pylist()) == val
     assert not set(tr["copy_id"].to_pylist()) & set(va["copy_id"].to_pylist())
     assert len(set(va["copy_id"].to_pylist())) == 10 * len(val) and set(doc["copies"]["val"]) == set(

@@ -10,10 +10,11 @@ import pytest
 import torch
 from tiny_models import tiny_low_policy
 
-from bihil.eval.closed_loop import TrialSpec, eval_seed, run_rollout, training_seeds, trial_plan
+from bihil.eval.closed_loop import TrialSpec, run_rollout, trial_plan
 from bihil.eval.policies import EvalPolicy, HighState, LeaderCommand
 from bihil.eval.report import ALL, outcomes_csv, read_outcomes_csv, result_table, wilson_interval
 from bihil.eval.schedule import CommandInterpolator, HierarchySchedule, steps_per_tick
+from bihil.seeds import eval_seed, training_seeds
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -277,8 +278,8 @@ def test_replay_check_compares_the_policy_with_the_demonstration_it_is_shown(mak
     n = check.n_low_ticks
     assert n == 150 and check.command_accuracy is None  # Bi-ACT has no high level
 
-    from bihil.eval.closed_loop import eval_seed
     from bihil.eval.policies import make_policy
+    from bihil.seeds import eval_seed
 
     oracle = make_policy(cfg, "oracle")
     seed = eval_seed(cfg, cfg["task"]["configurations"].index("right"), 0)
@@ -418,11 +419,10 @@ def test_oracle_high_variant_runs_a_trained_low_level_under_the_demos_timing(mak
     """A command-only low level under the oracle high level: it is handed the first subtask's instruction
     and the SPR grows with time; no high-level checkpoint is needed."""
     from bihil.data.layout import DatasetLayout
-    from bihil.embed.stage import embed_instructions_for_config
+    from bihil.embed.stage import embed_instructions_for_config, instruction_embeddings
     from bihil.eval.policies import low_policy_path, make_policy
     from bihil.eval.stage import missing_models
     from bihil.policy.low_level import save_policy
-    from bihil.train.low_level import instruction_embeddings
 
     cfg = make_cfg("task.time_limit_s=2.1")
     assert [m.split(":")[0] for m in missing_models(cfg, ["oracle_high_command"])] == ["oracle_high_command"]

@@ -14,21 +14,6 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from bihil.data.high_level_dataset import (
-    EpisodeSeries,
-    HighLevelWindowDataset,
-    SyntheticSpec,
-    keyframe_targets,
-    synthetic_episodes,
-    window_frames,
-)
-from bihil.eval.high_level_rollout import (
-    EpisodeRollout,
-    keyframe_hits,
-    plot_rollout,
-    rollout_episode,
-    rollout_metrics,
-)
 from bihil.policy.high_level import (
     VARIANTS,
     HighLevelPolicy,
@@ -41,6 +26,21 @@ from bihil.policy.high_level import (
     variant_overrides,
     weighted_bce,
     with_variant,
+)
+from bihil.train.high_level_dataset import (
+    EpisodeSeries,
+    HighLevelWindowDataset,
+    SyntheticSpec,
+    keyframe_targets,
+    synthetic_episodes,
+    window_frames,
+)
+from bihil.train.high_level_rollout import (
+    EpisodeRollout,
+    keyframe_hits,
+    plot_rollout,
+    rollout_episode,
+    rollout_metrics,
 )
 
 SPEC = SyntheticSpec(n_subtasks=6, kinds=3, n_cameras=2, dim=8, frame_rate_hz=5.0, subtask_s=(2.0, 3.0))

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bihil.data.high_level_dataset import MemoryNoise, keyframe_targets, label_memory, window_frames
 from bihil.policy.keyframe_memory import KeyframeMemory, cluster_median, limit_keyframes, single_linkage_1d
+from bihil.train.high_level_dataset import MemoryNoise, keyframe_targets, label_memory, window_frames
 
 
 def _mem(threshold=0.5, distance=150, k_max=8, keep="latest") -> KeyframeMemory:

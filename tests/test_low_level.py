@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from bihil.data.low_level_dataset import LowLevelDataError, load_split
 from bihil.data.low_level_synthetic import INSTRUCTIONS, synthetic_instruction_embeddings, write_synthetic
 from bihil.policy.chunking import ActionChunker
 from bihil.policy.efficientnet import (
@@ -32,6 +31,7 @@ from bihil.policy.low_level import (
     load_policy,
     masked_l1,
 )
+from bihil.train.low_level_dataset import LowLevelDataError, load_split
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

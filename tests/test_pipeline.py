@@ -494,3 +494,18 @@ def test_record_maps_over_a_local_dask_cluster(prefect_harness, make_cfg):
     report = _flow_module("record").run(cfg)
     assert report["episodes"] == report["recorded"] == 2
     assert [r["episode_id"] for r in report["rows"]] == ["balls_000", "balls_001"]
+
+
+def test_consecutive_training_stages_group_only_with_workers(make_cfg):
+    groups = _flow_module("pipeline").stage_groups
+    cfg = make_cfg(*PIPELINE_OVERRIDES, "pipeline.train_workers=2")
+    assert [[s.id for s in g] for g in groups(cfg, pl.plan(cfg))][4:7] == [
+        ["embed"],
+        ["train_high.bihil", "train_low.bihil"],
+        ["aggregate.bihil"],
+    ]
+    one = make_cfg(*PIPELINE_OVERRIDES)  # one worker: every stage on its own, in plan order
+    assert [len(g) for g in groups(one, pl.plan(one))] == [1] * len(pl.plan(one))
+    off = make_cfg(*PIPELINE_OVERRIDES, "pipeline.train_workers=2", "pipeline.stages.train_low=false")
+    assert [[s.id for s in g] for g in groups(off, pl.plan(off))][5:7] == [["train_high.bihil"], ["train_low.bihil"]]
+

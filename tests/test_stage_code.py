@@ -52,6 +52,7 @@ def edited(tmp_path_factory):
         "bihil/eval/closed_loop.py": line,
         "bihil/data/dabi.py": line,
         "bihil/embed/encoders.py": line,
+        "bihil/train/loop.py": line,
         "flows/evaluate.py": line,
         "bihil/nothing_imports_me.py": "X = 1\n",
     }
@@ -67,29 +68,33 @@ def _names(ids) -> set[str]:
     return {i.split(".")[0] for i in ids}
 
 
-def test_an_edit_to_a_module_the_evaluation_imports_reruns_it(edited):
-    # The bug this replaced: a line added to bihil/aggregate/rollouts.py left `evaluate` cached.
-    changed = edited["bihil/aggregate/rollouts.py"]
-    assert "aggregate" in _names(changed)
-    assert changed["aggregate.bihil"] == "code changed: bihil/aggregate/rollouts.py"
-    for rel in ("bihil/eval/closed_loop.py", "bihil/sim/balls.py"):
-        assert {"evaluate", "aggregate"} <= _names(edited[rel]), rel
+DATA = {"record", "convert", "annotate", "augment", "embed"}
+TRAIN_AND_AFTER = {"train_high", "train_low", "aggregate", "evaluate"}
+
+
+def test_an_edit_to_a_module_a_stage_imports_reruns_it_and_names_the_file(edited):
+    # The bug this replaced: the evaluation's hand-kept list left out modules it imports, so an edit to one
+    # of them left a stale table cached.
+    for rel in ("bihil/eval/closed_loop.py", "bihil/sim/balls.py"):  # balls: the task's sim_module, by name
+        assert _names(edited[rel]) == {"evaluate", "aggregate"}, rel
         assert edited[rel]["evaluate"] == f"code changed: {rel}"
+    # The aggregation rounds import the rollouts; the evaluation does not (it reads the rounds' models, as
+    # inputs: a round that trains another model reruns it through its input digest).
+    rollouts = edited["bihil/aggregate/rollouts.py"]
+    assert _names(rollouts) == {"aggregate"} and len(rollouts) == 4  # every trained high level's rounds
+    assert set(rollouts.values()) == {"code changed: bihil/aggregate/rollouts.py"}
 
 
 def test_an_edit_reruns_nothing_that_does_not_import_it(edited):
-    data_stages = {"record", "convert", "annotate", "augment", "embed"}
-    for rel in ("bihil/aggregate/rollouts.py", "bihil/sim/balls.py", "bihil/eval/closed_loop.py"):
-        assert not _names(edited[rel]) & data_stages, rel
     assert set(edited["flows/evaluate.py"]) == {"evaluate"}
     assert edited["bihil/nothing_imports_me.py"] == {}
-    # The recordings are keyed by the simulator's config and the package version, not its code.
-    assert "record" not in _names(edited["bihil/sim/balls.py"])
+    # Training code is not evaluation code: the evaluation loads checkpoints through bihil.policy.checkpoints.
+    assert _names(edited["bihil/train/loop.py"]) == {"train_high", "train_low", "aggregate"}
 
 
 def test_data_and_embedding_edits_rerun_their_stage_and_what_trains_on_it(edited):
-    assert {"augment", "train_high", "train_low", "evaluate"} <= _names(edited["bihil/data/dabi.py"])
-    assert "record" not in _names(edited["bihil/data/dabi.py"])
-    embed = _names(edited["bihil/embed/encoders.py"])
-    assert {"embed", "evaluate"} <= embed
-    assert not embed & {"record", "convert", "annotate", "augment"}
+    assert _names(edited["bihil/data/dabi.py"]) == {"augment", "train_high", "train_low", "aggregate"}
+    assert _names(edited["bihil/embed/encoders.py"]) == {"embed"} | TRAIN_AND_AFTER
+    # Recording is keyed by the simulator's config and the package version, not by code.
+    assert not any("record" in _names(v) for v in edited.values())
+    assert not _names(edited["bihil/embed/encoders.py"]) & (DATA - {"embed"})

@@ -22,8 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from bihil.data.high_level_dataset import EpisodeSeries
 from bihil.eval.policies import EvalPolicy, LeaderCommand, Observation, OracleHighLevel, TrainedHighLevel
+from bihil.seeds import check_unused, rollout_seed, training_seeds
+from bihil.train.high_level_dataset import EpisodeSeries
 
 # Arrays of a rollout file, each indexed by kept frame (every embed.frame_stride-th camera frame).
 ARRAYS = ("t", "n_completed", "embeddings", "subtask", "spr", "t_in")
@@ -33,7 +34,7 @@ FORMAT = 1
 @dataclass(frozen=True)
 class RolloutJob:
     variant: str  # the high-level variant being aggregated
-    system: str  # the evaluated system it belongs to (bihil.eval.policies.VARIANTS): its low level drives
+    system: str  # the evaluated system it belongs to (bihil.variants.SYSTEMS): its low level drives
     round_index: int  # 1-based; the rollout runs round r - 1's high level (0: train_high's)
     configuration: str
     index: int  # rollout index within the configuration, over all rounds
@@ -45,30 +46,18 @@ def with_rounds(cfg: Mapping[str, Any], rounds: int) -> dict[str, Any]:
     return {**cfg, "aggregate": {**cfg["aggregate"], "rounds": int(rounds)}}
 
 
-def rollout_seed(cfg: Mapping[str, Any], configuration_index: int, index: int) -> int:
-    """The evaluation's seed derivation on the aggregate stream."""
-    from bihil.eval.closed_loop import eval_seed
-
-    stream = int(cfg["aggregate"]["seed_stream"])
-    return eval_seed({**cfg, "eval": {**cfg["eval"], "seed_stream": stream}}, configuration_index, index)
-
-
 def round_jobs(cfg: Mapping[str, Any], variant: str, system: str, round_index: int) -> list[RolloutJob]:
     """Round r's rollouts: indices (r-1)*n .. r*n-1 of every configuration of the task. A seed that a
     recording or one of the system's evaluation trials uses is refused: the rollouts must be new states."""
-    from bihil.eval.closed_loop import training_seeds, trial_plan
+    from bihil.eval.closed_loop import trial_plan
 
     n = int(cfg["aggregate"]["rollouts_per_configuration"])
-    forbidden = training_seeds(cfg) | {t.seed for t in trial_plan(cfg, system)}
+    taken = [(training_seeds(cfg), "a recording"), ({t.seed for t in trial_plan(cfg, system)}, "an evaluation trial")]
     jobs = []
     for ci, conf in enumerate(cfg["task"]["configurations"]):
         for i in range((round_index - 1) * n, round_index * n):
             seed = rollout_seed(cfg, ci, i)
-            if seed in forbidden:
-                raise ValueError(
-                    f"aggregate: rollout {conf}/{i} has seed {seed}, which a recording or an evaluation trial "
-                    "uses; change aggregate.seed_stream"
-                )
+            check_unused(seed, f"aggregate: rollout {conf}/{i}", taken, "aggregate.seed_stream")
             jobs.append(RolloutJob(variant, system, round_index, conf, i, seed))
     return jobs
 

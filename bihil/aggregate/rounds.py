@@ -15,9 +15,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from bihil.aggregate.layout import TRAINED_FILE, rollout_path, round_dir, round_high_dir
 from bihil.aggregate.rollouts import RolloutJob, load_rollout, round_jobs, to_series
-from bihil.paths import resolve
+from bihil.runs_layout import TRAINED_FILE, RunsLayout
 
 STAGE = "aggregate"
 
@@ -36,14 +35,14 @@ def aggregation_systems(cfg: Mapping[str, Any]) -> dict[str, str]:
     """High-level variant -> the system of `eval.variants` whose low level it is rolled out with. Every
     trained high level of the compared systems is aggregated, so the comparison stays like for like; one
     high level under two different low levels would be ambiguous and is refused."""
-    from bihil.eval.policies import ORACLE_HIGH, get_variant
+    from bihil.variants import ORACLE_HIGH, get_system
 
     out: dict[str, str] = {}
     for name in cfg["eval"]["variants"]:
-        spec = get_variant(name)
+        spec = get_system(name)
         if spec.kind != "trained" or spec.high in (None, ORACLE_HIGH):
             continue
-        if spec.high in out and get_variant(out[spec.high]).low != spec.low:
+        if spec.high in out and get_system(out[spec.high]).low != spec.low:
             raise ValueError(
                 f"aggregate: high-level variant {spec.high} is used by {out[spec.high]} and {name} with different "
                 "low levels; evaluate them in separate runs"
@@ -52,12 +51,8 @@ def aggregation_systems(cfg: Mapping[str, Any]) -> dict[str, str]:
     return out
 
 
-def runs_root(cfg: Mapping[str, Any]) -> Path:
-    return resolve(cfg["paths"]["runs_dir"])
-
-
 def job_path(cfg: Mapping[str, Any], job: RolloutJob) -> Path:
-    return rollout_path(runs_root(cfg), cfg["task"]["name"], job.variant, job.round_index, job.configuration, job.index)
+    return RunsLayout.from_config(cfg).rollout_path(job.variant, job.round_index, job.configuration, job.index)
 
 
 def pending_jobs(cfg: Mapping[str, Any], variant: str, system: str, round_index: int) -> list[RolloutJob]:
@@ -67,7 +62,7 @@ def pending_jobs(cfg: Mapping[str, Any], variant: str, system: str, round_index:
 
 def trained_report(cfg: Mapping[str, Any], variant: str, round_index: int) -> dict[str, Any] | None:
     """Round r's training report when that training finished, else None."""
-    path = round_dir(runs_root(cfg), cfg["task"]["name"], variant, round_index) / TRAINED_FILE
+    path = RunsLayout.from_config(cfg).round_dir(variant, round_index) / TRAINED_FILE
     if not path.is_file():
         return None
     try:
@@ -117,7 +112,7 @@ def train_round(cfg: Mapping[str, Any], variant: str, system: str, round_index: 
         )
     rollouts, stats = rollout_series(cfg, variant, system, round_index, rate)
     t0 = time.perf_counter()
-    run_dir = round_high_dir(runs_root(cfg), cfg["task"]["name"], variant, round_index)
+    run_dir = RunsLayout.from_config(cfg).round_high_dir(variant, round_index)
     res = train_high_level(
         vcfg, demos + rollouts, val, run_dir=run_dir, run_name=f"aggregate-{variant}-round{round_index}"
     )

@@ -22,7 +22,7 @@ class VideoConfig:
 
 @dataclass
 class EvalConfig:
-    # What to evaluate (bihil.eval.policies.VARIANTS; the pipeline trains what these need): the paper's
+    # What to evaluate (bihil/variants.py SYSTEMS; the pipeline trains what these need): the paper's
     # models, `oracle` (the scripted operator replayed through the autonomous path: the evaluation's own
     # soundness check, reported beside them), `hold` (holds the start pose: a known failure).
     # Diagnostics, not in the default list (each adds 20 trials to the pipeline's hour): `oracle_high_bihil` /
@@ -59,7 +59,5 @@ class EvalConfig:
     ensemble_k: Optional[float] = None  # noqa: UP045
     torch_threads: int = 1  # per rollout worker (workers x threads <= cores)
     device: str = "cpu"
-    # Where trained policies are read from: <runs_dir>/<task>/{high,low}/<variant>/ (training's run dirs).
-    runs_dir: str = II("paths.runs_dir")
     high_checkpoint: str = "best.pt"  # in <high run dir>/checkpoints/; falls back to last.pt
     video: VideoConfig = field(default_factory=VideoConfig)

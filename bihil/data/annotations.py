@@ -37,6 +37,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bihil.annotation_csv import write_csv  # noqa: F401 (the format, below recording and this module)
 from bihil.atomic import atomic_path
 from bihil.data.episodes import read_episodes
 from bihil.data.layout import ANNOTATION_COLUMNS, DatasetLayout
@@ -509,14 +510,3 @@ def import_for_config(cfg: dict[str, Any]) -> Path:
     with atomic_path(layout.annotations_path) as tmp:
         pq.write_table(table, tmp)
     return layout.annotations_path
-
-
-def write_csv(path: str | Path, episode_id: str, segments: list[tuple[float, float, str]]) -> None:
-    """Write one episode's segments (start_s, end_s, instruction) as the CSV a person would (atomically)."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["episode", "start_s", "end_s", "instruction"])
-    for start, end, instruction in segments:
-        w.writerow([episode_id, f"{start:.3f}", f"{end:.3f}", instruction])
-    with atomic_path(path) as tmp:
-        tmp.write_text(buf.getvalue(), encoding="utf-8")

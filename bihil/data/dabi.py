@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -54,9 +55,7 @@ def dabi_offsets(joint_rate_hz: float, camera_rate_hz: float, n_copies: int) -> 
     ratio = joint_rate_hz / camera_rate_hz
     r = round(ratio)
     if r < 1 or abs(ratio - r) > 1e-9:
-        raise DabiError(
-            f"joint rate {joint_rate_hz} Hz is not a whole multiple of camera rate {camera_rate_hz} Hz"
-        )
+        raise DabiError(f"joint rate {joint_rate_hz} Hz is not a whole multiple of camera rate {camera_rate_hz} Hz")
     if n_copies < 1 or r % n_copies:
         raise DabiError(f"n_copies {n_copies} must divide the {r} joint samples of an image period")
     stride = r // n_copies
@@ -74,9 +73,7 @@ def nearest_joint_index(frame_t_ns: np.ndarray, joint_t_ns: np.ndarray, where: s
     half_period = np.median(np.diff(joint_t_ns)) / 2
     right = np.clip(np.searchsorted(joint_t_ns, frame_t_ns), 0, len(joint_t_ns) - 1)
     left = np.clip(right - 1, 0, len(joint_t_ns) - 1)
-    idx = np.where(
-        np.abs(joint_t_ns[left] - frame_t_ns) <= np.abs(joint_t_ns[right] - frame_t_ns), left, right
-    )
+    idx = np.where(np.abs(joint_t_ns[left] - frame_t_ns) <= np.abs(joint_t_ns[right] - frame_t_ns), left, right)
     off = np.abs(joint_t_ns[idx] - frame_t_ns)
     if np.any(off > half_period):
         i = int(np.argmax(off))
@@ -158,9 +155,7 @@ def augment_episode(
         "joint_t_ns": pa.array(joint_t_ns[jidx], pa.int64()),
         "segment": pa.array(tile(labels["segment"]), pa.int16()),
         "subtask_index": pa.array(tile(labels["subtask_index"]), pa.int16()),
-        "instruction": pa.DictionaryArray.from_arrays(
-            pa.array(tile(instr.indices.to_numpy())), instr.dictionary
-        ),
+        "instruction": pa.DictionaryArray.from_arrays(pa.array(tile(instr.indices.to_numpy())), instr.dictionary),
         "spr": pa.array(tile(labels["spr"]), pa.float32()),
         "spr_bin": pa.array(tile(labels["spr_bin"]), pa.int8()),
         "keyframe": pa.array(tile(labels["keyframe"]), pa.bool_()),
@@ -188,9 +183,7 @@ def _stat(path: Path) -> list[int]:
     return [st.st_size, st.st_mtime_ns]
 
 
-def _fingerprint(
-    episode: dict[str, Any], layout: DatasetLayout, segments: Segments, cfg: dict[str, Any]
-) -> str:
+def _fingerprint(episode: dict[str, Any], layout: DatasetLayout, segments: Segments, cfg: dict[str, Any]) -> str:
     ep = str(episode["episode_id"])
     facts = {
         "source": episode.get("source_sha256"),
@@ -243,9 +236,7 @@ def build_dabi(cfg: dict[str, Any]) -> Path:
             where=str(layout.joints_path(ep)),
         )
         with atomic_path(out) as tmp:
-            pq.write_table(
-                table, tmp, compression=dcfg["compression"], row_group_size=int(dcfg["row_group_size"])
-            )
+            pq.write_table(table, tmp, compression=dcfg["compression"], row_group_size=int(dcfg["row_group_size"]))
         entries[ep] = {
             "file": out.name,
             "fingerprint": fp,
@@ -275,18 +266,16 @@ def build_dabi(cfg: dict[str, Any]) -> Path:
     return layout.dabi_dir
 
 
-def read_dabi(layout: DatasetLayout, split: str | None = None, columns: list[str] | None = None) -> pa.Table:
-    """The DABI table of all parent episodes, or of one split ("train" / "val", from `dabi/splits.json`)."""
-    from bihil.data.splits import read_splits
-
+def read_dabi(
+    layout: DatasetLayout, episodes: Collection[str] | None = None, columns: list[str] | None = None
+) -> pa.Table:
+    """The DABI table of all parent episodes, or of those in `episodes` (a split's: `bihil.data.splits`), in
+    the table's order."""
     meta = read_meta(layout)
     if not meta:
         raise FileNotFoundError(f"{layout.dabi_dir / META_NAME}: no DABI table; run the augment stage first")
     parents = list(meta["episodes"])
-    if split is not None:
-        splits = read_splits(layout)
-        if split not in splits["episodes"]:
-            raise KeyError(f"unknown split {split!r}; splits.json has {sorted(splits['episodes'])}")
-        parents = [p for p in parents if p in set(splits["episodes"][split])]
+    if episodes is not None:
+        parents = [p for p in parents if p in set(episodes)]
     tables = [pq.read_table(dabi_path(layout, p), columns=columns) for p in parents]
     return pa.concat_tables(tables, promote_options="permissive") if tables else pa.table({})

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from bihil.atomic import atomic_write_text
+from bihil.data.dabi import read_meta
 from bihil.data.layout import DatasetLayout
 
 SPLITS_NAME = "splits.json"
@@ -31,9 +32,7 @@ def n_val_episodes(n: int, split_cfg: dict[str, Any]) -> int:
     return min(want, n - 1)
 
 
-def split_episodes(
-    episodes: dict[str, dict[str, Any]], split_cfg: dict[str, Any], seed: int
-) -> dict[str, list[str]]:
+def split_episodes(episodes: dict[str, dict[str, Any]], split_cfg: dict[str, Any], seed: int) -> dict[str, list[str]]:
     """`{"train": [...], "val": [...]}` of episode ids (each sorted)."""
     ids = list(episodes)
     explicit = list(split_cfg.get("val_episodes") or [])
@@ -64,8 +63,6 @@ def splits_path(layout: DatasetLayout) -> Path:
 
 def write_splits(cfg: dict[str, Any]) -> Path:
     """Split the DABI table's parent episodes and write `dabi/splits.json` (episodes and their copies)."""
-    from bihil.data.dabi import read_meta
-
     layout = DatasetLayout.from_config(cfg)
     meta = read_meta(layout)
     if not meta:
@@ -89,3 +86,11 @@ def read_splits(layout: DatasetLayout) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no split; run the augment stage first")
     return json.loads(path.read_text())
+
+
+def split_episode_ids(layout: DatasetLayout, split: str) -> list[str]:
+    """The parent episodes of one split ("train" / "val") in `dabi/splits.json`."""
+    splits = read_splits(layout)
+    if split not in splits["episodes"]:
+        raise KeyError(f"unknown split {split!r}; {splits_path(layout)} has {sorted(splits['episodes'])}")
+    return list(splits["episodes"][split])

@@ -41,8 +41,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bihil.atomic import atomic_path, atomic_write_text
+from bihil.data.images import FrameDecodeError, decode_jpeg
 from bihil.data.layout import CAMERA, FRAME_INDEX, JPEG, T_NS
-from bihil.embed.encoders import FrameDecodeError, ImageEncoder, TextEncoder, decode_jpeg
+from bihil.embed.encoders import ImageEncoder, TextEncoder
 
 META_KEY = b"bihil.embed"
 CONTENT = "content"

@@ -38,10 +38,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from bihil.data.images import FrameDecodeError, decode_jpeg
 
 # Hub ids look like `owner/name`; anything else that is not a directory is a mistake worth naming.
 _PACKAGE_PREFIX = "package:"
@@ -53,14 +54,6 @@ _DOWNLOAD_PATTERNS = ["*.json", "*.safetensors", "*.txt", "*.model"]
 
 class EncoderUnavailable(RuntimeError):
     """A model could not be loaded from where the config points; the message says what to set."""
-
-
-class FrameDecodeError(ValueError):
-    """Frames whose JPEG bytes cannot be decoded; `bad` lists (camera, frame_index, problem)."""
-
-    def __init__(self, message: str, bad: list[tuple[str, int, str]]):
-        super().__init__(message)
-        self.bad = bad
 
 
 # --- devices and dtypes ---
@@ -346,21 +339,6 @@ class ImagePreprocess:
 
 
 # --- JPEG decoding ---
-
-
-def decode_jpeg(data: bytes) -> tuple[np.ndarray | None, str]:
-    """RGB uint8 (H, W, 3), or None and why. A truncated JPEG is refused: OpenCV would decode it into a
-    grey-filled image without an error, which would then be cached as if it were the frame."""
-    if not data:
-        return None, "empty"
-    if data[:2] != b"\xff\xd8":
-        return None, "not a JPEG (no start-of-image marker)"
-    if data.rstrip(b"\0")[-2:] != b"\xff\xd9":
-        return None, "truncated JPEG (no end-of-image marker)"
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None or img.ndim != 3:
-        return None, "undecodable JPEG"
-    return np.ascontiguousarray(img[:, :, ::-1]), ""  # OpenCV decodes BGR; models expect RGB
 
 
 # --- the encoders ---

@@ -5,12 +5,21 @@ What the flow (`flows/embed.py`) calls; each function takes the full config as a
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import asdict
 from typing import Any
 
+import numpy as np
+
 from bihil.data.layout import DatasetLayout
-from bihil.embed.cache import embed_episode, embed_instructions, frame_cache_path, write_manifest
-from bihil.embed.encoders import ImageEncoder, TextEncoder
+from bihil.embed.cache import (
+    embed_episode,
+    embed_instructions,
+    frame_cache_path,
+    load_instruction_embeddings,
+    write_manifest,
+)
+from bihil.embed.encoders import ImageEncoder, TextEncoder, image_encoder_id, text_encoder_id
 from bihil.paths import resolve
 
 
@@ -23,6 +32,20 @@ def list_episodes(layout: DatasetLayout) -> list[str]:
 
 def image_encoder(cfg: dict[str, Any]) -> ImageEncoder:
     return ImageEncoder.from_config(cfg["embed"], resolve(cfg["paths"]["processed_dir"]))
+
+
+def high_level_encoder_id(cfg: Mapping[str, Any]) -> str:
+    """The frame embeddings the high level reads: `high.encoder_id`, or the embed section's image encoder's."""
+    if cfg["high"].get("encoder_id"):
+        return str(cfg["high"]["encoder_id"])
+    return image_encoder_id(cfg["embed"])
+
+
+def instruction_embeddings(cfg: Mapping[str, Any], layout: DatasetLayout) -> dict[str, np.ndarray]:
+    """{instruction: embedding} the low level reads, from the cache (`low.encoder_id`, else the embed section's
+    text encoder)."""
+    encoder_id = cfg["low"]["encoder_id"] or text_encoder_id(cfg["embed"])
+    return load_instruction_embeddings(layout.processed_dir, encoder_id)
 
 
 def embed_frames_for_config(

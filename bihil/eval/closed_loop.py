@@ -21,6 +21,7 @@ import numpy as np
 
 from bihil.eval.policies import EvalPolicy, LiveFrames, Observation
 from bihil.eval.schedule import CommandInterpolator, HierarchySchedule
+from bihil.seeds import aggregate_seeds, check_unused, eval_seed, training_seeds
 
 END_SUCCESS, END_FAILURE, END_TIME_LIMIT = "success", "failure", "time_limit"
 
@@ -86,30 +87,6 @@ class Rollout:
         }
 
 
-# --- seeds ---
-
-
-def eval_seed(cfg: Mapping[str, Any], configuration_index: int, trial: int) -> int:
-    ev = cfg["eval"]
-    ss = np.random.SeedSequence([int(ev["seed"]), int(ev["seed_stream"]), int(configuration_index), int(trial)])
-    return int(ss.generate_state(1)[0])
-
-
-def training_seeds(cfg: Mapping[str, Any]) -> set[int]:
-    from bihil.sim.episode import episode_seed
-
-    return {episode_seed(int(cfg["seed"]), i) for i in range(int(cfg["n_episodes"]))}
-
-
-def aggregate_seeds(cfg: Mapping[str, Any]) -> set[int]:
-    """The seeds that the aggregate stage's rounds 1..`aggregate.rounds` roll out on (empty when it is off)."""
-    from bihil.aggregate.rollouts import rollout_seed
-
-    agg = cfg["aggregate"]
-    n = int(agg["rounds"]) * int(agg["rollouts_per_configuration"])
-    return {rollout_seed(cfg, ci, i) for ci in range(len(cfg["task"]["configurations"])) for i in range(n)}
-
-
 def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
     """`eval.trials_per_configuration` trials of every configuration (`eval.configurations`, default the
     task's), on seeds of the eval stream. A seed that a recorded demo or an aggregation rollout used is
@@ -123,18 +100,13 @@ def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
     if n < 1:
         raise ValueError(f"eval.trials_per_configuration={n}: must be >= 1")
     film = int(ev["video"]["trial"]) if ev["video"]["enabled"] else -1
-    train, rollouts = training_seeds(cfg), aggregate_seeds(cfg)
+    taken = [(training_seeds(cfg), "a recording"), (aggregate_seeds(cfg), "an aggregation rollout")]
     plan = []
     for conf in confs:
         ci = list(task["configurations"]).index(conf)
         for k in range(n):
             seed = eval_seed(cfg, ci, k)
-            if seed in train:
-                raise ValueError(f"eval: seed {seed} of trial {conf}/{k} is a recording seed; change eval.seed_stream")
-            if seed in rollouts:
-                raise ValueError(
-                    f"eval: seed {seed} of trial {conf}/{k} is an aggregation rollout's seed; change eval.seed_stream"
-                )
+            check_unused(seed, f"eval: trial {conf}/{k}", taken, "eval.seed_stream")
             plan.append(TrialSpec(variant, conf, k, seed, film=k == film))
     return plan
 

@@ -22,48 +22,16 @@ from typing import Any
 
 import numpy as np
 
-from bihil.paths import resolve
+from bihil.runs_layout import HIGH, LOW, RunsLayout
+from bihil.variants import ORACLE_HIGH, SYSTEMS, System, get_system
 
 QUANTITIES = ("position", "velocity", "effort")
 
 
-ORACLE_HIGH = "oracle"  # VariantSpec.high: the simulator's subtask progress instead of a trained high level
-
-
-@dataclass(frozen=True)
-class VariantSpec:
-    name: str
-    label: str  # as the paper's tables name it
-    kind: str  # trained | oracle | hold
-    high: str | None = None  # high-level variant (bihil.policy.high_level.VARIANTS); None: no high level
-    low: str | None = None  # low-level variant (bihil.policy.low_level.VARIANTS)
-
-
-VARIANTS: dict[str, VariantSpec] = {
-    v.name: v
-    for v in (
-        VariantSpec("bi_act", "Bi-ACT (Baseline)", "trained", None, "bi_act"),
-        VariantSpec("bi_act_no_force", "Bi-ACT w/o force", "trained", None, "bi_act_no_force"),
-        VariantSpec("wo_kf_spr", "Bi-HIL (w/o KF&SPR)", "trained", "wo_kf_spr", "command_only"),
-        VariantSpec("wo_spr", "Bi-HIL (w/o SPR)", "trained", "wo_spr", "command_only"),
-        VariantSpec("wo_kf", "Bi-HIL (w/o KF)", "trained", "wo_kf", "bihil"),
-        VariantSpec("bihil", "Bi-HIL (Proposed)", "trained", "bihil", "bihil"),
-        VariantSpec("oracle", "Scripted operator (oracle)", "oracle"),
-        # Diagnostics (not in the paper): a trained low level under the oracle high level, so a low-level
-        # failure can be told apart from a high-level one.
-        VariantSpec("oracle_high_bihil", "Bi-HIL low level, oracle high level", "trained", ORACLE_HIGH, "bihil"),
-        VariantSpec(
-            "oracle_high_command", "Command-only low level, oracle high level", "trained", ORACLE_HIGH, "command_only"
-        ),
-        VariantSpec("hold", "Hold start pose", "hold"),
-    )
-}
-
-
-def get_variant(name: str) -> VariantSpec:
-    if name not in VARIANTS:
-        raise ValueError(f"eval.variants: unknown variant {name!r}; expected one of {sorted(VARIANTS)}")
-    return VARIANTS[name]
+# The systems are the registry's (bihil/variants.py): each pairs a high level with a low level, or is an oracle.
+VariantSpec = System
+VARIANTS = SYSTEMS
+get_variant = get_system
 
 
 @dataclass
@@ -119,7 +87,7 @@ class LiveFrames:
 
     def rgb(self, camera: str) -> np.ndarray:
         if camera not in self._rgb:
-            from bihil.embed.encoders import decode_jpeg
+            from bihil.data.images import decode_jpeg
 
             i = self.cameras.index(camera)
             img, why = decode_jpeg(self.jpegs()[i])
@@ -244,25 +212,22 @@ class OraclePolicy(EvalPolicy):
 def high_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
     """The high level the evaluation loads: `train_high`'s run dir, or with `aggregate.rounds` = R > 0 the
     aggregate stage's round R (a rollout of round r loads round r - 1 through a config with rounds = r - 1)."""
-    from bihil.aggregate.layout import round_high_dir
-
+    runs = RunsLayout.from_config(cfg)
     rounds = int(cfg["aggregate"]["rounds"])
-    if rounds > 0:
-        return round_high_dir(resolve(cfg["eval"]["runs_dir"]), cfg["task"]["name"], variant, rounds)
-    return resolve(cfg["eval"]["runs_dir"]) / cfg["task"]["name"] / "high" / variant
+    return runs.round_high_dir(variant, rounds) if rounds > 0 else runs.train_dir(HIGH, variant)
 
 
 def low_policy_path(cfg: Mapping[str, Any], variant: str) -> Path:
-    from bihil.train.low_level import POLICY_FILE
+    from bihil.policy.checkpoints import POLICY_FILE
 
-    return resolve(cfg["eval"]["runs_dir"]) / cfg["task"]["name"] / "low" / variant / POLICY_FILE
+    return RunsLayout.from_config(cfg).train_dir(LOW, variant) / POLICY_FILE
 
 
 def load_high_level(cfg: Mapping[str, Any], variant: str):
     """(model, high config section) of a trained high-level variant, from its run directory."""
-    from bihil.policy.high_level import VARIANTS as HIGH_VARIANTS
+    from bihil.policy.checkpoints import LAST, checkpoint_dir, load_checkpoint
     from bihil.policy.high_level import HighLevelPolicy
-    from bihil.train.loop import LAST, checkpoint_dir, load_checkpoint
+    from bihil.variants import HIGH_VARIANTS
 
     if variant not in HIGH_VARIANTS:
         raise ValueError(f"eval: unknown high-level variant {variant!r}; expected one of {sorted(HIGH_VARIANTS)}")
@@ -453,19 +418,18 @@ def load_trained(cfg: Mapping[str, Any], variant: str) -> HierarchicalPolicy:
     if spec.high == ORACLE_HIGH:
         stepper = OracleHighLevel(cfg)
     elif spec.high is not None:
-        from bihil.embed.stage import image_encoder
-        from bihil.train.high_level import image_encoder_id
+        from bihil.embed.stage import high_level_encoder_id, image_encoder
 
         model, high = load_high_level(cfg, spec.high)
         stepper = HighLevelStepper(model, high, float(cfg["sim"]["camera"]["rate_hz"]), ev["device"])
         encoder = image_encoder(dict(cfg))
-        if encoder.encoder_id != image_encoder_id(cfg):
+        if encoder.encoder_id != high_level_encoder_id(cfg):
             raise ValueError(
-                f"eval {variant}: the high level was trained on {image_encoder_id(cfg)} embeddings, the embed "
+                f"eval {variant}: the high level was trained on {high_level_encoder_id(cfg)} embeddings, the embed "
                 f"config builds {encoder.encoder_id}"
             )
     if low.variant.instruction:
-        from bihil.train.low_level import instruction_embeddings
+        from bihil.embed.stage import instruction_embeddings
 
         emb = instruction_embeddings(cfg, DatasetLayout.from_config(cfg))
     return HierarchicalPolicy(

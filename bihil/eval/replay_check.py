@@ -73,10 +73,12 @@ class _Shadow(EvalPolicy):
 
 def replay_check(cfg: Mapping[str, Any], variant: str, configuration: str, trial: int = 0) -> ReplayCheck:
     """Run the check for `variant` (a trained system of `eval.variants`) on one evaluation trial's seed."""
-    from bihil.eval.closed_loop import TrialSpec, eval_seed, run_rollout
-    from bihil.eval.policies import get_variant, make_policy
+    from bihil.eval.closed_loop import TrialSpec, run_rollout
+    from bihil.eval.policies import make_policy
+    from bihil.seeds import eval_seed
+    from bihil.variants import get_system
 
-    if get_variant(variant).kind != "trained":
+    if get_system(variant).kind != "trained":
         raise ValueError(f"replay check: {variant} is not a trained system")
     confs = list(cfg["task"]["configurations"])
     if configuration not in confs:

@@ -21,9 +21,10 @@ from typing import Any
 
 from bihil.atomic import atomic_write_text
 from bihil.eval.closed_loop import TrialSpec, run_rollout, trial_plan
-from bihil.eval.policies import ORACLE_HIGH, VARIANTS, EvalPolicy, get_variant, make_policy
+from bihil.eval.policies import EvalPolicy, make_policy
 from bihil.eval.report import ALL, ResultTable, outcomes_csv, read_outcomes_csv, result_table
-from bihil.paths import resolve
+from bihil.runs_layout import RunsLayout
+from bihil.variants import ORACLE_HIGH, SYSTEMS, get_system
 
 STAGE = "eval"
 OUTCOMES_FILE = "outcomes.csv"
@@ -34,8 +35,7 @@ _POLICIES: dict[tuple[str, str, int], EvalPolicy] = {}
 
 
 def eval_dir(cfg: Mapping[str, Any], variant: str | None = None) -> Path:
-    root = resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"] / STAGE
-    return root / variant if variant else root
+    return RunsLayout.from_config(cfg).eval_dir(variant)
 
 
 def _cfg_key(cfg: Mapping[str, Any]) -> str:
@@ -52,11 +52,11 @@ def policy_for(cfg: Mapping[str, Any], variant: str) -> EvalPolicy:
 def missing_models(cfg: Mapping[str, Any], variants: Sequence[str]) -> list[str]:
     """The model files the trained variants need that are not there (checked before any trial runs)."""
     from bihil.eval.policies import high_run_dir, low_policy_path
-    from bihil.train.loop import LAST, checkpoint_dir
+    from bihil.policy.checkpoints import LAST, checkpoint_dir
 
     missing = []
     for v in variants:
-        spec = get_variant(v)
+        spec = get_system(v)
         if spec.kind != "trained":
             continue
         low = low_policy_path(cfg, spec.low)
@@ -72,7 +72,7 @@ def missing_models(cfg: Mapping[str, Any], variants: Sequence[str]) -> list[str]
 def all_trials(cfg: Mapping[str, Any], variants: Sequence[str] | None = None) -> list[TrialSpec]:
     out = []
     for v in variants or cfg["eval"]["variants"]:
-        get_variant(v)
+        get_system(v)
         out.extend(trial_plan(cfg, v))
     return out
 
@@ -101,7 +101,7 @@ def run_trial(cfg: Mapping[str, Any], trial: TrialSpec) -> dict[str, Any]:
         plot = plot_trace(
             r.trace, names, r.completed_at, float(cfg["sim"]["camera"]["rate_hz"]),
             out / "plots" / f"{stem}.png",
-            f"{get_variant(trial.variant).label}: {trial.configuration} trial {trial.trial} (seed {trial.seed}), "
+            f"{get_system(trial.variant).label}: {trial.configuration} trial {trial.trial} (seed {trial.seed}), "
             f"{r.n_completed}/{r.n_subtasks} subtasks, {r.end}",
         )  # fmt: skip
     return {
@@ -119,7 +119,7 @@ def _order(cfg: Mapping[str, Any], results: Sequence[Mapping[str, Any]]) -> list
 
 
 def labels() -> dict[str, str]:
-    return {k: v.label for k, v in VARIANTS.items()}
+    return {k: v.label for k, v in SYSTEMS.items()}
 
 
 def write_variant_report(cfg: Mapping[str, Any], variant: str, results: Sequence[Mapping[str, Any]]) -> dict:
@@ -131,7 +131,7 @@ def write_variant_report(cfg: Mapping[str, Any], variant: str, results: Sequence
     outcomes = [dict(r["summary"]) for r in mine]
     table = result_table(outcomes, names, labels(), configurations=list(cfg["task"]["configurations"]))
     out = eval_dir(cfg, variant)
-    title = f"{cfg['task']['name']}: {get_variant(variant).label} ({len(outcomes)} trials, profile {cfg['profile']})"
+    title = f"{cfg['task']['name']}: {get_system(variant).label} ({len(outcomes)} trials, profile {cfg['profile']})"
     files = {
         "report.md": table.markdown(title),
         "report.csv": table.csv(),

@@ -3,7 +3,7 @@ last N frames of every camera plus up to K_max memory keyframes, with three head
 (cross-entropy), subtask-level progress rate in [0, 1] (MAE) and a keyframe score per window frame
 (weighted BCE). `HighLevelStepper` runs it at 1 Hz with its own `KeyframeMemory` (offline and closed loop).
 
-Tensor conventions (shared with `bihil.data.high_level_dataset`):
+Tensor conventions (shared with `bihil.train.high_level_dataset`):
 - `window`: (B, N, C, D), window position 0 = oldest, N - 1 = the current frame; C cameras in config order.
 - `memory`: (B, K_max, C, D), slot 0 = the most recent keyframe, padded at the end; `memory_mask` (B, K_max)
   True where a slot holds a keyframe."""
@@ -20,35 +20,20 @@ import torch.nn.functional as F
 from torch import nn
 
 from bihil.policy.keyframe_memory import KeyframeMemory
+from bihil.variants import HIGH_VARIANTS, high_switches, high_variant_name
 
-VARIANTS: dict[str, dict[str, bool]] = {
-    # name -> ablation switches, as in the paper's "Model Comparison" table
-    "bihil": {"use_keyframes": True, "use_spr": True},
-    "wo_spr": {"use_keyframes": True, "use_spr": False},
-    "wo_kf": {"use_keyframes": False, "use_spr": True},
-    "wo_kf_spr": {"use_keyframes": False, "use_spr": False},
-}
+VARIANTS = HIGH_VARIANTS  # the registry's (bihil/variants.py): name -> ablation switches
+variant_name = high_variant_name
 
 
 def variant_overrides(name: str) -> list[str]:
     """Hydra overrides that select one of the paper's high-level variants."""
-    if name not in VARIANTS:
-        raise ValueError(f"high_level: unknown variant {name!r}; known: {sorted(VARIANTS)}")
-    return [f"high.{k}={str(v).lower()}" for k, v in VARIANTS[name].items()]
+    return [f"high.{k}={str(v).lower()}" for k, v in high_switches(name).items()]
 
 
 def with_variant(cfg: Mapping[str, Any], name: str) -> dict[str, Any]:
     """A copy of a plain config with the high-level switches of variant `name` set."""
-    if name not in VARIANTS:
-        raise ValueError(f"high_level: unknown variant {name!r}; known: {sorted(VARIANTS)}")
-    return {**cfg, "high": {**cfg["high"], **VARIANTS[name]}}
-
-
-def variant_name(use_keyframes: bool, use_spr: bool) -> str:
-    for name, sw in VARIANTS.items():
-        if sw == {"use_keyframes": bool(use_keyframes), "use_spr": bool(use_spr)}:
-            return name
-    raise AssertionError("unreachable: VARIANTS covers every switch combination")
+    return {**cfg, "high": {**cfg["high"], **high_switches(name)}}
 
 
 # The `high` config keys the model is built from (the rest of the section is training and memory).

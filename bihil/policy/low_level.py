@@ -34,6 +34,7 @@ from bihil.policy.efficientnet import (
     feature_hw,
     load_backbone_weights,
 )
+from bihil.variants import LOW_VARIANTS, LowVariant, get_low_variant
 
 POLICY_FORMAT = 2  # bump when the saved policy file's layout changes
 QUANTITIES_FORCE = ("position", "velocity", "effort")
@@ -41,25 +42,10 @@ QUANTITIES_NO_FORCE = ("position", "velocity")
 EMBED_INIT_STD = 0.02  # learned positional / query embeddings start small (BERT's and ViT's scale)
 
 
-@dataclass(frozen=True)
-class Variant:
-    instruction: bool  # SigLIP instruction: FiLM + a token
-    spr: bool  # SPR level token
-    force: bool  # torque in the state and in the action
-
-
-VARIANTS: dict[str, Variant] = {
-    "bihil": Variant(instruction=True, spr=True, force=True),
-    "command_only": Variant(instruction=True, spr=False, force=True),
-    "bi_act": Variant(instruction=False, spr=False, force=True),
-    "bi_act_no_force": Variant(instruction=False, spr=False, force=False),
-}
-
-
-def get_variant(name: str) -> Variant:
-    if name not in VARIANTS:
-        raise ValueError(f"low.variant: unknown variant {name!r}; expected one of {sorted(VARIANTS)}")
-    return VARIANTS[name]
+# The low-level variants are the registry's (bihil/variants.py): which inputs the low level reads.
+Variant = LowVariant
+VARIANTS = LOW_VARIANTS
+get_variant = get_low_variant
 
 
 def low_config(cfg: LowLevelConfig | Mapping[str, Any]) -> LowLevelConfig:

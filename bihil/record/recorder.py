@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 import bihil.sim as bihil_sim
-from bihil.data.annotations import write_csv
+from bihil.annotation_csv import write_csv
 from bihil.paths import resolve
 from bihil.record.reader import RecordingError, read_metadata
 from bihil.record.writer import EpisodeRecording, write_episode_mcap

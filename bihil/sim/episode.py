@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from bihil.seeds import episode_seed  # noqa: F401 (recorder and tests read it here)
 from bihil.sim.arm import ARM_JOINTS, ArmSpec
 from bihil.sim.controller import BilateralController, Gains
 from bihil.sim.gl import select_gl_backend
@@ -187,11 +188,6 @@ class Cameras:
     def close(self) -> None:
         self._mjr.free()
         self._gl.free()
-
-
-def episode_seed(base_seed: int, index: int) -> int:
-    """Distinct, reproducible seed per episode index."""
-    return int(np.random.SeedSequence([base_seed, index]).generate_state(1)[0])
 
 
 class SimWorld:

@@ -49,12 +49,6 @@ def shutdown_distributed(ctx: DistContext) -> None:
         dist.destroy_process_group()
 
 
-def is_main_process() -> bool:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank() == 0
-    return int(os.environ.get("RANK", "0")) == 0
-
-
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     """`auto` picks cuda when present; under torchrun each process takes its LOCAL_RANK's GPU."""
     if name == "auto":

@@ -19,9 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bihil.data.high_level_dataset import EpisodeSeries, HighLevelWindowDataset
-from bihil.eval.high_level_rollout import plot_rollout, rollout_episodes, rollout_metrics
-from bihil.paths import resolve
+from bihil.embed.stage import high_level_encoder_id
 from bihil.policy.high_level import (
     HighLevelPolicy,
     LossWeights,
@@ -30,6 +28,9 @@ from bihil.policy.high_level import (
     variant_name,
     with_variant,
 )
+from bihil.runs_layout import HIGH, RunsLayout
+from bihil.train.high_level_dataset import EpisodeSeries, HighLevelWindowDataset
+from bihil.train.high_level_rollout import plot_rollout, rollout_episodes, rollout_metrics
 from bihil.train.loop import FitResult, fit
 
 STAGE = "high"
@@ -47,7 +48,7 @@ class HighLevelResult:
 
 
 def default_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
-    return resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"] / STAGE / variant
+    return RunsLayout.from_config(cfg).train_dir(HIGH, variant)
 
 
 def build_model(high: Mapping[str, Any], example: EpisodeSeries, n_subtasks: int) -> HighLevelPolicy:
@@ -103,7 +104,7 @@ def load_high_level(path: str | Path, which: str = "last") -> tuple[HighLevelPol
     """A trained policy (eval mode) from a run directory (`which`: last | best) or a checkpoint file, and
     the checkpoint's extras: `high` (the config section it trained with: the stepper's memory settings),
     `subtask_names`, `kf_pos_weight`, `hparams`."""
-    from bihil.train.loop import BEST, LAST, checkpoint_dir, load_checkpoint
+    from bihil.policy.checkpoints import BEST, LAST, checkpoint_dir, load_checkpoint
 
     path = Path(path)
     if path.is_dir():
@@ -228,15 +229,6 @@ def train_high_level(
 # --- real recordings ---
 
 
-def image_encoder_id(cfg: Mapping[str, Any]) -> str:
-    """`high.encoder_id`, or the id of the embed section's image encoder."""
-    if cfg["high"].get("encoder_id"):
-        return str(cfg["high"]["encoder_id"])
-    from bihil.embed.encoders import image_encoder_id as embed_image_encoder_id
-
-    return embed_image_encoder_id(cfg["embed"])
-
-
 def load_episode_series(
     processed_task_dir: str | Path,
     encoder_id: str,
@@ -299,7 +291,7 @@ def load_dataset_episodes(
     from bihil.data.splits import read_splits, splits_path
 
     layout = DatasetLayout.from_config(cfg)
-    encoder_id = encoder_id or image_encoder_id(cfg)
+    encoder_id = encoder_id or high_level_encoder_id(cfg)
     split = read_splits(layout).get("episodes", {})
     if not split.get("train") or not split.get("val"):
         raise ValueError(f"{splits_path(layout)}: needs non-empty 'train' and 'val' parent episodes")

@@ -39,6 +39,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from bihil.atomic import atomic_path
 from bihil.config.train import ScheduleConfig, TrainConfig
+from bihil.policy.checkpoints import BEST, CHECKPOINT_FORMAT, LAST, checkpoint_dir, load_checkpoint
 from bihil.train.distributed import (
     DistContext,
     all_reduce_mean,
@@ -53,10 +54,6 @@ ValFn = Callable[[nn.Module], Mapping[str, float] | None]
 # tensors (pt2 export traces it; a batch > 1 keeps the batch dimension dynamic).
 ExportFn = Callable[[nn.Module], tuple[nn.Module, tuple[torch.Tensor, ...]]]
 
-CHECKPOINT_DIR = "checkpoints"
-LAST = "last.pt"
-BEST = "best.pt"
-CHECKPOINT_FORMAT = 1  # bump when the checkpoint layout changes
 MAX_TAG_CHARS = 5000  # MLflow tag values are limited (8000); keep the message short of it
 _log = logging.getLogger(__name__)
 
@@ -192,10 +189,6 @@ def to_device(batch: Any, device: torch.device) -> Any:
 # --- checkpoints ---
 
 
-def checkpoint_dir(run_dir: str | Path) -> Path:
-    return Path(run_dir) / CHECKPOINT_DIR
-
-
 def save_checkpoint(
     path: Path,
     model: nn.Module,
@@ -215,20 +208,6 @@ def save_checkpoint(
     }
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """A checkpoint written by `save_checkpoint` (weights_only: no code runs while loading)."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such checkpoint")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # truncated file, foreign pickle, ...
-        raise RuntimeError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise RuntimeError(f"{path}: not a bihil checkpoint of format {CHECKPOINT_FORMAT}")
-    return state
 
 
 def _prune(ckpt_dir: Path, keep: int) -> None:

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from bihil.data.layout import DatasetLayout
-from bihil.data.low_level_dataset import LowLevelDataset, load_split
-from bihil.paths import resolve
+from bihil.embed.stage import instruction_embeddings
+from bihil.policy.checkpoints import POLICY_FILE
 from bihil.policy.low_level import (
     LowLevelExport,
     LowLevelPolicy,
@@ -33,11 +33,12 @@ from bihil.policy.low_level import (
     masked_l1,
     save_policy,
 )
-from bihil.train.distributed import is_main_process
+from bihil.runs_layout import LOW, RunsLayout
+from bihil.tracking import is_main_process
 from bihil.train.loop import FitResult, fit
+from bihil.train.low_level_dataset import LowLevelDataset, load_split
 
 STAGE = "low"
-POLICY_FILE = "policy.pt"
 
 
 @dataclass
@@ -50,16 +51,7 @@ class LowLevelResult:
 
 
 def default_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
-    return resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"] / STAGE / variant
-
-
-def instruction_embeddings(cfg: Mapping[str, Any], layout: DatasetLayout) -> dict[str, np.ndarray]:
-    """{instruction: SigLIP embedding} from the cache (`low.encoder_id`, else the embed text encoder)."""
-    from bihil.embed.cache import load_instruction_embeddings
-    from bihil.embed.encoders import text_encoder_id
-
-    encoder_id = cfg["low"]["encoder_id"] or text_encoder_id(cfg["embed"])
-    return load_instruction_embeddings(layout.processed_dir, encoder_id)
+    return RunsLayout.from_config(cfg).train_dir(LOW, variant)
 
 
 def build_policy(low: Mapping[str, Any], data: LowLevelDataset) -> LowLevelPolicy:

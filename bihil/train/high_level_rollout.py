@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from bihil.atomic import atomic_path
-from bihil.data.high_level_dataset import EpisodeSeries, stride_frames
 from bihil.policy.high_level import HighLevelPolicy, HighLevelStepper
+from bihil.train.high_level_dataset import EpisodeSeries, stride_frames
 
 
 @dataclass

@@ -60,7 +60,7 @@ class FrameStore:
 
     def image(self, episode: str, camera: str, frame_index: int) -> np.ndarray:
         """RGB uint8 (H, W, 3)."""
-        from bihil.embed.encoders import decode_jpeg
+        from bihil.data.images import decode_jpeg
 
         if episode not in self._episodes:
             self._episodes[episode] = self._load(episode)
@@ -241,11 +241,12 @@ def load_split(
 ) -> LowLevelDataset:
     """The low-level dataset of one split ("train" / "val") of `layout`'s DABI table."""
     from bihil.data.dabi import read_dabi, read_meta
+    from bihil.data.splits import split_episode_ids
 
     meta = read_meta(layout)
     if not meta:
         raise LowLevelDataError(f"{layout.dabi_dir}: no DABI table (run the augment stage)")
-    table = read_dabi(layout, split)
+    table = read_dabi(layout, split_episode_ids(layout, split))
     return LowLevelDataset(
         table,
         FrameStore(layout.frames_path, meta["cameras"]),

@@ -1,0 +1,33 @@
+"""Where a trained policy's checkpoints are and how one is read back: training writes them (bihil/train/loop.py),
+the evaluation and the aggregation rounds load them, so the format is defined here, below both."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CHECKPOINT_DIR = "checkpoints"  # in a run dir
+LAST = "last.pt"
+BEST = "best.pt"
+CHECKPOINT_FORMAT = 1  # bump when the checkpoint layout changes
+POLICY_FILE = "policy.pt"  # the low level's exported policy, in its run dir
+
+
+def checkpoint_dir(run_dir: str | Path) -> Path:
+    return Path(run_dir) / CHECKPOINT_DIR
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """A checkpoint written by `bihil.train.loop.save_checkpoint` (weights_only: no code runs while loading)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # truncated file, foreign pickle, ...
+        raise RuntimeError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise RuntimeError(f"{path}: not a bihil checkpoint of format {CHECKPOINT_FORMAT}")
+    return state
