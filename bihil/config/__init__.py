@@ -39,10 +39,3 @@ def to_dict(cfg: DictConfig | dict[str, Any]) -> dict[str, Any]:
     if isinstance(cfg, dict):
         return cfg
     return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)  # type: ignore[return-value]
-
-
-def as_config(cfg: dict[str, Any] | DictConfig) -> DictConfig:
-    """A plain dict back to a typed, read-only config (attribute access, schema-checked)."""
-    typed = OmegaConf.merge(OmegaConf.structured(Config), cfg)
-    OmegaConf.set_readonly(typed, True)
-    return typed
