@@ -14,6 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from bihil.data.images import FrameDecodeError, decode_jpeg
 from bihil.embed.cache import (
     frame_cache_path,
     instruction_cache_path,
@@ -22,11 +23,9 @@ from bihil.embed.cache import (
 )
 from bihil.embed.encoders import (
     EncoderUnavailable,
-    FrameDecodeError,
     ImageEncoder,
     ImagePreprocess,
     TextEncoder,
-    decode_jpeg,
     image_encoder_id,
 )
 from bihil.embed.stage import embed_frames_for_config, embed_instructions_for_config, image_encoder

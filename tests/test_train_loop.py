@@ -14,15 +14,8 @@ from torch import nn
 from torch.utils.data import TensorDataset
 
 from bihil.config.train import ScheduleConfig
-from bihil.train.loop import (
-    BEST,
-    LAST,
-    StepBatchSampler,
-    checkpoint_dir,
-    fit,
-    load_checkpoint,
-    lr_factor,
-)
+from bihil.policy.checkpoints import BEST, LAST, checkpoint_dir, load_checkpoint
+from bihil.train.loop import StepBatchSampler, fit, lr_factor
 
 SCHED = {"steps": 40, "batch_size": 8, "log_interval": 5, "val_interval": 10, "checkpoint_interval": 10}
 TRAIN = {"device": "cpu", "seed": 3, "progress": False, "log_model": False}
