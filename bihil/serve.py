@@ -3,6 +3,8 @@
 
     .venv/bin/python -m bihil.serve [overrides...]     e.g. task=balls profile=quick (what scripts/pipeline.sh runs)
     .venv/bin/python -m bihil.serve --ui               only the server (UI at http://127.0.0.1:4200) until Ctrl-C
+    .venv/bin/python -m bihil.serve --serve            the server and the served deployment until Ctrl-C: run it
+                                                       from the Prefect CLI in another terminal (it prints how)
 
 The server listens on `pipeline.server.host:port` (127.0.0.1:4200) with its SQLite database under the
 repository (`pipeline.server.home`, `.prefect/`), so the runs stay browsable: start `--ui` later and look.
@@ -26,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from bihil.paths import PROJECT_ROOT, resolve
+from bihil.runs_layout import RunsLayout
 
 FLOW_FILE = PROJECT_ROOT / "flows" / "pipeline.py"
 DEPLOYMENT = "bihil/full-pipeline"
@@ -194,8 +197,17 @@ def run_deployment(overrides: list[str], server: dict[str, Any], env: dict[str, 
     return int(proc.returncode)
 
 
+def serving_help(api_url: str) -> str:
+    """What `--serve` prints: how to run the served deployment from the Prefect CLI in another terminal."""
+    return (
+        f"serve: {DEPLOYMENT} is served (Ctrl-C stops it and the server). Run it from another terminal:\n"
+        f"  export PREFECT_API_URL={api_url}\n"
+        f'  .venv/bin/prefect deployment run {DEPLOYMENT} --params \'{{"overrides": ["profile=test"]}}\' --watch'
+    )
+
+
 def print_summary(cfg: dict[str, Any]) -> None:
-    path = resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"] / "pipeline" / "latest.json"
+    path = RunsLayout.from_config(cfg).summary_path
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -211,8 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     from bihil.config import compose_config, to_dict
 
     args = list(sys.argv[1:] if argv is None else argv)
-    ui_only = "--ui" in args
-    overrides = [a for a in args if a != "--ui"]
+    ui_only, serve_only = "--ui" in args, "--serve" in args
+    overrides = [a for a in args if a not in ("--ui", "--serve")]
     cfg = to_dict(compose_config(overrides))  # here only for the server settings; the flow composes its own
     server = cfg["pipeline"]["server"]
     env = prefect_env(server)
@@ -225,6 +237,9 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(float(server["poll_s"]))
             return int(srv.returncode or 0)
         serving = start_serving(server, env)
+        if serve_only:
+            print(serving_help(env["PREFECT_API_URL"]), flush=True)
+            return int(serving.wait())
         t0 = time.monotonic()
         code = run_deployment(overrides, server, env, serving)
         print(f"serve: deployment run finished with status {code} after {time.monotonic() - t0:.0f} s", flush=True)

@@ -509,3 +509,102 @@ def test_consecutive_training_stages_group_only_with_workers(make_cfg):
     off = make_cfg(*PIPELINE_OVERRIDES, "pipeline.train_workers=2", "pipeline.stages.train_low=false")
     assert [[s.id for s in g] for g in groups(off, pl.plan(off))][5:7] == [["train_high.bihil"], ["train_low.bihil"]]
 
+
+# --- the deployment as a Prefect user runs it: served, or from prefect.yaml on a process work pool ---
+
+
+def _server_args(tmp_path: Path, port: int) -> list[str]:
+    """The test profile with every stage switched off (the stages are tested above), in this test's tree."""
+    off = [f"pipeline.stages.{s}=false" for s in pl.STAGE_NAMES]
+    return ["profile=test", f"paths.runs_dir={tmp_path / 'runs'}", f"mlflow.tracking_uri=sqlite:///{tmp_path / 'm.db'}",
+            f"pipeline.server.home={tmp_path / 'pf'}", f"pipeline.server.port={port}", "pipeline.server.poll_s=1",
+            *off]  # fmt: skip
+
+
+def _prefect(env: dict[str, str], *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    prefect = str(Path(sys.executable).parent / "prefect")
+    out = subprocess.run([prefect, *args], env=env, capture_output=True, text=True, timeout=timeout, cwd=FLOWS.parent)
+    assert out.returncode == 0, f"prefect {' '.join(args)}: " + out.stdout[-3000:] + out.stderr[-3000:]
+    return out
+
+
+def _start(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
+    with log.open("w") as f:
+        cmd = [sys.executable, "-m", "bihil.serve", *args]
+        return subprocess.Popen(
+            cmd, env=env, stdout=f, stderr=subprocess.STDOUT, cwd=FLOWS.parent, start_new_session=True
+        )
+
+
+def _wait_for(what, timeout_s: float, proc: subprocess.Popen, log: Path) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not what():
+        assert proc.poll() is None, log.read_text()[-3000:]
+        assert time.monotonic() < deadline, log.read_text()[-3000:]
+        time.sleep(1.0)
+
+
+@pytest.mark.slow
+def test_served_deployment_runs_from_the_prefect_cli_in_another_terminal(tmp_path, make_cfg):
+    """README's long-lived way: `bihil.serve --serve` in one terminal, `prefect deployment run
+    bihil/full-pipeline --watch` with the printed PREFECT_API_URL in another."""
+    from bihil.serve import prefect_env, stop
+
+    port = _free_port()
+    args = _server_args(tmp_path, port)
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}  # not the test harness's server
+    log = tmp_path / "serve.log"
+    serving = _start([*args, "--serve"], clean, log)
+    try:
+        _wait_for(lambda: "is served" in log.read_text(), 600, serving, log)
+        api_url = f"http://127.0.0.1:{port}/api"
+        assert f"export PREFECT_API_URL={api_url}" in log.read_text()
+        env = {**clean, "PREFECT_API_URL": api_url, "PREFECT_HOME": str(tmp_path / "cli")}  # a user's own CLI home
+        _prefect(env, "deployment", "run", "bihil/full-pipeline", "--params", json.dumps({"overrides": args}),
+                 "--watch", timeout=600)  # fmt: skip
+        doc = json.loads((tmp_path / "runs" / "balls" / "pipeline" / "latest.json").read_text())
+        assert doc["status"] == "completed" and doc["overrides"] == args
+    finally:
+        stop(serving, 30.0, signal.SIGINT)
+    from bihil.serve import healthy
+
+    assert not healthy(f"http://127.0.0.1:{port}/api")  # Ctrl-C stopped the server too
+    assert prefect_env(make_cfg(*args)["pipeline"]["server"])["PREFECT_API_URL"] == api_url
+
+
+@pytest.mark.slow
+def test_prefect_yaml_deploys_to_a_process_pool_that_a_worker_runs(tmp_path):
+    """prefect.yaml: `prefect deploy --all` registers bihil/full-pipeline for the pool `bihil-process`; a
+    process worker started in the repository runs a deployment run of it."""
+    import yaml
+
+    from bihil.serve import stop
+
+    spec = yaml.safe_load((FLOWS.parent / "prefect.yaml").read_text())
+    (dep,) = spec["deployments"]
+    assert (dep["name"], dep["entrypoint"]) == ("full-pipeline", "flows/pipeline.py:bihil")
+    pool = dep["work_pool"]["name"]
+    port = _free_port()
+    args = _server_args(tmp_path, port)
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    log = tmp_path / "server.log"
+    server = _start([*args, "--ui"], clean, log)
+    try:
+        _wait_for(lambda: "Prefect UI at" in log.read_text(), 600, server, log)
+        env = {**clean, "PREFECT_API_URL": f"http://127.0.0.1:{port}/api", "PREFECT_HOME": str(tmp_path / "cli")}
+        _prefect(env, "work-pool", "create", pool, "--type", "process")
+        _prefect(env, "--no-prompt", "deploy", "--all")
+        _prefect(env, "deployment", "run", "bihil/full-pipeline", "--params", json.dumps({"overrides": args}))
+        summary = tmp_path / "runs" / "balls" / "pipeline" / "latest.json"
+        worker = subprocess.Popen([str(Path(sys.executable).parent / "prefect"), "worker", "start", "--pool", pool,
+                                   "--run-once"], env=env, cwd=FLOWS.parent, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True, start_new_session=True)  # fmt: skip
+        try:
+            out, _ = worker.communicate(timeout=600)
+        finally:
+            stop(worker, 30.0)
+        assert worker.returncode == 0, out[-3000:]
+        doc = json.loads(summary.read_text())
+        assert doc["status"] == "completed" and doc["overrides"] == args, out[-3000:]
+    finally:
+        stop(server, 30.0)

@@ -28,7 +28,7 @@ class TaskConfig:
 
 @dataclass
 class ControllerConfig:
-    """4-channel acceleration-based bilateral control (DESIGN.md). Gains act in the normalised space."""
+    """4-channel acceleration-based bilateral control (docs/simulation.md). Gains act in the normalised space."""
 
     kp: float = 900.0  # position gain [1/s^2]
     kd: float = 60.0  # velocity gain [1/s]

@@ -1,6 +1,6 @@
 """4-channel acceleration-based bilateral control with DOB and RFOB, per joint, at the control period T.
 
-Notation as DESIGN.md: theta angle, w velocity (pseudo-differentiation of theta), J_n nominal inertia,
+Notation (docs/simulation.md): theta angle, w velocity (pseudo-differentiation of theta), J_n nominal inertia,
 g the observer cutoff. Per step, with tau_ref the torque commanded in the previous period:
 
     DOB:   tau_dis^ = LPF_g(tau_ref + J_n g w) - J_n g w
