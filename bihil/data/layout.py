@@ -14,7 +14,6 @@ from bihil.paths import resolve
 # every episode whose row in `episodes.parquet` carries another version.
 SCHEMA_VERSION = 1
 
-ARMS_UNIMANUAL = ("leader", "follower")
 JOINT_QUANTITIES = ("position", "velocity", "effort")
 
 # episodes.parquet: the recording's metadata keys (contracts.md) plus these three.
@@ -41,10 +40,14 @@ ANNOTATION_COLUMNS = ("episode_id", "segment", "subtask_index", "instruction", "
 
 
 def joint_column(arm: str, quantity: str) -> str:
-    """`<arm>_<quantity>`: a fixed-size list of float32, one per joint of the arm."""
+    """`<arm>_<quantity>`: a fixed-size list of float32, one per joint of the arm. The arm is a recording's
+    arm name (its metadata's `arms`) with `/` spelled `_`: `leader_position` for a unimanual task,
+    `left_follower_effort` for the bimanual arm `left/follower`."""
     if quantity not in JOINT_QUANTITIES:
         raise ValueError(f"unknown joint quantity {quantity!r}; expected one of {JOINT_QUANTITIES}")
-    return f"{arm}_{quantity}"
+    if not arm or arm.startswith("/") or arm.endswith("/"):
+        raise ValueError(f"arm name {arm!r}: expected e.g. 'leader' or 'left/follower'")
+    return f"{arm.replace('/', '_')}_{quantity}"
 
 
 def mcap_name(episode_id: str) -> str:

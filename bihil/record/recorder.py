@@ -19,7 +19,6 @@ from bihil.data.annotations import write_csv
 from bihil.paths import resolve
 from bihil.record.reader import RecordingError, read_metadata
 from bihil.record.writer import EpisodeRecording, write_episode_mcap
-from bihil.sim.arm import ARM_JOINTS
 from bihil.sim.episode import EpisodeResult, episode_seed, run_episode
 
 ANNOTATION_SUFFIX = ".annotations.csv"
@@ -83,7 +82,7 @@ def to_recording(cfg: dict[str, Any], result: EpisodeResult, key: str) -> Episod
     sim, task = cfg["sim"], cfg["task"]
     t_ns = np.round(result.t * NS).astype(np.int64)
     frame_ns = np.round(result.frame_t * NS).astype(np.int64)
-    names = {arm: [f"{arm}/{j}" for j in ARM_JOINTS] for arm in result.joints}
+    names = {arm: list(result.joint_names[arm]) for arm in result.joints}
     metadata = {
         "episode_id": result.episode_id,
         "task": task["name"],

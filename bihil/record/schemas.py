@@ -41,7 +41,9 @@ def parse_topic(topic: str) -> tuple[str, str] | None:
         return ("camera", name) if name and "/" not in name else None
     if topic.startswith(_JOINT_PREFIX) and topic.endswith(_JOINT_SUFFIX):
         arm = topic[len(_JOINT_PREFIX) : -len(_JOINT_SUFFIX)]
-        return ("joints", arm) if arm and "/" not in arm else None
+        parts = arm.split("/")
+        # an arm ("leader", "follower" of a unimanual task) or a pair's arm ("left/leader", ...)
+        return ("joints", arm) if 1 <= len(parts) <= 2 and all(parts) else None
     return None
 
 

@@ -9,14 +9,25 @@ white into the bottom, in that order. Configuration `left`: green on the left (+
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 import mujoco
 import numpy as np
 
-from bihil.sim.arm import ArmSpec, arm_actuator_xml, arm_body_xml, arm_equality_xml
-from bihil.sim.task import GRIP_CLOSE, GRIP_OPEN, ArmPair, Scene, SubtaskPlan, Waypoint, jitter
+from bihil.sim.robot import ASSETS, ArmContacts, OmxArm, attach_arm
+from bihil.sim.task import (
+    GRIP_CLOSE,
+    GRIP_OPEN,
+    UNIMANUAL,
+    ArmPair,
+    Scene,
+    SubtaskPlan,
+    Waypoint,
+    jitter,
+    pair_prefixes,
+    world_to_base,
+)
 
 DRAWERS = ("top", "middle", "bottom")
 CAMERAS = {"top": "top", "gripper": "follower/gripper_cam"}  # recorded name -> MJCF camera
@@ -26,6 +37,12 @@ BALL_RGBA = {"green": "0.1 0.75 0.2 1", "red": "0.85 0.1 0.1 1", "white": "0.95 
 # Contact bits: cabinet and drawers never touch each other (the slide joint guides the drawer), while
 # balls, the table and the follower arm touch everything; the arm does not collide with itself.
 BIT_BALL, BIT_CABINET, BIT_DRAWER, BIT_ARM = 1, 2, 4, 8
+# The follower in the scene (visual group 1); the leader off-scene, touching nothing, in a group no camera shows.
+FOLLOWER_CONTACTS = ArmContacts(contype=BIT_ARM, conaffinity=BIT_BALL | BIT_CABINET | BIT_DRAWER, group=1)
+LEADER_CONTACTS = ArmContacts(contype=0, conaffinity=0, group=3)
+FOLLOWER_BASE = (0.0, 0.0, 0.0)
+IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
+LEADER_OFFSET = (0.0, -0.9, 0.0)  # the leader's base from the follower's: out of the cameras' view
 
 
 @dataclass(frozen=True)
@@ -94,54 +111,114 @@ class BallsScene:
         return self.drawer_z0("top") + self.drawer_height + self.plate
 
 
-def _cabinet_xml(s: BallsScene) -> str:
+def _rgba(text: str) -> list[float]:
+    return [float(v) for v in text.split()]
+
+
+CABINET_RGBA, DRAWER_RGBA, KNOB_RGBA, STEM_RGBA = (
+    "0.55 0.4 0.28 1",
+    "0.8 0.65 0.45 1",
+    "0.25 0.25 0.25 1",
+    "0.3 0.3 0.3 1",
+)
+DRAWER_WALL = 0.004  # the tray's wall thickness [m]
+STEM_HALF = (0.003, 0.004)  # knob stem half-sizes across and up [m]
+STEM_MASS = KNOB_MASS = 0.005  # [kg]
+KNOB_HALF_LENGTH = 0.012  # [m]
+KNOB_FRICTION = (1.5, 0.01, 0.001)
+BALL_FRICTION = (1.0, 0.01, 0.001)
+SITE_SIZE = 0.002
+
+
+def _add_cabinet(world, s: BallsScene) -> None:
     x0, w, dpt, p = s.cabinet_front_x, s.drawer_width, s.drawer_depth, s.plate
     half_w = w / 2 + p
     cx = x0 + (dpt + p) / 2
     h = s.cabinet_height
-    col = f'contype="{BIT_CABINET}" conaffinity="{BIT_BALL | BIT_ARM}" rgba="0.55 0.4 0.28 1"'
-    geoms = [
-        f'<geom type="box" size="{(dpt + p) / 2} {p / 2} {h / 2}" pos="{cx} {half_w - p / 2} {h / 2}" {col}/>',
-        f'<geom type="box" size="{(dpt + p) / 2} {p / 2} {h / 2}" pos="{cx} {-half_w + p / 2} {h / 2}" {col}/>',
-        f'<geom type="box" size="{p / 2} {half_w} {h / 2}" pos="{x0 + dpt + p / 2} 0 {h / 2}" {col}/>',
+    body = world.worldbody.add_body(name="cabinet")
+    boxes = [
+        ([(dpt + p) / 2, p / 2, h / 2], [cx, half_w - p / 2, h / 2]),
+        ([(dpt + p) / 2, p / 2, h / 2], [cx, -half_w + p / 2, h / 2]),
+        ([p / 2, half_w, h / 2], [x0 + dpt + p / 2, 0, h / 2]),
     ]
     for level in range(4):  # bottom plate, two shelves, top plate
         z = level * (s.drawer_height + p) + p / 2
-        geoms.append(f'<geom type="box" size="{(dpt + p) / 2} {half_w} {p / 2}" pos="{cx} 0 {z}" {col}/>')
-    return '<body name="cabinet">\n' + "\n".join(geoms) + "\n</body>"
+        boxes.append(([(dpt + p) / 2, half_w, p / 2], [cx, 0, z]))
+    for size, pos in boxes:
+        body.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=size,
+            pos=pos,
+            contype=BIT_CABINET,
+            conaffinity=BIT_BALL | BIT_ARM,
+            rgba=_rgba(CABINET_RGBA),
+        )
 
 
-def _drawer_xml(s: BallsScene, drawer: str) -> str:
+def _add_drawer(world, s: BallsScene, drawer: str) -> None:
     """A tray on a slide joint: q = 0 closed, q = drawer_travel at the open end stop."""
     z0, w, dpt, hh = s.drawer_z0(drawer), s.drawer_width, s.drawer_depth, s.drawer_height
-    t = 0.004
-    col = f'contype="{BIT_DRAWER}" conaffinity="{BIT_BALL | BIT_ARM}" rgba="0.8 0.65 0.45 1"'
+    t = DRAWER_WALL
+    bits = {"contype": BIT_DRAWER, "conaffinity": BIT_BALL | BIT_ARM}
     inner = w / 2 - t
     m = s.drawer_mass / 5
-    return f"""
-<body name="drawer_{drawer}" pos="{s.cabinet_front_x} 0 {z0}">
-  <joint name="drawer_{drawer}" type="slide" axis="-1 0 0" range="0 {s.drawer_travel}" limited="true"
-         damping="{s.drawer_damping}" frictionloss="{s.drawer_friction}"/>
-  <geom type="box" size="{t / 2} {w / 2} {hh / 2}" pos="{-t / 2} 0 {hh / 2}" mass="{m}" {col}/>
-  <geom type="box" size="{dpt / 2} {inner} {t / 2}" pos="{dpt / 2} 0 {t / 2}" mass="{m}" {col}/>
-  <geom type="box" size="{dpt / 2} {t / 2} {s.tray_wall / 2}" pos="{dpt / 2} {inner + t / 2} {s.tray_wall / 2}" mass="{m}" {col}/>
-  <geom type="box" size="{dpt / 2} {t / 2} {s.tray_wall / 2}" pos="{dpt / 2} {-inner - t / 2} {s.tray_wall / 2}" mass="{m}" {col}/>
-  <geom type="box" size="{t / 2} {inner} {s.tray_wall / 2}" pos="{dpt - t / 2} 0 {s.tray_wall / 2}" mass="{m}" {col}/>
-  <geom type="box" size="{(s.knob_out - t) / 2} 0.003 0.004" pos="{-(s.knob_out + t) / 2} 0 {hh / 2}" mass="0.005"
-        contype="{BIT_DRAWER}" conaffinity="{BIT_BALL}" rgba="0.3 0.3 0.3 1"/>
-  <geom name="knob_{drawer}" type="cylinder" size="{s.knob_radius} 0.012" pos="{-s.knob_out} 0 {hh / 2}" mass="0.005"
-        friction="1.5 0.01 0.001" condim="4" {col.replace("0.8 0.65 0.45 1", "0.25 0.25 0.25 1")}/>
-  <site name="drawer_{drawer}_origin" pos="0 0 0" size="0.002" group="4"/>
-</body>"""
+    body = world.worldbody.add_body(name=f"drawer_{drawer}", pos=[s.cabinet_front_x, 0, z0])
+    body.add_joint(
+        name=f"drawer_{drawer}",
+        type=mujoco.mjtJoint.mjJNT_SLIDE,
+        axis=[-1, 0, 0],
+        range=[0, s.drawer_travel],
+        limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+        damping=s.drawer_damping,
+        frictionloss=s.drawer_friction,
+    )
+    tray = [
+        ([t / 2, w / 2, hh / 2], [-t / 2, 0, hh / 2]),  # the front
+        ([dpt / 2, inner, t / 2], [dpt / 2, 0, t / 2]),  # the bottom
+        ([dpt / 2, t / 2, s.tray_wall / 2], [dpt / 2, inner + t / 2, s.tray_wall / 2]),
+        ([dpt / 2, t / 2, s.tray_wall / 2], [dpt / 2, -inner - t / 2, s.tray_wall / 2]),
+        ([t / 2, inner, s.tray_wall / 2], [dpt - t / 2, 0, s.tray_wall / 2]),
+    ]
+    for size, pos in tray:
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=size, pos=pos, mass=m, rgba=_rgba(DRAWER_RGBA), **bits)
+    body.add_geom(
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[(s.knob_out - t) / 2, *STEM_HALF],
+        pos=[-(s.knob_out + t) / 2, 0, hh / 2],
+        mass=STEM_MASS,
+        contype=BIT_DRAWER,
+        conaffinity=BIT_BALL,
+        rgba=_rgba(STEM_RGBA),
+    )
+    body.add_geom(
+        name=f"knob_{drawer}",
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[s.knob_radius, KNOB_HALF_LENGTH, 0],
+        pos=[-s.knob_out, 0, hh / 2],
+        mass=KNOB_MASS,
+        friction=list(KNOB_FRICTION),
+        condim=4,
+        rgba=_rgba(KNOB_RGBA),
+        **bits,
+    )
+    site = body.add_site(name=f"drawer_{drawer}_origin", pos=[0, 0, 0], group=4)
+    site.size = [SITE_SIZE, *site.size[1:]]  # a sphere: the radius only
 
 
-def _ball_xml(s: BallsScene, color: str, xy: np.ndarray) -> str:
-    return f"""
-<body name="ball_{color}" pos="{xy[0]} {xy[1]} {s.ball_radius}">
-  <freejoint name="ball_{color}"/>
-  <geom name="ball_{color}" type="sphere" size="{s.ball_radius}" mass="{s.ball_mass}" rgba="{BALL_RGBA[color]}"
-        condim="6" friction="1.0 0.01 0.001" contype="{BIT_BALL}" conaffinity="{BIT_BALL | BIT_CABINET | BIT_DRAWER | BIT_ARM}"/>
-</body>"""
+def _add_ball(world, s: BallsScene, color: str, xy: np.ndarray) -> None:
+    body = world.worldbody.add_body(name=f"ball_{color}", pos=[float(xy[0]), float(xy[1]), s.ball_radius])
+    body.add_freejoint(name=f"ball_{color}")
+    body.add_geom(
+        name=f"ball_{color}",
+        type=mujoco.mjtGeom.mjGEOM_SPHERE,
+        size=[s.ball_radius, 0, 0],
+        mass=s.ball_mass,
+        rgba=_rgba(BALL_RGBA[color]),
+        condim=6,
+        friction=list(BALL_FRICTION),
+        contype=BIT_BALL,
+        conaffinity=BIT_BALL | BIT_CABINET | BIT_DRAWER | BIT_ARM,
+    )
 
 
 def build_scene(
@@ -149,69 +226,41 @@ def build_scene(
     configuration: str,
     rng: np.random.Generator,
     camera_cfg: dict[str, Any],
-    position_jitter: float = 0.01,
-    arm: ArmSpec | None = None,
+    jitter_m: float = 0.01,
 ) -> Scene:
-    """The MJCF world for one episode; `configuration` is "left" or "right"."""
+    """The world for one episode (assets/balls.xml, the cabinet, drawers and balls, one arm pair);
+    `configuration` is "left" or "right"."""
     if configuration not in ("left", "right"):
         raise ValueError(f"balls task: configuration must be 'left' or 'right', got {configuration!r}")
     s = BallsScene.from_cfg(scene_cfg)
-    arm = arm or ArmSpec()
-    left = np.array([s.side_ball_x, s.side_ball_y]) + jitter(rng, position_jitter, 2)
-    right = np.array([s.side_ball_x, -s.side_ball_y]) + jitter(rng, position_jitter, 2)
-    red = np.array(s.red_ball_xy) + jitter(rng, position_jitter, 2)
+    left = np.array([s.side_ball_x, s.side_ball_y]) + jitter(rng, jitter_m, 2)
+    right = np.array([s.side_ball_x, -s.side_ball_y]) + jitter(rng, jitter_m, 2)
+    red = np.array(s.red_ball_xy) + jitter(rng, jitter_m, 2)
     balls = {"green": left, "white": right} if configuration == "left" else {"green": right, "white": left}
     balls["red"] = red
     w, h = int(camera_cfg["width"]), int(camera_cfg["height"])
-    arm_bits = f'contype="{BIT_ARM}" conaffinity="{BIT_BALL | BIT_CABINET | BIT_DRAWER}"'
-    follower = arm_body_xml(arm, "follower/", (0.0, 0.0, 0.0), collide=True, group=1)
-    follower = follower.replace('contype="0" conaffinity="0"', "")  # (collide=True emits none)
-    follower = follower.replace("<geom ", f"<geom {arm_bits} ")
-    leader = arm_body_xml(arm, "leader/", (0.0, -0.9, 0.0), collide=False, group=3)
-    top_cam_x = s.cabinet_front_x / 2
-    xml = f"""
-<mujoco model="balls">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="10" jacobian="dense"/>
-  <visual>
-    <global offwidth="{w * len(CAMERAS)}" offheight="{h}"/>
-    <quality shadowsize="0" offsamples="0" numslices="8" numstacks="4" numquads="1"/>
-    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5"/>
-  </visual>
-  <default>
-    <geom solref="0.004 1" solimp="0.95 0.99 0.001"/>
-  </default>
-  <worldbody>
-    <light pos="0.1 0 1.2" dir="0 0 -1" diffuse="0.4 0.4 0.4" castshadow="false"/>
-    <geom name="table" type="box" size="0.45 0.45 0.01" pos="0.1 0 -0.01" rgba="{s.table_rgba}"
-          contype="{BIT_BALL}" conaffinity="{BIT_BALL | BIT_ARM}"/>
-    <camera name="top" pos="{top_cam_x} 0 {s.top_camera_height}" xyaxes="0 -1 0 1 0 0" fovy="55"/>
-    {_cabinet_xml(s)}
-    {"".join(_drawer_xml(s, d) for d in DRAWERS)}
-    {"".join(_ball_xml(s, c, xy) for c, xy in balls.items())}
-    {follower}
-    {leader}
-  </worldbody>
-  <equality>
-    {arm_equality_xml("follower/")}
-    {arm_equality_xml("leader/")}
-  </equality>
-  <actuator>
-    {arm_actuator_xml(arm, "leader/")}
-    {arm_actuator_xml(arm, "follower/")}
-  </actuator>
-</mujoco>"""
+    world = mujoco.MjSpec.from_file(str(ASSETS / "balls.xml"))
+    world.visual.global_.offwidth, world.visual.global_.offheight = w * len(CAMERAS), h
+    table = world.geom("table")
+    table.rgba = _rgba(s.table_rgba)
+    table.contype, table.conaffinity = BIT_BALL, BIT_BALL | BIT_ARM
+    world.camera("top").pos = [s.cabinet_front_x / 2, 0, s.top_camera_height]
+    _add_cabinet(world, s)
+    for d in DRAWERS:
+        _add_drawer(world, s, d)
+    for c, xy in balls.items():
+        _add_ball(world, s, c, xy)
+    arm = OmxArm()
+    pair = ArmPair(UNIMANUAL, *pair_prefixes(UNIMANUAL), arm, FOLLOWER_BASE, IDENTITY_QUAT)
+    attach_arm(world, arm, pair.follower, pair.base_pos, pair.base_quat, FOLLOWER_CONTACTS, keep_cameras=True)
+    leader_pos = tuple(float(a + b) for a, b in zip(pair.base_pos, LEADER_OFFSET, strict=True))
+    attach_arm(world, arm, pair.leader, leader_pos, pair.base_quat, LEADER_CONTACTS, keep_cameras=False)
     facts = {
         "configuration": configuration,
         "balls_xy": {c: [round(float(v), 5) for v in xy] for c, xy in balls.items()},
         "scene": asdict(s),
     }
-    return Scene(
-        xml=xml,
-        pairs={"": ArmPair(leader="leader/", follower="follower/", follower_base=(0.0, 0.0, 0.0))},
-        cameras=dict(CAMERAS),
-        facts=facts,
-    )
+    return Scene(spec=world, pairs={UNIMANUAL: pair}, cameras=dict(CAMERAS), facts=facts)
 
 
 def _knob(s: BallsScene, drawer: str) -> tuple[float, float]:
@@ -228,7 +277,8 @@ def make_plan(
     speed = float(op["speed"])
     spread = float(op["speed_jitter"])
     fwd, down = math.pi / 2, math.pi
-    pad_half = ArmSpec().pad_length / 2
+    pair = scene.pairs[UNIMANUAL]
+    pad_half = pair.arm.spec.pad_length / 2
 
     def dur(base: float) -> float:
         return base / speed * float(rng.uniform(1 - spread, 1 + spread))
@@ -278,11 +328,17 @@ def make_plan(
             Waypoint((push_x, 0.0, kz, fwd), GRIP_CLOSE, dur(2.0), contact=True, dwell=0.3),
             wp(push_x - s.retreat_back, 0, kz + s.retreat_up, fwd, GRIP_OPEN, 1.0),
         ]
+
+    def in_base(w: Waypoint) -> Waypoint:
+        """The plan is laid out in the world frame; the hand takes base-frame targets (the wrist pitch is
+        about the base's own horizontal axes, so it carries over from an upright base unchanged)."""
+        return replace(w, pose=(*world_to_base(pair, w.pose[:3]).tolist(), w.pose[3]))
+
     plan = []
     for sub in subtasks:
         if sub["name"] not in steps:
             raise ValueError(f"balls task: no operator plan for subtask {sub['name']!r}; known: {sorted(steps)}")
-        plan.append(SubtaskPlan(sub["name"], sub["instruction"], steps[sub["name"]]))
+        plan.append(SubtaskPlan(sub["name"], sub["instruction"], {UNIMANUAL: [in_base(w) for w in steps[sub["name"]]]}))
     return plan
 
 

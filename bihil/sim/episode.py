@@ -6,7 +6,6 @@ camera rate, subtask spans and completions); writing the MCAP file is the record
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -14,35 +13,72 @@ from typing import Any
 
 import numpy as np
 
-from bihil.sim.arm import ARM_JOINTS, ArmSpec
 from bihil.sim.controller import BilateralController, Gains
 from bihil.sim.gl import select_gl_backend
 from bihil.sim.operator import ScriptedOperator, SubtaskSpan
-from bihil.sim.task import Scene, load_task_module
+from bihil.sim.task import ArmPair, Scene, load_task_module
 
-# The pose both arms start in (and the operator returns to): TCP up and back, wrist level.
-HOME_TCP = (0.18, 0.0, 0.16, math.pi / 2)
+# Velocity scale of the smoothed Coulomb friction in the identified model [rad/s].
+FRICTION_SMOOTHING = 1e-3
 
 
 @dataclass
 class ArmIndex:
-    """Where one arm's five controlled joints live in the model."""
+    """Where one arm's controlled joints (gripper last) live in the model."""
 
     qpos: np.ndarray
     dof: np.ndarray
     act: np.ndarray
 
 
-def arm_index(model, prefix: str) -> ArmIndex:
+def arm_index(model, prefix: str, joints: tuple[str, ...]) -> ArmIndex:
     import mujoco
 
-    jids = [model.joint(prefix + j).id for j in ARM_JOINTS]
-    acts = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, prefix + j) for j in ARM_JOINTS]
+    jids = [model.joint(prefix + j).id for j in joints]
+    acts = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, prefix + j) for j in joints]
+    missing = [prefix + j for j, a in zip(joints, acts, strict=True) if a < 0]
+    if missing:
+        raise ValueError(f"the scene has no actuator for joints {missing}")
     return ArmIndex(
         qpos=np.array([model.jnt_qposadr[j] for j in jids]),
         dof=np.array([model.jnt_dofadr[j] for j in jids]),
         act=np.array(acts),
     )
+
+
+class ModelTorque:
+    """The identified model that the observers subtract (the RFOB's tau_gravity + tau_friction): MuJoCo's
+    bias force (gravity, Coriolis) plus the joints' friction, c * tanh(w / FRICTION_SMOOTHING) + v * w, with
+    the MJCF's frictionloss and damping times `sim.controller.friction_model_scale`. The recording's loop and
+    the evaluation's closed loop both use this one."""
+
+    def __init__(self, model, dofs: np.ndarray, scale: float):
+        self.dofs = np.asarray(dofs)
+        self.coulomb = model.dof_frictionloss[self.dofs] * scale
+        self.viscous = model.dof_damping[self.dofs] * scale
+
+    def __call__(self, qfrc_bias: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return qfrc_bias[self.dofs] + self.coulomb * np.tanh(w / FRICTION_SMOOTHING) + self.viscous * w
+
+
+@dataclass
+class PairState:
+    """One leader/follower pair in the compiled world: indices, start pose, nominal inertia, torque limits and
+    the identified model of both arms [leader | follower]."""
+
+    pair: ArmPair
+    leader: ArmIndex
+    follower: ArmIndex
+    q_home: np.ndarray
+    j_n: np.ndarray  # nominal inertia: the follower's mass-matrix diagonal at the start pose
+    tau_limit: np.ndarray
+    model_torque: ModelTorque  # over [leader | follower] DOFs
+    follower_model_torque: ModelTorque
+
+    @property
+    def names(self) -> tuple[str, str]:
+        """(leader, follower) as recordings name them."""
+        return self.pair.arm_names()
 
 
 @dataclass
@@ -52,7 +88,8 @@ class EpisodeResult:
     seed: int
     dt: float
     t: np.ndarray  # (T,) seconds
-    joints: dict[str, dict[str, np.ndarray]]  # arm -> position/velocity/effort (T, 5)
+    joints: dict[str, dict[str, np.ndarray]]  # arm ("leader", "left/follower", ...) -> position/velocity/effort (T, J)
+    joint_names: dict[str, list[str]]  # arm -> its joints' MJCF names ("left/follower/joint1", ...)
     frame_t: np.ndarray  # (F,) seconds
     frames: dict[str, list[bytes]]  # camera -> F JPEGs
     spans: list[SubtaskSpan]
@@ -61,10 +98,10 @@ class EpisodeResult:
     failure: str | None
     scene_facts: dict[str, Any]
     wall_s: float
-    # Diagnostics for tests and benches (not recorded): the follower's true external joint torque from
-    # contacts, and the operator's hand torque, at the control rate.
-    true_contact_torque: np.ndarray | None = None
-    hand_torque: np.ndarray | None = None
+    # Diagnostics for tests and benches (not recorded), per pair: the follower's true external joint torque
+    # from contacts, and the operator's hand torque on the leader, at the control rate (T, J).
+    true_contact_torque: dict[str, np.ndarray] | None = None
+    hand_torque: dict[str, np.ndarray] | None = None
     retried: list[tuple[str, float]] = field(default_factory=list)  # (subtask, time) of each retry by the operator
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -195,43 +232,55 @@ def episode_seed(base_seed: int, index: int) -> int:
 
 
 class SimWorld:
-    """One episode's world: the task scene in MuJoCo, its arm pair, the identified model the observers
-    use, the subtask tracker, the failure check and the cameras. Shared by teleoperated recording and
-    closed-loop evaluation, so both see exactly the same physics, sensors and success criteria."""
+    """One episode's world: the task scene in MuJoCo, its arm pairs (`pairs`, by name), the identified model
+    the observers use, the subtask tracker, the failure check and the cameras. Shared by teleoperated
+    recording and closed-loop evaluation, so both see exactly the same physics, sensors and success criteria."""
 
     def __init__(self, cfg: dict[str, Any], configuration: str, seed: int, *, render: bool = True):
         select_gl_backend(cfg["sim"])
         import mujoco
 
-        from bihil.sim.kinematics import inverse_kinematics
-
         task, sim = cfg["task"], cfg["sim"]
         self.cfg = cfg
         self.module = load_task_module(task["sim_module"])
         self.rng = np.random.default_rng(seed)
-        self.arm = ArmSpec()
-        self.scene = self.module.build_scene(
-            task["scene"], configuration, self.rng, sim["camera"], sim["position_jitter_m"], self.arm
+        self.scene: Scene = self.module.build_scene(
+            task["scene"], configuration, self.rng, sim["camera"], sim["position_jitter_m"]
         )
-        model = mujoco.MjModel.from_xml_string(self.scene.xml)
+        if not self.scene.pairs:
+            raise ValueError(f"task module {task['sim_module']}: the scene has no arm pair")
+        model = self.scene.spec.compile()
         model.opt.timestep = float(sim["timestep"])
         model.opt.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{sim['integrator'].upper()}")
         self.model, self.data = model, mujoco.MjData(model)
-        pair = self.scene.pairs[""]
-        self.leader, self.follower = arm_index(model, pair.leader), arm_index(model, pair.follower)
-        self.q_home = np.append(inverse_kinematics(self.arm, np.array(HOME_TCP)), self.arm.ranges[4][1] * 0.85)
-        for idx in (self.leader, self.follower):
-            self.data.qpos[idx.qpos] = self.q_home
+        c = sim["controller"]
+        self.gains = Gains(c["kp"], c["kd"], c["kf"], c["g_dob"], c["g_vel"])
+        self.dt = float(sim["timestep"])
+        self.friction_scale = float(c["friction_model_scale"])
+        indices = {}
+        for name, pair in self.scene.pairs.items():
+            joints = tuple(pair.arm.joints)
+            li, fi = arm_index(model, pair.leader, joints), arm_index(model, pair.follower, joints)
+            q_home = np.asarray(pair.arm.q_home, dtype=float)
+            for idx in (li, fi):
+                self.data.qpos[idx.qpos] = q_home
+            indices[name] = (li, fi, q_home)
         mujoco.mj_forward(model, self.data)
         # Nominal inertia: the mass-matrix diagonal at the start pose (the follower's = the leader's).
         full_m = np.zeros((model.nv, model.nv))
         mujoco.mj_fullM(model, self.data, full_m)
-        self.j_n = np.diag(full_m)[self.follower.dof].copy()
-        c = sim["controller"]
-        self.gains = Gains(c["kp"], c["kd"], c["kf"], c["g_dob"], c["g_vel"])
-        self.dt = float(sim["timestep"])
-        self.tau_limit = np.array(self.arm.torque_limits)
-        self.friction_scale = float(c["friction_model_scale"])
+        self.pairs: dict[str, PairState] = {}
+        for name, (li, fi, q_home) in indices.items():
+            self.pairs[name] = PairState(
+                pair=self.scene.pairs[name],
+                leader=li,
+                follower=fi,
+                q_home=q_home,
+                j_n=np.diag(full_m)[fi.dof].copy(),
+                tau_limit=np.asarray(self.scene.pairs[name].arm.torque_limits, dtype=float),
+                model_torque=ModelTorque(model, np.concatenate([li.dof, fi.dof]), self.friction_scale),
+                follower_model_torque=ModelTorque(model, fi.dof, self.friction_scale),
+            )
         names = [s["name"] for s in task["subtasks"]]
         self.tracker = SubtaskTracker(names, self.module.subtask_checks(model, self.scene))
         self.failed = self.module.failure_check(model, self.scene)
@@ -239,17 +288,34 @@ class SimWorld:
         self.camera_every = max(1, int(round(1.0 / (float(sim["camera"]["rate_hz"]) * self.dt))))
         self.max_steps = int(float(task["time_limit_s"]) / self.dt)
 
-    def friction_model(self, dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Coulomb, viscous) coefficients of the identified friction model for these DOFs; the RFOB
-        subtracts c * tanh(w / eps) + v * w."""
-        return (
-            self.model.dof_frictionloss[dofs] * self.friction_scale,
-            self.model.dof_damping[dofs] * self.friction_scale,
-        )
+    def single_pair(self) -> PairState:
+        """The one pair of a unimanual world (what the closed-loop evaluation drives today)."""
+        if len(self.pairs) != 1:
+            raise ValueError(
+                f"task {self.cfg['task']['name']}: {len(self.pairs)} arm pairs {sorted(self.pairs)}, not one"
+            )
+        return next(iter(self.pairs.values()))
+
+    @property
+    def q_home(self) -> np.ndarray:
+        """The start joints of the unimanual pair's arms."""
+        return self.single_pair().q_home
 
     def close(self) -> None:
         if self.cameras is not None:
             self.cameras.close()
+
+
+def mirrored_dofs(model, dof: int) -> list[int]:
+    """DOFs that follow `dof` through a joint equality (a gripper's second finger): contacts on them load it."""
+    import mujoco
+
+    jnt = int(model.dof_jntid[dof])
+    out = []
+    for e in range(model.neq):
+        if model.eq_type[e] == mujoco.mjtEq.mjEQ_JOINT and int(model.eq_obj2id[e]) == jnt:
+            out.append(int(model.jnt_dofadr[model.eq_obj1id[e]]))
+    return out
 
 
 def render_frames(world: SimWorld, shown_q: list[np.ndarray]) -> list[list[bytes]]:
@@ -269,10 +335,6 @@ def render_frames(world: SimWorld, shown_q: list[np.ndarray]) -> list[list[bytes
         for jpgs, jpg in zip(out, world.cameras.capture(scratch), strict=True):
             jpgs.append(jpg)
     return out
-
-
-# Velocity scale of the smoothed Coulomb friction in the identified model [rad/s].
-FRICTION_SMOOTHING = 1e-3
 
 
 def run_episode(
@@ -297,53 +359,67 @@ def run_episode(
     import mujoco
 
     model, data, dt, rng = world.model, world.data, world.dt, world.rng
-    li, fi, q_home = world.leader, world.follower, world.q_home
-    ctrl = BilateralController(q_home, q_home, world.j_n, world.gains, dt, world.tau_limit)
-    both_dof = np.concatenate([li.dof, fi.dof])
-    fric_c, fric_v = world.friction_model(both_dof)
-    fric_eps = FRICTION_SMOOTHING
-    both_q = np.concatenate([li.qpos, fi.qpos])
-    act = np.concatenate([li.act, fi.act])
-    mod, scene, arm = world.module, world.scene, world.arm
-    if diagnostics:
-        # The gripper DOF also feels the contacts on the mirrored finger, through the equality (q_r = q_l).
-        finger_r = model.jnt_dofadr[model.joint(scene.pairs[""].follower + "finger_r").id]
-        truth_dofs = np.append(fi.dof, finger_r)
-        truth_map = np.vstack([np.eye(len(fi.dof)), np.eye(len(fi.dof))[-1]])
-
+    mod, scene = world.module, world.scene
+    names = list(world.pairs)
     plan = mod.make_plan(scene, task["subtasks"], sim["operator"], rng)
     tracker, failed, cams = world.tracker, world.failed, world.cameras
-    op = ScriptedOperator(plan, arm, sim["operator"], rng, q_home, dt, missed=lambda k: len(tracker.completed) == k)
+    op = ScriptedOperator(
+        plan,
+        {p: ps.pair.arm for p, ps in world.pairs.items()},
+        sim["operator"],
+        rng,
+        {p: ps.q_home for p, ps in world.pairs.items()},
+        dt,
+        missed=lambda k: len(tracker.completed) == k,
+    )
     cam_every, n_max = world.camera_every, world.max_steps
-    n_j = len(ARM_JOINTS)
-    log = np.zeros((n_max, 3, 2 * n_j))  # position, velocity, effort of [leader | follower]
-    diag_contact = np.zeros((n_max, n_j)) if diagnostics else None
-    diag_hand = np.zeros((n_max, n_j)) if diagnostics else None
+    # Per pair, what the loop touches: (controller, model torque, [leader | follower] qpos, actuators, leader
+    # DOFs, joints per arm, log); one controller per pair.
+    loops = []
+    for p, ps in world.pairs.items():
+        n_j = len(ps.q_home)
+        ctrl = BilateralController(ps.q_home, ps.q_home, ps.j_n, world.gains, dt, ps.tau_limit)
+        both_q = np.concatenate([ps.leader.qpos, ps.follower.qpos])
+        act = np.concatenate([ps.leader.act, ps.follower.act])
+        log = np.zeros((n_max, 3, 2 * n_j))  # position, velocity, effort of [leader | follower]
+        loops.append((p, ctrl, ps.model_torque, both_q, act, ps.leader.dof, n_j, log))
+    if diagnostics:
+        diag_contact, diag_hand, truth = {}, {}, {}
+        for p, ps in world.pairs.items():
+            n_j = len(ps.q_home)
+            # The gripper DOF also feels the contacts on the mirrored finger, through the equality (q_r = q_l).
+            mirror = mirrored_dofs(model, int(ps.follower.dof[-1]))
+            dofs = np.append(ps.follower.dof, mirror).astype(int)
+            fold = np.vstack([np.eye(n_j)] + [np.eye(n_j)[-1:]] * len(mirror))
+            truth[p] = (dofs, fold)
+            diag_contact[p], diag_hand[p] = np.zeros((n_max, n_j)), np.zeros((n_max, n_j))
     frame_t: list[float] = []
     frames: dict[str, list[bytes]] = {c: [] for c in task["cameras"]}
     settle_steps = int(float(sim["operator"]["settle_s"]) / dt)
     failure = None
     done_at = None
-    obs = ctrl.obs
     # After SimWorld's mj_forward, the data's kinematics are those of the start qpos; after each mj_step,
     # those of the qpos it started from. `kin_q` tracks that qpos at camera steps.
     kin_q = data.qpos.copy()
     shown_q: list[np.ndarray] = []
     deferred = cams is not None and not render_inline  # the cameras render after the loop, from shown_q
     qpos, qfrc_bias, ctrl_arr, qfrc_applied = data.qpos, data.qfrc_bias, data.ctrl, data.qfrc_applied
+    theta_l: dict[str, np.ndarray] = {}
+    w_l: dict[str, np.ndarray] = {}
     k = 0
     for k in range(n_max):  # noqa: B007 (k is the episode length afterwards)
         t = k * dt
-        theta = qpos[both_q]
-        tau_model = qfrc_bias[both_dof] + fric_c * np.tanh(obs.w / fric_eps) + fric_v * obs.w
-        tau = ctrl.step(theta, tau_model)
-        hand = op.torque(t, theta[:n_j], obs.w[:n_j])
-        ctrl_arr[act] = tau
-        qfrc_applied[li.dof] = hand
-        row = log[k]
-        row[0] = obs.theta
-        row[1] = obs.w
-        row[2] = obs.tau_reac
+        for p, ctrl, model_torque, both_q, act, _, n_j, log in loops:
+            obs = ctrl.obs
+            ctrl_arr[act] = ctrl.step(qpos[both_q], model_torque(qfrc_bias, obs.w))
+            theta_l[p], w_l[p] = obs.theta[:n_j], obs.w[:n_j]
+            row = log[k]
+            row[0] = obs.theta
+            row[1] = obs.w
+            row[2] = obs.tau_reac
+        hands = op.torque(t, theta_l, w_l)
+        for p, _, _, _, _, leader_dof, _, _ in loops:
+            qfrc_applied[leader_dof] = hands[p]
         if k % cam_every == 0:
             if deferred:
                 shown_q.append(kin_q.copy())
@@ -363,18 +439,25 @@ def run_episode(
             kin_q[:] = qpos  # mj_step computes the kinematics of this qpos: what the next camera step shows
         mujoco.mj_step(model, data)
         if diagnostics:
-            diag_contact[k] = contact_joint_torque(model, data, truth_dofs) @ truth_map
-            diag_hand[k] = hand
+            for p in names:
+                dofs, fold = truth[p]
+                diag_contact[p][k] = contact_joint_torque(model, data, dofs) @ fold
+                diag_hand[p][k] = hands[p]
     n = k + 1
     if shown_q:
         for c, jpgs in zip(task["cameras"], render_frames(world, shown_q), strict=True):
             frames[c].extend(jpgs)
     world.close()
-    log = log[:n]
-    joints = {
-        "leader": {"position": log[:, 0, :n_j], "velocity": log[:, 1, :n_j], "effort": log[:, 2, :n_j]},
-        "follower": {"position": log[:, 0, n_j:], "velocity": log[:, 1, n_j:], "effort": log[:, 2, n_j:]},
-    }
+    joints: dict[str, dict[str, np.ndarray]] = {}
+    joint_names: dict[str, list[str]] = {}
+    for p, _, _, _, _, _, n_j, log in loops:
+        ps = world.pairs[p]
+        for arm, prefix, cols in (
+            (ps.names[0], ps.pair.leader, slice(0, n_j)),
+            (ps.names[1], ps.pair.follower, slice(n_j, 2 * n_j)),
+        ):
+            joints[arm] = {"position": log[:n, 0, cols], "velocity": log[:n, 1, cols], "effort": log[:n, 2, cols]}
+            joint_names[arm] = [prefix + j for j in ps.pair.arm.joints]
     spans = list(op.spans)
     if not op.done:  # cut off mid-plan: the unfinished subtask ends with the recording
         sub = plan[op.subtask_index]
@@ -389,6 +472,7 @@ def run_episode(
         dt=dt,
         t=np.arange(n) * dt,
         joints=joints,
+        joint_names=joint_names,
         frame_t=np.array(frame_t),
         frames=frames,
         spans=spans,
@@ -397,7 +481,7 @@ def run_episode(
         failure=failure,
         scene_facts=scene.facts,
         wall_s=time.perf_counter() - wall0,
-        true_contact_torque=diag_contact[:n] if diagnostics else None,
-        hand_torque=diag_hand[:n] if diagnostics else None,
+        true_contact_torque={p: v[:n] for p, v in diag_contact.items()} if diagnostics else None,
+        hand_torque={p: v[:n] for p, v in diag_hand.items()} if diagnostics else None,
         retried=list(op.retried),
     )

@@ -1,10 +1,12 @@
-"""The scripted human operator: a hand that holds the LEADER and moves it along a plan.
+"""The scripted human operator: one hand per LEADER, each moving its leader along the plan, on one clock.
 
-The hand is a soft joint-space impedance around a planned trajectory (minimum-jerk in the arm's
-cylindrical coordinates between waypoints, then closed-form IK), plus a squeezing or opening force on
-the leader's gripper. It only ever applies torque to the leader: the follower moves because the
-bilateral controller makes it. Like a person, it moves on once the leader has converged to a waypoint
-(or a patience timeout passes), not on a clock, and pauses a little between subtasks.
+A hand is a soft joint-space impedance around a planned trajectory (minimum-jerk along the arm model's
+`interpolate` between waypoints, then the arm's IK), plus a squeezing or opening force on the leader's
+gripper. It only ever applies torque to its leader: a follower moves because its bilateral controller makes
+it. Like a person, a hand moves on once its leader has converged to a waypoint (or a patience timeout
+passes), not on a clock. A subtask's plan names the hands that act (`SubtaskPlan.waypoints`); they start
+together after a short pause, the subtask ends once every one of them is through its waypoints, and a hand
+not named holds where it is.
 """
 
 from __future__ import annotations
@@ -15,21 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bihil.sim.arm import ArmSpec
-from bihil.sim.kinematics import forward_kinematics, inverse_kinematics
+from bihil.sim.robot import ArmModel
 from bihil.sim.task import GRIP_CLOSE, SubtaskPlan, Waypoint
 
 WOBBLE_DRIVEN_FRACTION = 0.6  # of a free move's duration; the rest and the settle let the offset fade
-
-
-def _to_cyl(pose: np.ndarray) -> np.ndarray:
-    x, y, z, p = pose
-    return np.array([math.atan2(y, x), math.hypot(x, y), z, p])
-
-
-def _from_cyl(c: np.ndarray) -> np.ndarray:
-    yaw, r, z, p = np.moveaxis(c, -1, 0)
-    return np.stack([r * np.cos(yaw), r * np.sin(yaw), z, p], axis=-1)
+GRIP_STILL = 0.02  # [m/s] a squeezing gripper counts as shut once its finger moves slower than this
+GRIP_OPEN_TOL = 0.004  # [m] an opening gripper counts as open this close to its open target
+MOVING_TOL = 1e-3  # [rad] a waypoint whose joint path spans less than this is a grip-only step
 
 
 def min_jerk(s: np.ndarray) -> np.ndarray:
@@ -47,37 +41,185 @@ class SubtaskSpan:
     end_s: float
 
 
-class ScriptedOperator:
-    """State machine over the plan; call `torque(t, theta_leader, w_leader)` once per control step."""
+def hand_gains(op_cfg: dict, arm: ArmModel) -> tuple[np.ndarray, np.ndarray]:
+    """The hand's (stiffness, damping) for this arm model from `sim.operator.stiffness/damping[arm.name]`."""
+    out = []
+    for key in ("stiffness", "damping"):
+        table = op_cfg[key]
+        if arm.name not in table:
+            raise ValueError(f"sim.operator.{key} has no entry for arm model {arm.name!r}; it has {sorted(table)}")
+        v = np.asarray(table[arm.name], dtype=float)
+        if v.shape != (len(arm.joints),):
+            raise ValueError(
+                f"sim.operator.{key}.{arm.name}: {v.shape[0]} values, the arm has {len(arm.joints)} joints {arm.joints}"
+            )
+        out.append(v)
+    return out[0], out[1]
 
-    def __init__(
-        self,
-        plan: list[SubtaskPlan],
-        arm: ArmSpec,
-        op_cfg: dict,
-        rng: np.random.Generator,
-        theta0: np.ndarray,
-        dt: float,
-        missed: Callable[[int], bool] | None = None,
-    ):
-        """`missed(k)`: whether subtask k is not done although every subtask before it is (what the person
-        sees at the end of its moves); needed when `op_cfg["retries"]` > 0."""
-        self.plan = plan
+
+class Hand:
+    """One hand on one leader: runs a list of waypoints, then holds the last target."""
+
+    def __init__(self, arm: ArmModel, op_cfg: dict, rng: np.random.Generator, theta0: np.ndarray, dt: float):
         self.arm = arm
+        self.n = len(arm.joints) - 1  # arm joints; the gripper is last
         self.dt = dt
-        self.k = np.asarray(op_cfg["stiffness"], dtype=float)
-        self.d = np.asarray(op_cfg["damping"], dtype=float)
+        self.k, self.d = hand_gains(op_cfg, arm)
         self.tol = float(op_cfg["converge_tol"])
         self.patience = float(op_cfg["converge_timeout_s"])
         self.grip_force = float(op_cfg["grip_force"])
-        self.pause_range = tuple(op_cfg["pause_s"])
         self.rng = rng
-        self.grip_open = arm.ranges[4][1] * 0.85
+        self.grip_open = arm.grip_open
         self.wobble_rad = float(op_cfg.get("wobble_rad", 0.0))
         self.wobble_tau = float(op_cfg.get("wobble_tau_s", 0.3))
         if self.wobble_rad < 0 or self.wobble_tau <= 0:
             raise ValueError(f"sim.operator: wobble_rad {self.wobble_rad} must be >= 0 and wobble_tau_s > 0")
-        self.wobble = np.zeros(4)  # the hand's current offset from the plan [rad]
+        self.wobble = np.zeros(self.n)  # the hand's current offset from the plan [rad]
+        # Where the hand "means" to be: the plan's last target, starting from the leader's pose.
+        self._pose = arm.fk(theta0[: self.n])
+        self._q_path = np.repeat(theta0[None, : self.n], 1, axis=0)
+        self._dq_path = np.zeros_like(self._q_path)
+        self._waypoints: list[Waypoint] = []
+        self._wp = -1
+        self._phase = "hold"  # hold (between and outside its subtasks) | move | settle
+        self._t_phase = 0.0
+        self._phase_end = 0.0
+        self._grip = "open"
+        self._contact = False
+        self._moving = False
+        self._dwell = 0.0
+        self.finished = True
+
+    # --- the plan -------------------------------------------------------------------------------------
+    def hold(self, t: float, until: float) -> None:
+        """Stay at the last target (the pause before a subtask, or a subtask this hand is not in)."""
+        self._phase = "hold"
+        self._t_phase = t
+        self._phase_end = until
+        self._q_path = self._q_path[-1:]
+        self._dq_path = np.zeros_like(self._q_path)
+
+    def start(self, t: float, waypoints: list[Waypoint]) -> None:
+        if not waypoints:
+            raise ValueError("a hand named in a subtask's plan needs at least one waypoint")
+        self._waypoints = waypoints
+        self._wp = 0
+        self.finished = False
+        self._start_waypoint(t, waypoints[0])
+
+    def _start_waypoint(self, t: float, wp: Waypoint) -> None:
+        if len(wp.pose) != self.arm.pose_dim:
+            raise ValueError(
+                f"waypoint pose {wp.pose} has {len(wp.pose)} entries; arm {self.arm.name!r} takes {self.arm.pose_dim}"
+            )
+        n = max(2, int(round(wp.duration / self.dt)))
+        path = self.arm.interpolate(self._pose, np.asarray(wp.pose, dtype=float), min_jerk(np.linspace(0.0, 1.0, n)))
+        self._q_path = self.arm.ik(path, self._q_path[-1])
+        self._dq_path = np.gradient(self._q_path, self.dt, axis=0)
+        self._pose = np.asarray(wp.pose, dtype=float)
+        self._grip = wp.grip
+        self._contact = wp.contact
+        self._moving = bool(np.max(np.abs(self._q_path[-1] - self._q_path[0])) > MOVING_TOL)
+        self._phase = "move"
+        self._t_phase = t
+        self._phase_end = t + wp.duration
+        self._dwell = wp.dwell
+
+    def _next(self, t: float) -> None:
+        self._wp += 1
+        if self._wp < len(self._waypoints):
+            self._start_waypoint(t, self._waypoints[self._wp])
+        else:
+            self.finished = True  # holds the last target, phase "settle", until the operator moves on
+
+    def update(self, t: float, theta: np.ndarray, w: np.ndarray) -> None:
+        """Advance through the waypoints: a move ends on the clock, a settle on convergence (or the dwell of a
+        contact waypoint, or the patience timeout)."""
+        if self.finished:
+            return
+        if self._phase == "move" and t >= self._phase_end:
+            self._phase = "settle"
+            self._t_phase = t
+        elif self._phase == "settle":
+            waited = t - self._t_phase
+            if self._contact:
+                if waited >= self._dwell:
+                    self._next(t)
+            elif self._converged(theta, w) or waited >= self.patience:
+                self._next(t)
+
+    def _converged(self, theta: np.ndarray, w: np.ndarray) -> bool:
+        arm_ok = np.max(np.abs(self._q_path[-1] - theta[: self.n])) < self.tol
+        if self._grip == GRIP_CLOSE:
+            grip_ok = abs(w[self.n]) < GRIP_STILL  # squeezed shut on whatever is between the fingers
+        else:
+            grip_ok = theta[self.n] > self.grip_open - GRIP_OPEN_TOL
+        return bool(arm_ok and grip_ok)
+
+    # --- the torque -----------------------------------------------------------------------------------
+    def torque(self, t: float, theta: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The torque the hand applies to its leader's joints at time t."""
+        n = self.n
+        if self._phase == "move":
+            i = min(int((t - self._t_phase) / self.dt), len(self._q_path) - 1)
+            q_ref, dq_ref = self._q_path[i], self._dq_path[i]
+        else:
+            q_ref, dq_ref = self._q_path[-1], 0.0
+        if self.wobble_rad > 0:
+            q_ref = q_ref + self._step_wobble(t)
+        tau = np.empty(n + 1)
+        tau[:n] = self.k[:n] * (q_ref - theta[:n]) + self.d[:n] * (dq_ref - w[:n])
+        if self._grip == GRIP_CLOSE:
+            tau[n] = -self.grip_force - self.d[n] * w[n]
+        else:
+            tau[n] = self.k[n] * (self.grip_open - theta[n]) - self.d[n] * w[n]
+        return tau
+
+    def _step_wobble(self, t: float) -> np.ndarray:
+        """Advance the Ornstein-Uhlenbeck offset by one step: driven during the first part of a free move with
+        the gripper open (the hand homes in on the waypoint at the end, as a person does, and carries an object
+        steadily), decaying otherwise."""
+        a = self.dt / self.wobble_tau
+        self.wobble *= 1.0 - a
+        early = t - self._t_phase < WOBBLE_DRIVEN_FRACTION * (self._phase_end - self._t_phase)
+        free = self._phase == "move" and self._moving and not self._contact and self._grip != GRIP_CLOSE
+        if free and early:
+            self.wobble += self.wobble_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(self.n)
+        return self.wobble
+
+    def pose_home(self) -> np.ndarray:
+        return self._pose.copy()
+
+
+class ScriptedOperator:
+    """The subtask state machine over the hands; call `torque(t, theta, w)` once per control step with each
+    pair's leader state (dicts keyed by pair name) and apply what it returns to the leaders."""
+
+    def __init__(
+        self,
+        plan: list[SubtaskPlan],
+        arms: dict[str, ArmModel],
+        op_cfg: dict,
+        rng: np.random.Generator,
+        theta0: dict[str, np.ndarray],
+        dt: float,
+        missed: Callable[[int], bool] | None = None,
+    ):
+        """`arms`/`theta0`: each pair's arm model and the leader's start joints. `missed(k)`: whether subtask k
+        is not done although every subtask before it is (what the person sees at the end of its moves); needed
+        when `op_cfg["retries"]` > 0."""
+        for sub in plan:
+            unknown = sorted(set(sub.waypoints) - set(arms))
+            if unknown or not sub.waypoints:
+                raise ValueError(
+                    f"subtask {sub.name!r}: its plan names hands {sorted(sub.waypoints)}; the world's pairs are "
+                    f"{sorted(arms)}"
+                )
+        self.plan = plan
+        self.pairs = list(arms)
+        self.hands = {p: Hand(arms[p], op_cfg, rng, theta0[p], dt) for p in self.pairs}
+        self.pause_range = tuple(op_cfg["pause_s"])
+        self.rng = rng
         self.retries = int(op_cfg.get("retries", 0))
         if self.retries < 0:
             raise ValueError(f"sim.operator.retries={self.retries}: must be >= 0")
@@ -86,68 +228,40 @@ class ScriptedOperator:
         self.missed = missed
         self._retries_left = self.retries
         self.retried: list[tuple[str, float]] = []  # (subtask, time the retry began)
-        # Where the hand "means" to be: the plan's last target, starting from the leader's pose.
-        self._pose = forward_kinematics(arm, theta0[:4])
         self._sub = 0
-        self._wp = -1
-        self._phase = "pause"
-        self._phase_end = 0.0
-        self._t_phase = 0.0
-        self._q_path = np.repeat(theta0[None, :4], 1, axis=0)
-        self._dq_path = np.zeros_like(self._q_path)
-        self._grip = "open"
-        self._contact = False
-        self._moving = False
+        self._pausing = True
+        self._pause_end = 0.0
+        self._active: list[Hand] = []
         self.spans: list[SubtaskSpan] = []
         self._span_start = 0.0
         self.done = False
         self._start_pause(0.0)
 
-    # --- plan bookkeeping -------------------------------------------------------------------------
     @property
     def subtask_index(self) -> int:
         return min(self._sub, len(self.plan) - 1)
 
     def _start_pause(self, t: float) -> None:
-        self._phase = "pause"
-        self._t_phase = t
-        self._phase_end = t + float(self.rng.uniform(*self.pause_range))
-        self._q_path = self._q_path[-1:]
-        self._dq_path = np.zeros_like(self._q_path)
+        self._pausing = True
+        self._pause_end = t + float(self.rng.uniform(*self.pause_range))
+        for h in self.hands.values():
+            h.hold(t, self._pause_end)
 
-    def _start_waypoint(self, t: float, wp: Waypoint) -> None:
-        start, goal = _to_cyl(self._pose), _to_cyl(np.asarray(wp.pose))
-        goal[0] = start[0] + (goal[0] - start[0] + math.pi) % (2 * math.pi) - math.pi  # shortest yaw
-        n = max(2, int(round(wp.duration / self.dt)))
-        s = min_jerk(np.linspace(0.0, 1.0, n))[:, None]
-        path = _from_cyl(start + s * (goal - start))
-        self._q_path = inverse_kinematics(self.arm, path)
-        self._dq_path = np.gradient(self._q_path, self.dt, axis=0)
-        self._pose = np.asarray(wp.pose, dtype=float)
-        self._grip = wp.grip
-        self._contact = wp.contact
-        self._moving = bool(np.max(np.abs(self._q_path[-1] - self._q_path[0])) > 1e-3)  # not a grip-only step
-        self._phase = "move"
-        self._t_phase = t
-        self._phase_end = t + wp.duration
-        self._dwell = wp.dwell
-
-    def _advance(self, t: float) -> None:
-        """The current phase is over: start the next waypoint, pause or finish."""
+    def _start_subtask(self, t: float) -> None:
+        self._pausing = False
         sub = self.plan[self._sub]
-        if self._phase == "pause":
-            self._wp = 0
-            self._start_waypoint(t, sub.waypoints[0])
-            return
-        self._wp += 1
-        if self._wp < len(sub.waypoints):
-            self._start_waypoint(t, sub.waypoints[self._wp])
-            return
+        self._active = [self.hands[p] for p in self.pairs if p in sub.waypoints]
+        for p in self.pairs:
+            if p in sub.waypoints:
+                self.hands[p].start(t, sub.waypoints[p])
+
+    def _end_of_subtask(self, t: float) -> None:
+        """Every named hand is through: try again, or the next subtask (after a pause), or done."""
+        sub = self.plan[self._sub]
         if self._retries_left > 0 and self.missed(self._sub):  # retries > 0 needs `missed` (__init__)
             self._retries_left -= 1
             self.retried.append((sub.name, t))
-            self._wp = 0
-            self._start_waypoint(t, sub.waypoints[0])
+            self._start_subtask(t)
             return
         self._retries_left = self.retries
         self.spans.append(SubtaskSpan(sub.name, sub.instruction, self._span_start, t))
@@ -155,60 +269,27 @@ class ScriptedOperator:
         self._sub += 1
         if self._sub >= len(self.plan):
             self.done = True
-            self._phase = "hold"
+            for h in self.hands.values():
+                h.hold(t, t)
             return
         self._start_pause(t)
 
-    # --- the hand ---------------------------------------------------------------------------------
-    def _converged(self, theta: np.ndarray, w: np.ndarray) -> bool:
-        arm_ok = np.max(np.abs(self._q_path[-1] - theta[:4])) < self.tol
-        if self._grip == GRIP_CLOSE:
-            grip_ok = abs(w[4]) < 0.02  # squeezed shut on whatever is between the fingers
-        else:
-            grip_ok = theta[4] > self.grip_open - 0.004
-        return bool(arm_ok and grip_ok)
+    def step(self, t: float, theta: dict[str, np.ndarray], w: dict[str, np.ndarray]) -> None:
+        """Advance the plan to time t."""
+        if self.done:
+            return
+        if self._pausing:
+            if t >= self._pause_end:
+                self._start_subtask(t)
+            return
+        for p in self.pairs:
+            h = self.hands[p]
+            if h in self._active:
+                h.update(t, theta[p], w[p])
+        if all(h.finished for h in self._active):
+            self._end_of_subtask(t)
 
-    def torque(self, t: float, theta: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """The torque the hand applies to the leader's joints at time t."""
-        if not self.done:
-            if self._phase == "pause" and t >= self._phase_end:
-                self._advance(t)
-            elif self._phase == "move" and t >= self._phase_end:
-                self._phase = "settle"
-                self._t_phase = t
-            elif self._phase == "settle":
-                waited = t - self._t_phase
-                if self._contact:
-                    if waited >= self._dwell:
-                        self._advance(t)
-                elif self._converged(theta, w) or waited >= self.patience:
-                    self._advance(t)
-        if self._phase == "move":
-            i = min(int((t - self._t_phase) / self.dt), len(self._q_path) - 1)
-            q_ref, dq_ref = self._q_path[i], self._dq_path[i]
-        else:
-            q_ref, dq_ref = self._q_path[-1], 0.0
-        if self.wobble_rad > 0:
-            q_ref = q_ref + self._step_wobble(t)
-        tau = np.empty(5)
-        tau[:4] = self.k[:4] * (q_ref - theta[:4]) + self.d[:4] * (dq_ref - w[:4])
-        if self._grip == GRIP_CLOSE:
-            tau[4] = -self.grip_force - self.d[4] * w[4]
-        else:
-            tau[4] = self.k[4] * (self.grip_open - theta[4]) - self.d[4] * w[4]
-        return tau
-
-    def _step_wobble(self, t: float) -> np.ndarray:
-        """Advance the Ornstein-Uhlenbeck offset by one step: driven during the first part of a free move with
-        the gripper open (the hand homes in on the waypoint at the end, as a person does, and carries a ball
-        steadily), decaying otherwise."""
-        a = self.dt / self.wobble_tau
-        self.wobble *= 1.0 - a
-        early = t - self._t_phase < WOBBLE_DRIVEN_FRACTION * (self._phase_end - self._t_phase)
-        free = self._phase == "move" and self._moving and not self._contact and self._grip != GRIP_CLOSE
-        if free and early:
-            self.wobble += self.wobble_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(4)
-        return self.wobble
-
-    def pose_home(self) -> np.ndarray:
-        return self._pose.copy()
+    def torque(self, t: float, theta: dict[str, np.ndarray], w: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Each hand's torque on its leader at time t (advancing the plan first)."""
+        self.step(t, theta, w)
+        return {p: self.hands[p].torque(t, theta[p], w[p]) for p in self.pairs}

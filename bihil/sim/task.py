@@ -1,36 +1,41 @@
 """What a task module under `bihil.sim` provides, so adding a task is a `conf/task/` file plus one module.
 
-A task module exposes:
-- `build_scene(scene_cfg, configuration, rng, camera_cfg) -> Scene`: the MJCF of the whole world (leader
-  and follower arm pairs, objects, cameras) with its randomised facts;
-- `make_plan(scene, subtasks, operator_cfg, rng) -> list[SubtaskPlan]`: what the scripted operator does;
-- `subtask_checks(model, scene) -> dict[subtask name, Callable[[MjData], bool]]`: one predicate on the
-  simulator state per subtask;
-- `failure_check(model, scene) -> Callable[[MjData], str | None]`: an unrecoverable failure, described.
+The task interface is the `Task` Protocol below (tests/test_sim.py checks every `conf/task/*.yaml`'s module
+against it). The world holds named leader/follower arm pairs (`ArmPair`): `""` for a unimanual task,
+`"left"` / `"right"` for a bimanual one. Each pair has its own arm model, base pose, bilateral controller,
+scripted hand and recorded topics; the plan of each subtask says which pair's hand acts.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
+if TYPE_CHECKING:
+    import mujoco
+
+    from bihil.sim.robot import ArmModel
+
 GRIP_OPEN = "open"
 GRIP_CLOSE = "close"
+UNIMANUAL = ""  # the name of the one pair of a unimanual task
+LEADER, FOLLOWER = "leader", "follower"
 
 
 @dataclass(frozen=True)
 class Waypoint:
-    """A TCP target (x, y, z, pitch) of the follower's arm in its base frame, reached over `duration`
-    seconds along a minimum-jerk path, with the hand opening or squeezing the gripper meanwhile.
-    `contact`: the target lies beyond an obstacle (pushing or pulling against it), so the hand does
-    not wait to converge; it holds for `dwell` seconds instead."""
+    """A TCP target of a follower's arm in its BASE frame (the arm model's `pose_dim` entries: x, y, z, pitch
+    for the 4-DOF arm; x, y, z, qw, qx, qy, qz for a 6-DOF one), reached over `duration` seconds along a
+    minimum-jerk path, with the hand opening or squeezing the gripper meanwhile. `contact`: the target lies
+    beyond an obstacle (pushing or pulling against it), so the hand does not wait to converge; it holds for
+    `dwell` seconds instead."""
 
-    pose: tuple[float, float, float, float]
+    pose: tuple[float, ...]
     grip: str
     duration: float
     contact: bool = False
@@ -39,38 +44,97 @@ class Waypoint:
 
 @dataclass
 class SubtaskPlan:
+    """One annotated subtask. `waypoints`: pair name -> that pair's hand's waypoints, in order. The named hands
+    run concurrently on the shared clock; the subtask ends when every named hand has finished (and passed the
+    retry check). A pair not named holds its last pose and grip."""
+
     name: str
     instruction: str
-    waypoints: list[Waypoint]
+    waypoints: dict[str, list[Waypoint]]
 
 
-@dataclass
+@dataclass(frozen=True)
 class ArmPair:
-    """MJCF name prefixes of one leader/follower pair and the follower base pose (x, y, z, yaw)."""
+    """One leader/follower pair: MJCF name prefixes, the arm model both copies are, and the follower's base
+    pose in the world (the leader's copy stands off-scene; targets are in the base frame either way)."""
 
-    leader: str
-    follower: str
-    follower_base: tuple[float, float, float]
+    name: str  # "" | "left" | "right"
+    leader: str  # MJCF prefix, e.g. "leader/" or "left/leader/"
+    follower: str  # e.g. "follower/" or "left/follower/"
+    arm: ArmModel
+    base_pos: tuple[float, float, float]  # world position of the follower's base
+    base_quat: tuple[float, float, float, float]  # world-from-base rotation (w, x, y, z)
+
+    def arm_names(self) -> tuple[str, str]:
+        """(leader, follower) as recordings name them: "leader"/"follower", or "left/leader"/... ."""
+        return arm_name(self.name, LEADER), arm_name(self.name, FOLLOWER)
+
+
+def arm_name(pair: str, role: str) -> str:
+    """A recorded arm's name: its role, under its pair's name for a bimanual task ("left/follower")."""
+    return f"{pair}/{role}" if pair else role
+
+
+def pair_prefixes(pair: str) -> tuple[str, str]:
+    """The MJCF prefixes of a pair's (leader, follower) copies: "leader/", or "left/leader/" ..."""
+    return arm_name(pair, LEADER) + "/", arm_name(pair, FOLLOWER) + "/"
 
 
 @dataclass
 class Scene:
-    xml: str
-    pairs: dict[str, ArmPair]  # "" for a unimanual task; "left"/"right" for bimanual ones
+    """One episode's world. `spec`: the whole world as a `mujoco.MjSpec` (arms attached, objects, cameras),
+    compiled once by the simulator."""
+
+    spec: mujoco.MjSpec
+    pairs: dict[str, ArmPair]  # "" for a unimanual task; "left"/"right" for bimanual ones, in recording order
     cameras: dict[str, str]  # recorded camera name -> MJCF camera name
     facts: dict[str, Any] = field(default_factory=dict)  # randomised object positions etc. (JSON-able)
 
 
-SubtaskCheck = Callable[[Any], bool]
+SubtaskCheck = Callable[[Any], bool]  # MjData -> done?
+FailureCheck = Callable[[Any], "str | None"]  # MjData -> what went wrong, or None
+
+
+@runtime_checkable
+class Task(Protocol):
+    """What a task module (bihil.sim.balls, bihil.sim.cups, bihil.sim.pegs) provides."""
+
+    def build_scene(
+        self,
+        scene_cfg: dict[str, Any],
+        configuration: str,
+        rng: np.random.Generator,
+        camera_cfg: dict[str, Any],
+        jitter_m: float,
+    ) -> Scene:
+        """The world of one episode (`task.scene` parameters, a configuration, seeded variation of jitter_m)."""
+        ...
+
+    def make_plan(
+        self, scene: Scene, subtasks: list[dict[str, Any]], operator_cfg: dict[str, Any], rng: np.random.Generator
+    ) -> list[SubtaskPlan]:
+        """What the scripted operator does: one SubtaskPlan per subtask of the config, in its order."""
+        ...
+
+    def subtask_checks(self, model: mujoco.MjModel, scene: Scene) -> dict[str, SubtaskCheck]:
+        """One predicate on the simulator state per subtask name."""
+        ...
+
+    def failure_check(self, model: mujoco.MjModel, scene: Scene) -> FailureCheck:
+        """An unrecoverable failure, described."""
+        ...
+
+
+TASK_FUNCTIONS = ("build_scene", "make_plan", "subtask_checks", "failure_check")
 
 
 def load_task_module(module_name: str) -> ModuleType:
-    """Import a task module and check it provides the task interface."""
+    """Import a task module and check it provides the `Task` interface."""
     try:
         mod = importlib.import_module(module_name)
     except ModuleNotFoundError as err:
         raise ValueError(f"task.sim_module '{module_name}' cannot be imported: {err}") from err
-    missing = [f for f in ("build_scene", "make_plan", "subtask_checks", "failure_check") if not hasattr(mod, f)]
+    missing = [f for f in TASK_FUNCTIONS if not callable(getattr(mod, f, None))]
     if missing:
         raise ValueError(f"task module '{module_name}' lacks {missing} (see bihil/sim/task.py)")
     return mod
@@ -79,3 +143,53 @@ def load_task_module(module_name: str) -> ModuleType:
 def jitter(rng: np.random.Generator, scale: float, n: int = 1) -> np.ndarray:
     """Uniform noise in [-scale, scale]: small seeded variation of positions."""
     return rng.uniform(-scale, scale, size=n)
+
+
+# --- world <-> base frames -------------------------------------------------------------------------------
+
+
+def _rotation(quat: Sequence[float]) -> np.ndarray:
+    """The rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = np.asarray(quat, dtype=float) / np.linalg.norm(quat)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+    """The Hamilton product a * b of quaternions (w, x, y, z)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
+def world_to_base(pair: ArmPair, xyz_world: Sequence[float] | np.ndarray) -> np.ndarray:
+    """A world point (..., 3) in the pair's base frame: R^T (p - base_pos). The identity pose returns the very
+    same floats (balls' follower stands at the world origin)."""
+    p = np.asarray(xyz_world, dtype=float)
+    if tuple(pair.base_quat) == (1.0, 0.0, 0.0, 0.0) and not any(pair.base_pos):
+        return p.copy()
+    return (p - np.asarray(pair.base_pos, dtype=float)) @ _rotation(pair.base_quat)
+
+
+def base_to_world(pair: ArmPair, xyz_base: Sequence[float] | np.ndarray) -> np.ndarray:
+    """The inverse of `world_to_base`: R p + base_pos."""
+    p = np.asarray(xyz_base, dtype=float)
+    return p @ _rotation(pair.base_quat).T + np.asarray(pair.base_pos, dtype=float)
+
+
+def world_to_base_quat(pair: ArmPair, quat_world: Sequence[float]) -> np.ndarray:
+    """A world orientation (w, x, y, z) in the pair's base frame: conj(base_quat) * quat_world."""
+    w, x, y, z = np.asarray(pair.base_quat, dtype=float) / np.linalg.norm(pair.base_quat)
+    return quat_multiply((w, -x, -y, -z), np.asarray(quat_world, dtype=float))
