@@ -372,3 +372,41 @@ def test_metadata_must_be_json_and_recording_shapes_are_checked(tmp_path: Path):
     with pytest.raises(ValueError, match="camera 'top' has"):
         write_episode_mcap(tmp_path / "x.mcap", bad)
     assert not (tmp_path / "x.mcap").exists()
+
+
+BIMANUAL_ARMS = ("left/leader", "left/follower", "right/leader", "right/follower")
+
+
+def test_bimanual_arms_get_their_pairs_topics_and_the_reader_takes_the_arm_list_from_the_file(tmp_path: Path):
+    """Four arms under two pairs: `/left/leader/joint_states` ..., read back by the `mcap` library and by ours
+    with the arms (and their order) the file's metadata lists, and spelled `left_leader_position` ... in the
+    converted tables."""
+    from bihil.data.layout import joint_column
+
+    names = [f"joint{i}" for i in range(1, 7)] + ["gripper"]
+    rec = synthetic_recording(
+        "cups_000", duration_s=0.2, arms=BIMANUAL_ARMS, joint_names=names, task="cups",
+        cameras=("top", "side", "left_gripper", "right_gripper"),
+    )  # fmt: skip
+    path = tmp_path / "cups_000.mcap"
+    write_episode_mcap(path, rec)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        first = {}
+        for _, channel, _, decoded in reader.iter_decoded_messages():
+            first.setdefault(channel.topic, decoded)
+    assert {f"/{a}/joint_states" for a in BIMANUAL_ARMS} <= topics
+    assert [j.name for j in first["/right/follower/joint_states"].joints] == names
+    back = read_episode_mcap(path)
+    assert list(back.joints) == list(BIMANUAL_ARMS)
+    np.testing.assert_array_equal(back.joints["right/leader"]["effort"], rec.joints["right/leader"]["effort"])
+    # The metadata's list is the file's arm list: the writer refuses one that is not the recording's.
+    rec.metadata["arms"] = [*BIMANUAL_ARMS, "middle/follower"]
+    with pytest.raises(ValueError, match=r"metadata lists arms .*middle/follower"):
+        write_episode_mcap(tmp_path / "cups_001.mcap", rec)
+    assert not (tmp_path / "cups_001.mcap").exists()
+    assert joint_column("left/follower", "position") == "left_follower_position"
+    assert joint_column("leader", "effort") == "leader_effort"
+    with pytest.raises(ValueError, match="arm name"):
+        joint_column("/leader", "effort")

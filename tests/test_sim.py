@@ -4,6 +4,7 @@ bilateral-control properties of a whole demonstration (tracking, force reflectio
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -47,7 +48,7 @@ def test_ik_matches_the_mjcf_model():
     """The closed-form model and the MJCF arm agree on where the TCP is."""
     cfg_cam = {"width": 64, "height": 48}
     scene = balls.build_scene({}, "left", np.random.default_rng(0), cfg_cam)
-    model = mujoco.MjModel.from_xml_string(scene.xml)
+    model = scene.spec.compile()
     data = mujoco.MjData(model)
     arm = ArmSpec()
     target = np.array([0.2, 0.05, 0.08, 2.5])
@@ -130,7 +131,8 @@ def test_plan_covers_every_subtask_and_every_waypoint_is_reachable(make_cfg, con
     assert [p.name for p in plan] == [s["name"] for s in cfg["task"]["subtasks"]]
     arm = ArmSpec()
     for sub in plan:
-        for wp in sub.waypoints:
+        assert list(sub.waypoints) == [""]  # the one pair's hand acts in every subtask
+        for wp in sub.waypoints[""]:
             inverse_kinematics(arm, np.array(wp.pose))  # raises if not
     # Green is where the configuration says.
     green_y = scene.facts["balls_xy"]["green"][1]
@@ -142,6 +144,77 @@ def test_scene_rejects_bad_configuration_and_unknown_scene_keys():
         balls.build_scene({}, "middle", np.random.default_rng(0), {"width": 8, "height": 8})
     with pytest.raises(ValueError, match="unknown keys"):
         balls.build_scene({"drawer_widht": 0.1}, "left", np.random.default_rng(0), {"width": 8, "height": 8})
+
+
+TASK_FILES = sorted((Path(__file__).resolve().parents[1] / "conf" / "task").glob("*.yaml"))
+
+
+def test_the_conformance_test_finds_the_task_files():
+    assert "balls" in [p.stem for p in TASK_FILES]
+
+
+@pytest.mark.parametrize("task_file", TASK_FILES, ids=lambda p: p.stem)
+def test_every_task_module_satisfies_the_task_protocol(make_cfg, task_file):
+    """Every `conf/task/*.yaml`: its `sim_module` has the `Task` functions with the Protocol's parameters, builds
+    a scene per configuration whose pairs are `ArmPair`s of `ArmModel`s with their joints, actuators and TCP in
+    the compiled model and the recorded cameras in it, makes a plan of reachable waypoints for named pairs, one
+    subtask per config entry, and has a check per subtask and a failure check, none of them true at the start."""
+    import inspect
+
+    from bihil.sim.operator import hand_gains
+    from bihil.sim.robot import ArmModel
+    from bihil.sim.task import TASK_FUNCTIONS, ArmPair, Scene, Task, pair_prefixes
+
+    cfg = make_cfg(f"task={task_file.stem}")
+    task, sim = cfg["task"], cfg["sim"]
+    mod = load_task_module(task["sim_module"])
+    assert isinstance(mod, Task)
+    for fn in TASK_FUNCTIONS:
+        wanted = [p for p in inspect.signature(getattr(Task, fn)).parameters if p != "self"]
+        sig = inspect.signature(getattr(mod, fn))
+        try:  # the simulator calls them positionally, with the Protocol's arguments
+            sig.bind(*wanted)
+        except TypeError as err:
+            pytest.fail(f"{task['sim_module']}.{fn}{sig} does not take the Task arguments {wanted}: {err}")
+    names = [sub["name"] for sub in task["subtasks"]]
+    assert names and len(set(names)) == len(names)
+    for conf in task["configurations"]:
+        rng = np.random.default_rng(0)
+        scene = mod.build_scene(task["scene"], conf, rng, sim["camera"], sim["position_jitter_m"])
+        assert isinstance(scene, Scene) and scene.pairs
+        assert (list(scene.pairs) == [""]) != bool(task["bimanual"])
+        model = scene.spec.compile()
+        data = mujoco.MjData(model)
+        for name, pair in scene.pairs.items():
+            assert isinstance(pair, ArmPair) and pair.name == name
+            assert isinstance(pair.arm, ArmModel)
+            assert (pair.leader, pair.follower) == pair_prefixes(name)
+            assert len(pair.base_pos) == 3 and np.linalg.norm(pair.base_quat) == pytest.approx(1.0)
+            for prefix in (pair.leader, pair.follower):
+                for j in pair.arm.joints:
+                    model.joint(prefix + j)
+                    model.actuator(prefix + j)
+            model.site(pair.follower + "tcp")
+            assert len(pair.arm.q_home) == len(pair.arm.joints) == len(pair.arm.torque_limits)
+            hand_gains(sim["operator"], pair.arm)  # the hand has gains for this arm model
+        assert set(task["cameras"]) <= set(scene.cameras)
+        for cam in task["cameras"]:
+            model.camera(scene.cameras[cam])
+        plan = mod.make_plan(scene, task["subtasks"], sim["operator"], rng)
+        assert [p.name for p in plan] == names
+        for sub in plan:
+            assert sub.instruction and sub.waypoints and set(sub.waypoints) <= set(scene.pairs), sub.name
+            for pair_name, wps in sub.waypoints.items():
+                arm = scene.pairs[pair_name].arm
+                assert wps, f"{sub.name}: an empty hand plan for {pair_name!r}"
+                for wp in wps:
+                    assert len(wp.pose) == arm.pose_dim and wp.duration > 0 and wp.grip in ("open", "close")
+                    arm.ik(np.array([wp.pose]), arm.q_home[:-1])  # reachable, or ValueError
+        checks = mod.subtask_checks(model, scene)
+        assert set(names) <= set(checks)
+        mujoco.mj_forward(model, data)
+        assert not checks[names[0]](data)
+        assert mod.failure_check(model, scene)(data) is None
 
 
 def test_task_module_interface_is_checked():
@@ -221,7 +294,7 @@ def test_scripted_demonstration_completes_all_subtasks(demo):
 
 
 def test_follower_tracks_leader_in_free_motion(demo):
-    free = np.abs(demo.true_contact_torque).max(axis=1) < 1e-9
+    free = np.abs(demo.true_contact_torque[""]).max(axis=1) < 1e-9
     err = demo.joints["leader"]["position"][free, :4] - demo.joints["follower"]["position"][free, :4]
     assert free.mean() > 0.3
     # 2 mrad RMS is ~0.5 mm at the TCP; measured ~0.3 mrad.
@@ -230,7 +303,7 @@ def test_follower_tracks_leader_in_free_motion(demo):
 
 def _contact_steps(demo) -> np.ndarray:
     """Steps where the follower's arm joints feel contact (pushing/pulling a drawer, gripping, the table)."""
-    return np.abs(demo.true_contact_torque[:, :4]).max(axis=1) > 0.05
+    return np.abs(demo.true_contact_torque[""][:, :4]).max(axis=1) > 0.05
 
 
 def test_leader_feels_what_the_follower_feels(demo):
@@ -249,7 +322,7 @@ def test_leader_feels_what_the_follower_feels(demo):
 def test_rfob_follows_the_true_external_torque(demo):
     contact = _contact_steps(demo)
     est = demo.joints["follower"]["effort"][:, 1:4]  # pitch joints: the ones loaded by pushes and pulls
-    true = -demo.true_contact_torque[:, 1:4]  # reaction convention
+    true = -demo.true_contact_torque[""][:, 1:4]  # reaction convention
     # 20 ms moving average on both: the contact solver's force chatters at 1 kHz, the RFOB is low-passed
     # at 200 rad/s (5 ms). After it the error is ~10% of the signal and the correlation > 0.99 (measured on
     # this seeded demo: 0.08-0.10 relative RMS; raw, unsmoothed correlation only 0.88-0.98).
@@ -269,19 +342,20 @@ def test_a_demo_with_the_default_wobbling_hand_succeeds(make_cfg, configuration)
 
 def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int = 0, missed=None):
     """An operator whose plan is one 4 s free move with the gripper open, then one with it closed."""
-    from bihil.sim.episode import HOME_TCP
     from bihil.sim.operator import ScriptedOperator
+    from bihil.sim.robot import OmxArm
     from bihil.sim.task import GRIP_CLOSE, GRIP_OPEN, SubtaskPlan, Waypoint
 
-    arm = ArmSpec()
-    q0 = np.append(inverse_kinematics(arm, np.array(HOME_TCP)), arm.ranges[4][1] * 0.85)
-    x, y, z, p = HOME_TCP
+    arm = OmxArm()
+    q0 = arm.q_home
+    x, y, z, p = arm.home_tcp
     plan = [
-        SubtaskPlan("a", "a", [Waypoint((x + 0.05, y, z, p), GRIP_OPEN, 4.0)]),
-        SubtaskPlan("b", "b", [Waypoint((x, y, z, p), GRIP_CLOSE, 4.0)]),
+        SubtaskPlan("a", "a", {"": [Waypoint((x + 0.05, y, z, p), GRIP_OPEN, 4.0)]}),
+        SubtaskPlan("b", "b", {"": [Waypoint((x, y, z, p), GRIP_CLOSE, 4.0)]}),
     ]
     op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=wobble_rad, pause_s=[0.1, 0.1], retries=retries)
-    return ScriptedOperator(plan, arm, op_cfg, np.random.default_rng(seed), q0, 0.001, missed=missed), q0
+    rng = np.random.default_rng(seed)
+    return ScriptedOperator(plan, {"": arm}, op_cfg, rng, {"": q0}, 0.001, missed=missed), q0
 
 
 def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
@@ -289,13 +363,13 @@ def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
     is a joint impedance: tau = k (q_ref + wobble - theta) + ...), at a frozen leader state."""
     plain, q0 = _two_move_operator(make_cfg, 0.0)
     wobbly, _ = _two_move_operator(make_cfg, 0.03)
-    k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"][:4])
+    k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"]["omx"][:4])
     offsets, phases = [], []
     for i in range(10_000):
         t = i * 0.001
-        theta, w = q0.copy(), np.zeros(5)
-        offsets.append((wobbly.torque(t, theta, w)[:4] - plain.torque(t, theta, w)[:4]) / k)
-        phases.append((wobbly.subtask_index, wobbly._phase))
+        theta, w = {"": q0.copy()}, {"": np.zeros(5)}
+        offsets.append((wobbly.torque(t, theta, w)[""][:4] - plain.torque(t, theta, w)[""][:4]) / k)
+        phases.append((wobbly.subtask_index, wobbly.hands[""]._phase))
     off = np.abs(np.stack(offsets)).max(1)
     t = np.arange(len(off)) * 0.001
     first_move = np.array([s == 0 and ph == "move" for s, ph in phases])
@@ -314,8 +388,8 @@ def test_operator_without_wobble_draws_nothing_extra(make_cfg):
     """wobble_rad = 0 leaves the operator's random stream alone: demonstrations stay what they were."""
     op, q0 = _two_move_operator(make_cfg, 0.0, seed=11)
     for i in range(12_000):  # pause, move a, 3 s patience at its waypoint, pause, move b
-        op.torque(i * 0.001, q0, np.zeros(5))
-    assert op.subtask_index == 1 and op._phase != "pause"
+        op.torque(i * 0.001, {"": q0}, {"": np.zeros(5)})
+    assert op.subtask_index == 1 and not op._pausing
     expected = np.random.default_rng(11)
     expected.uniform(0.1, 0.1, size=None), expected.uniform(0.1, 0.1, size=None)  # the two pauses, nothing else
     assert op.rng.bit_generator.state == expected.bit_generator.state
@@ -408,7 +482,7 @@ def test_frames_rendered_after_the_loop_are_the_ones_rendered_in_it(make_cfg):
 def _spans_of(op, q0, seconds: float = 40.0) -> list[tuple[str, float, float]]:
     """Drive the operator with the leader frozen at q0 (each move then ends at the patience timeout)."""
     for i in range(int(seconds / 0.001)):
-        op.torque(i * 0.001, q0, np.zeros(5))
+        op.torque(i * 0.001, {"": q0}, {"": np.zeros(5)})
         if op.done:
             break
     return [(sp.name, sp.start_s, sp.end_s) for sp in op.spans]

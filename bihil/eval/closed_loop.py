@@ -141,8 +141,6 @@ def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
 
 # --- one rollout ---
 
-FRICTION_SMOOTHING = 1e-3  # as the recording's identified model (bihil.sim.episode)
-
 
 def run_rollout(
     cfg: Mapping[str, Any],
@@ -166,12 +164,13 @@ def run_rollout(
         sched = HierarchySchedule.from_config(cfg)
         if sched.dt != world.dt:
             raise ValueError(f"eval: schedule period {sched.dt} s differs from the world's {world.dt} s")
-        model, data, fi, li = world.model, world.data, world.follower, world.leader
+        pair = world.single_pair()
+        model, data, fi, li = world.model, world.data, pair.follower, pair.leader
         n_j = len(fi.dof)
-        ctrl = AutonomousController(world.q_home, world.j_n, world.gains, world.dt, world.tau_limit)
-        fric_c, fric_v = world.friction_model(fi.dof)
+        ctrl = AutonomousController(pair.q_home, pair.j_n, world.gains, world.dt, pair.tau_limit)
+        model_torque = pair.follower_model_torque  # the recording's identified model (bihil.sim.episode)
         interp = CommandInterpolator(
-            ev["interpolation"], sched.low_every, np.concatenate([world.q_home, np.zeros(2 * n_j)])
+            ev["interpolation"], sched.low_every, np.concatenate([pair.q_home, np.zeros(2 * n_j)])
         )
         frames = LiveFrames(world, list(task["cameras"]))
         tracker, failed = world.tracker, world.failed
@@ -241,7 +240,7 @@ def run_rollout(
                 policy_s += time.perf_counter() - p0 - (frames.render_s - r0)
             c = interp.value()
             theta_f = qpos[fi.qpos]
-            tau_model = qfrc_bias[fi.dof] + fric_c * np.tanh(obs.w / FRICTION_SMOOTHING) + fric_v * obs.w
+            tau_model = model_torque(qfrc_bias, obs.w)
             ctrl_arr[fi.act] = ctrl.step(theta_f, tau_model, c[:n_j], c[n_j : 2 * n_j], c[2 * n_j :] if force else None)
             # The leader arm is in the model (hidden, no contacts) but unused: hold it against gravity.
             ctrl_arr[li.act] = qfrc_bias[li.dof]

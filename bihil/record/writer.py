@@ -86,6 +86,11 @@ class EpisodeRecording:
             raise ValueError(
                 f"{self.episode_id}: arms in joints {sorted(self.joints)} != joint_names {sorted(self.joint_names)}"
             )
+        listed = self.metadata.get("arms")
+        if listed is not None and list(listed) != list(self.joint_names):
+            raise ValueError(
+                f"{self.episode_id}: the metadata lists arms {list(listed)}, the recording has {list(self.joint_names)}"
+            )
         for arm, arrays in self.joints.items():
             want = (t.shape[0], len(self.joint_names[arm]))
             for q in QUANTITIES:

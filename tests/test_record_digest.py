@@ -1,0 +1,90 @@
+"""balls records the same bytes as before the simulator was rebuilt around arm pairs (MJCF files attached with
+MjSpec, one controller and one scripted hand per pair, per-pair topics).
+
+The digests were taken on 2026-12-16 from the code of commit dadb935 (before the refactor), on this project's
+2-core CPU machine with MUJOCO_GL=egl (Mesa's software renderer): `record_episode(cfg, 0)` of the `test`
+profile. The recording key in the metadata hashes the simulator's source files and so changes with any edit
+to them; it is blanked before hashing, everything else is the file's bytes. Three digests, so that a failure
+says what moved: the whole file, the joint states (physics and control) and the camera frames (these also
+depend on the renderer: on a GPU's EGL they may differ while the joints agree).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+
+from bihil.record.reader import read_episode_mcap, read_metadata
+from bihil.record.recorder import ANNOTATION_SUFFIX, record_episode
+
+# profile=test, episode 0 (balls_000, configuration left, 49.6 s, 12/12 subtasks, 18,236,279 bytes)
+BALLS_TEST_EPISODE = {
+    "file": "83fe0c72f0a634cebbc5240664943886527e653dc800a1852ac5f25cbf2a94b6",
+    "joints": "9424f090cc0671356b863f4e9e0b483a8125867f4b12d27e28660033ae8bd1b5",
+    "frames": "db121014b148eeec8a7d36c38a44cf4c6b736ca1ba938d26fcc36cacff03a29a",
+    "annotations": "2f989bc259ced10645762a25df5d2c67bda809d12ff694719a79e458a978582e",
+}
+
+
+def recording_digests(path: Path) -> dict[str, str]:
+    """sha256 of the whole file with its recording key blanked, of every arm's joint states (names, times and
+    values), of every camera's frames, and of the annotation file beside it."""
+    data = path.read_bytes()
+    key = json.dumps(read_metadata(path)["recording_key"]).encode()
+    if data.count(key) != 1:
+        raise AssertionError(f"{path}: the recording key occurs {data.count(key)} times, expected once")
+    blank = b'"' + b"0" * (len(key) - 2) + b'"'
+    rec = read_episode_mcap(path, data=data)
+    joints, frames = hashlib.sha256(), hashlib.sha256()
+    joints.update(rec.joint_t_ns.tobytes())
+    for arm, arrays in rec.joints.items():
+        joints.update(arm.encode() + b"\0" + "\0".join(rec.joint_names[arm]).encode())
+        for q in sorted(arrays):
+            joints.update(arrays[q].tobytes())
+    for cam, jpegs in rec.camera_jpeg.items():
+        frames.update(cam.encode() + rec.camera_t_ns[cam].tobytes())
+        for jpeg in jpegs:
+            frames.update(jpeg)
+    return {
+        "file": hashlib.sha256(data.replace(key, blank)).hexdigest(),
+        "joints": joints.hexdigest(),
+        "frames": frames.hexdigest(),
+        "annotations": hashlib.sha256(path.with_name(path.stem + ANNOTATION_SUFFIX).read_bytes()).hexdigest(),
+    }
+
+
+@pytest.mark.slow
+def test_balls_records_the_same_bytes_as_before_the_arm_pair_refactor(tmp_path):
+    from bihil.config import compose_config, to_dict
+
+    cfg = to_dict(compose_config(["profile=test", f"paths.raw_dir={tmp_path}"]))
+    summary = record_episode(cfg, 0)
+    assert summary.success and summary.subtasks_completed == 12
+    assert recording_digests(Path(summary.path)) == BALLS_TEST_EPISODE
+
+
+def test_the_digest_sees_a_changed_joint_sample(tmp_path):
+    """The check can fail: one joint value changed by one ulp changes the joints' and the file's digests."""
+    import numpy as np
+
+    from bihil.record.synthetic import synthetic_recording
+    from bihil.record.writer import write_episode_mcap
+
+    def write(rec, name: str) -> Path:
+        path = tmp_path / f"{name}.mcap"
+        rec.metadata["recording_key"] = "0123456789abcdef"
+        write_episode_mcap(path, rec)
+        path.with_name(path.stem + ANNOTATION_SUFFIX).write_text("episode,start_s,end_s,instruction\n")
+        return path
+
+    a = write(synthetic_recording("balls_000"), "a")
+    rec = synthetic_recording("balls_000")
+    pos = rec.joints["follower"]["position"]
+    pos[10, 2] = np.nextafter(pos[10, 2], np.inf)
+    b = write(rec, "b")
+    da, db = recording_digests(a), recording_digests(b)
+    assert da["frames"] == db["frames"] and da["annotations"] == db["annotations"]
+    assert da["joints"] != db["joints"] and da["file"] != db["file"]
