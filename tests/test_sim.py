@@ -522,3 +522,164 @@ def test_retries_leave_a_demonstration_without_a_miss_as_it_was(make_cfg):
         for q in ("position", "velocity", "effort"):
             np.testing.assert_array_equal(plain.joints[arm][q], ready.joints[arm][q])
     assert [(s.name, s.end_s) for s in plain.spans] == [(s.name, s.end_s) for s in ready.spans]
+
+
+# --- two pairs ---------------------------------------------------------------------------------------
+def _two_pair_cfg(make_cfg) -> dict:
+    """The test-only task of tests/two_pair_task.py: two arm pairs, one hand each."""
+    cfg = make_cfg()
+    cfg["task"] = dict(
+        cfg["task"],
+        name="two_pairs",
+        sim_module="two_pair_task",
+        bimanual=True,
+        cameras=[],
+        configurations=["one"],
+        scene={},
+        time_limit_s=15.0,
+        subtasks=[
+            {"name": "reach_left", "instruction": "reach with the left arm"},
+            {"name": "reach_both", "instruction": "reach with both arms"},
+        ],
+    )
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def two_pair_demo(tmp_path_factory):
+    from bihil.config import compose_config, to_dict
+
+    cfg = to_dict(compose_config(["profile=test", f"paths.raw_dir={tmp_path_factory.mktemp('raw')}"]))
+    cfg = _two_pair_cfg(lambda: cfg)
+    return cfg, run_episode(cfg, "two_pairs_000", "one", 5, render=False, diagnostics=True)
+
+
+def test_two_pairs_each_have_a_controller_a_hand_and_a_base_pose(two_pair_demo):
+    """Each pair's follower follows its own leader; the right pair's base is turned half round, so its world
+    targets (the checks look at the TCP in the world) are reached only through world_to_base; the right hand
+    holds while only the left one is named."""
+    _, r = two_pair_demo
+    assert r.success, (r.completed, r.failure)
+    assert list(r.joints) == ["left/leader", "left/follower", "right/leader", "right/follower"]
+    assert r.joint_names["right/follower"] == [
+        f"right/follower/{j}" for j in ("joint1", "joint2", "joint3", "joint4", "gripper")
+    ]
+    left_span, both_span = r.spans
+    in_left = (r.t >= left_span.start_s) & (r.t < left_span.end_s)
+    right_q = r.joints["right/follower"]["position"][:, :4]
+    left_q = r.joints["left/follower"]["position"][:, :4]
+    assert np.ptp(left_q[in_left], axis=0).max() > 0.2  # the left arm moved ...
+    # ... the right one held (measured 4.5 mrad: the start, as its hand's impedance takes the arm's weight)
+    assert np.ptp(right_q[in_left], axis=0).max() < 0.01
+    in_both = (r.t >= both_span.start_s) & (r.t <= both_span.end_s)
+    assert np.ptp(right_q[in_both], axis=0).max() > 0.2 and np.ptp(left_q[in_both], axis=0).max() > 0.05
+    for p in ("left", "right"):
+        err = r.joints[f"{p}/leader"]["position"][:, :4] - r.joints[f"{p}/follower"]["position"][:, :4]
+        assert np.sqrt(np.mean(err**2)) < 2e-3  # each pair's own bilateral controller
+        assert np.abs(r.true_contact_torque[p]).max() < 1e-9  # nothing touched (the floor is out of reach)
+
+
+def test_two_pairs_record_one_topic_per_arm(two_pair_demo, tmp_path):
+    from mcap.reader import make_reader
+
+    from bihil.record.reader import read_episode_mcap
+    from bihil.record.recorder import to_recording
+    from bihil.record.writer import write_episode_mcap
+
+    cfg, r = two_pair_demo
+    path = tmp_path / "two_pairs_000.mcap"
+    write_episode_mcap(path, to_recording(cfg, r, "0" * 16))
+    with open(path, "rb") as f:
+        topics = sorted(c.topic for c in make_reader(f).get_summary().channels.values())
+    assert topics == [f"/{a}/joint_states" for a in ("left/follower", "left/leader", "right/follower", "right/leader")]
+    back = read_episode_mcap(path)
+    assert back.metadata["arms"] == list(r.joints) == list(back.joints)
+    assert back.metadata["joint_names"] == r.joint_names
+    np.testing.assert_array_equal(back.joints["right/follower"]["effort"], r.joints["right/follower"]["effort"])
+
+
+def test_world_to_base_inverts_base_to_world():
+    from bihil.sim.robot import OmxArm
+    from bihil.sim.task import ArmPair, base_to_world, quat_multiply, world_to_base, world_to_base_quat
+
+    half = math.sqrt(0.5)
+    pair = ArmPair("right", "right/leader/", "right/follower/", OmxArm(), (0.1, -0.3, 0.05), (half, 0.0, 0.0, half))
+    p = np.array([[0.4, 0.2, 0.1], [0.0, 0.0, 0.0]])
+    b = world_to_base(pair, p)
+    np.testing.assert_allclose(base_to_world(pair, b), p, atol=1e-12)
+    # 90 degrees about z: the world's +x is the base's -y
+    np.testing.assert_allclose(world_to_base(pair, np.array([1.1, -0.3, 0.05])), [0.0, -1.0, 0.0], atol=1e-12)
+    q = world_to_base_quat(pair, pair.base_quat)  # the base's own orientation is the identity in its frame
+    np.testing.assert_allclose(q, [1.0, 0.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(quat_multiply(pair.base_quat, q), pair.base_quat, atol=1e-12)
+
+
+def test_the_operator_refuses_a_plan_for_a_pair_the_world_lacks(make_cfg):
+    from bihil.sim.operator import ScriptedOperator
+    from bihil.sim.robot import OmxArm
+    from bihil.sim.task import GRIP_OPEN, SubtaskPlan, Waypoint
+
+    arm = OmxArm()
+    plan = [SubtaskPlan("a", "a", {"middle": [Waypoint(arm.home_tcp, GRIP_OPEN, 1.0)]})]
+    with pytest.raises(ValueError, match="names hands \\['middle'\\]"):
+        ScriptedOperator(
+            plan, {"": arm}, make_cfg()["sim"]["operator"], np.random.default_rng(0), {"": arm.q_home}, 1e-3
+        )
+
+
+def test_the_omx_file_and_the_kinematics_model_agree_on_limits():
+    """assets/omx.xml is the arm; ArmSpec holds the closed-form kinematics' copy of its limits."""
+    from bihil.sim.robot import OmxArm
+
+    arm = OmxArm()
+    model = arm.mjcf_spec().compile()
+    for j, name in enumerate(arm.joints):
+        np.testing.assert_array_equal(model.joint(name).range, arm.spec.ranges[j])
+        np.testing.assert_array_equal(model.actuator(name).ctrlrange, [-arm.torque_limits[j], arm.torque_limits[j]])
+    np.testing.assert_allclose(model.site("tcp").pos, [0, 0, arm.spec.tcp_offset])
+    assert 2 * model.geom("pad_l").size[2] == pytest.approx(arm.spec.pad_length)
+
+
+def test_hands_named_together_start_together_and_the_subtask_waits_for_the_slower(make_cfg):
+    """Two hands on one clock, leaders frozen: in subtask `a` only the left hand moves (1 s); in `b` both start at
+    the same step, the left for 1 s and the right for 3 s, and `b` ends only once the right one is through."""
+    from bihil.sim.operator import ScriptedOperator
+    from bihil.sim.robot import OmxArm
+    from bihil.sim.task import GRIP_OPEN, SubtaskPlan, Waypoint
+
+    arm = OmxArm()
+    x, y, z, p = arm.home_tcp
+    plan = [
+        SubtaskPlan("a", "a", {"left": [Waypoint((x + 0.04, y, z, p), GRIP_OPEN, 1.0)]}),
+        SubtaskPlan(
+            "b",
+            "b",
+            {
+                "left": [Waypoint((x, y, z, p), GRIP_OPEN, 1.0)],
+                "right": [Waypoint((x, y + 0.05, z, p), GRIP_OPEN, 3.0)],
+            },
+        ),
+    ]
+    op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=0.0, pause_s=[0.2, 0.2], converge_timeout_s=0.5)
+    q0 = {"left": arm.q_home, "right": arm.q_home}
+    op = ScriptedOperator(plan, {"left": arm, "right": arm}, op_cfg, np.random.default_rng(0), q0, 1e-3)
+    zero = {"left": np.zeros(5), "right": np.zeros(5)}
+    moving: dict[str, list[float]] = {"left": [], "right": []}
+    right_tau = []
+    for i in range(12_000):
+        t = i * 1e-3
+        tau = op.torque(t, q0, zero)
+        right_tau.append(tau["right"])
+        for side, hand in op.hands.items():
+            if hand._phase == "move":
+                moving[side].append(t)
+        if op.done:
+            break
+    assert op.done and [s.name for s in op.spans] == ["a", "b"]
+    a, b = op.spans
+    right_in_a = np.array(right_tau)[: int(a.end_s / 1e-3)]
+    assert np.ptp(right_in_a, axis=0).max() == 0.0  # the right hand held still: it is not named in `a`
+    left_b = [t for t in moving["left"] if t > a.end_s]
+    assert moving["right"][0] == pytest.approx(left_b[0])  # together, after the one pause
+    assert left_b[-1] < moving["right"][-1] - 1.5  # the left was through long before the right ...
+    assert b.end_s >= moving["right"][-1]  # ... and the subtask waited for the right

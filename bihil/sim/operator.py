@@ -218,6 +218,7 @@ class ScriptedOperator:
         self.plan = plan
         self.pairs = list(arms)
         self.hands = {p: Hand(arms[p], op_cfg, rng, theta0[p], dt) for p in self.pairs}
+        self._hands = list(self.hands.items())
         self.pause_range = tuple(op_cfg["pause_s"])
         self.rng = rng
         self.retries = int(op_cfg.get("retries", 0))
@@ -231,7 +232,7 @@ class ScriptedOperator:
         self._sub = 0
         self._pausing = True
         self._pause_end = 0.0
-        self._active: list[Hand] = []
+        self._active: list[tuple[str, Hand]] = []  # the hands the current subtask names, in pair order
         self.spans: list[SubtaskSpan] = []
         self._span_start = 0.0
         self.done = False
@@ -250,10 +251,9 @@ class ScriptedOperator:
     def _start_subtask(self, t: float) -> None:
         self._pausing = False
         sub = self.plan[self._sub]
-        self._active = [self.hands[p] for p in self.pairs if p in sub.waypoints]
-        for p in self.pairs:
-            if p in sub.waypoints:
-                self.hands[p].start(t, sub.waypoints[p])
+        self._active = [(p, h) for p, h in self._hands if p in sub.waypoints]
+        for p, h in self._active:
+            h.start(t, sub.waypoints[p])
 
     def _end_of_subtask(self, t: float) -> None:
         """Every named hand is through: try again, or the next subtask (after a pause), or done."""
@@ -282,14 +282,15 @@ class ScriptedOperator:
             if t >= self._pause_end:
                 self._start_subtask(t)
             return
-        for p in self.pairs:
-            h = self.hands[p]
-            if h in self._active:
+        busy = False
+        for p, h in self._active:
+            if not h.finished:
                 h.update(t, theta[p], w[p])
-        if all(h.finished for h in self._active):
+                busy = busy or not h.finished
+        if not busy:
             self._end_of_subtask(t)
 
     def torque(self, t: float, theta: dict[str, np.ndarray], w: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Each hand's torque on its leader at time t (advancing the plan first)."""
         self.step(t, theta, w)
-        return {p: self.hands[p].torque(t, theta[p], w[p]) for p in self.pairs}
+        return {p: h.torque(t, theta[p], w[p]) for p, h in self._hands}
