@@ -147,3 +147,21 @@ def test_record_flow_through_prefect(prefect_harness, make_cfg):
     assert report["bytes"] > 0 and report["duration_s"] == pytest.approx(4.0, abs=0.05)
     again = flows.run(cfg)
     assert again["skipped"] == 2 and again["recorded"] == 0
+
+
+def test_an_edited_mjcf_file_makes_a_new_recording_key(tmp_path, monkeypatch):
+    """The recording key hashes the simulator's MJCF files as well as its code: an arm edited in
+    assets/omx.xml must not leave an old recording looking current."""
+    import shutil
+
+    import bihil.sim as bihil_sim
+    from bihil.record import recorder
+
+    tree = tmp_path / "sim"
+    shutil.copytree(Path(bihil_sim.__file__).parent, tree, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(bihil_sim, "__file__", str(tree / "__init__.py"))
+    before = recorder._sim_source_digest()
+    assert recorder._sim_source_digest() == before
+    xml = tree / "assets" / "omx.xml"
+    xml.write_text(xml.read_text().replace('armature="0.008"', 'armature="0.009"', 1))
+    assert recorder._sim_source_digest() != before

@@ -53,10 +53,12 @@ def episode_plan(cfg: dict[str, Any], index: int) -> tuple[str, str, int]:
 
 
 def _sim_source_digest() -> str:
-    """The simulator's own code: an edit to the scene, controller or operator makes a new recording."""
+    """The simulator's own code and MJCF files: an edit to a scene, an arm, the controller or the operator makes
+    a new recording."""
+    root = Path(bihil_sim.__file__).parent
     h = hashlib.sha256()
-    for path in sorted(Path(bihil_sim.__file__).parent.glob("*.py")):
-        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    for path in sorted([*root.glob("*.py"), *root.glob("assets/*.xml")]):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
     return h.hexdigest()[:16]
 
 
