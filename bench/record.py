@@ -1,6 +1,6 @@
 """Recording speed: real-time factor of a demonstration with cameras on, against bare physics.
 
-    .venv/bin/python bench/record.py [hydra overrides...]      (default profile: quick)
+    .venv/bin/python bench/record.py [--task NAME] [hydra overrides...]      (default: quick profile, balls)
 
 Prints, measured in this one run on one core: the recording's real-time factor (simulated seconds per
 wall second, cameras on, MCAP written), the same episode with its cameras rendered inside the control loop
@@ -86,5 +86,21 @@ def main(overrides: list[str]) -> None:
     )
 
 
+def _overrides(argv: list[str]) -> list[str]:
+    """`--task cups` is `task=cups`; everything else passes to Hydra as it is."""
+    out, args = [], iter(argv)
+    for a in args:
+        if a == "--task":
+            name = next(args, None)
+            if not name:
+                raise SystemExit("bench/record.py: --task needs a task name (a conf/task/*.yaml)")
+            out.append(f"task={name}")
+        elif a.startswith("--task="):
+            out.append(f"task={a.removeprefix('--task=')}")
+        else:
+            out.append(a)
+    return out
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main(_overrides(sys.argv[1:]))

@@ -1,6 +1,7 @@
-"""One simulated bilateral demonstration: scene, controller at 1 kHz, operator, cameras, subtask checks.
+"""One simulated bilateral demonstration: scene, one controller per arm pair at 1 kHz, the operator's hands,
+cameras, subtask checks.
 
-`run_episode` returns everything in memory (joint states at the control rate, JPEG frames at the
+`run_episode` returns everything in memory (every arm's joint states at the control rate, JPEG frames at the
 camera rate, subtask spans and completions); writing the MCAP file is the recorder's job.
 """
 
