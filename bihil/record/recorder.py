@@ -19,7 +19,6 @@ from bihil.annotation_csv import write_csv
 from bihil.paths import resolve
 from bihil.record.reader import RecordingError, read_metadata
 from bihil.record.writer import EpisodeRecording, write_episode_mcap
-from bihil.sim.arm import ARM_JOINTS
 from bihil.sim.episode import EpisodeResult, episode_seed, run_episode
 
 ANNOTATION_SUFFIX = ".annotations.csv"
@@ -54,10 +53,12 @@ def episode_plan(cfg: dict[str, Any], index: int) -> tuple[str, str, int]:
 
 
 def _sim_source_digest() -> str:
-    """The simulator's own code: an edit to the scene, controller or operator makes a new recording."""
+    """The simulator's own code and MJCF files: an edit to a scene, an arm, the controller or the operator makes
+    a new recording."""
+    root = Path(bihil_sim.__file__).parent
     h = hashlib.sha256()
-    for path in sorted(Path(bihil_sim.__file__).parent.glob("*.py")):
-        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    for path in sorted([*root.glob("*.py"), *root.glob("assets/*.xml")]):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -83,7 +84,7 @@ def to_recording(cfg: dict[str, Any], result: EpisodeResult, key: str) -> Episod
     sim, task = cfg["sim"], cfg["task"]
     t_ns = np.round(result.t * NS).astype(np.int64)
     frame_ns = np.round(result.frame_t * NS).astype(np.int64)
-    names = {arm: [f"{arm}/{j}" for j in ARM_JOINTS] for arm in result.joints}
+    names = {arm: list(result.joint_names[arm]) for arm in result.joints}
     metadata = {
         "episode_id": result.episode_id,
         "task": task["name"],
