@@ -1,0 +1,187 @@
+"""6-Cup Downstack: the cups nest and stand still, the checks read the simulator state right."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import mujoco
+import numpy as np
+import pytest
+
+from bihil.sim.cups import CUPS, CupsScene, CupState, add_cup, cup_pieces, nesting_pitch, pyramid_positions
+
+# The simulator's physics options (the bimanual world uses the same; bihil/sim's worlds run at 1 ms).
+TIMESTEP = 0.001
+
+
+def cups_on_table(s: CupsScene, placements: dict[str, tuple[tuple[float, float, float], float]], extra=None):
+    """A table (top at z = 0) and the named cups at (base position, yaw); `extra(spec)` may add bodies."""
+    spec = mujoco.MjSpec()
+    spec.option.timestep = TIMESTEP
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10
+    spec.worldbody.add_geom(
+        name="table",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.4, 0.4, 0.01],
+        pos=[0, 0, -0.01],
+        friction=[0.6, 0.005, 1e-4],
+    )
+    for name, (pos, yaw) in placements.items():
+        add_cup(spec.worldbody, s, name, pos, yaw)
+    if extra is not None:
+        extra(spec)
+    model = spec.compile()
+    return model, mujoco.MjData(model)
+
+
+def run(model, data, seconds: float) -> None:
+    for _ in range(round(seconds / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+
+
+def stack_placements(s: CupsScene, names=CUPS, xy=(0.0, 0.0)):
+    """Each cup a little above its nested height, each turned by a different amount."""
+    p = nesting_pitch(s)
+    return {n: ((xy[0], xy[1], i * (p + 0.0003)), 0.37 * i) for i, n in enumerate(names)}
+
+
+@pytest.fixture(scope="module")
+def scene() -> CupsScene:
+    return CupsScene()
+
+
+def test_wall_pieces_close_the_ring(scene):
+    """Every point of the wall's mid-surface lies inside some wall box: no gap for anything to leak through."""
+    s = scene
+    pieces = cup_pieces(s)
+    rot = [np.zeros(9) for _ in pieces]
+    for r, (_, _, q) in zip(rot, pieces, strict=True):
+        mujoco.mju_quat2Mat(r, q)
+    inside_count = []
+    for z in np.linspace(0.05, 0.95, 7) * s.height:
+        r_mid = s.base_radius + z * math.tan(s.taper) - 0.5 * s.wall / math.cos(s.taper)
+        for phi in np.linspace(0, 2 * math.pi, 181)[:-1]:
+            p = np.array([r_mid * math.cos(phi), r_mid * math.sin(phi), s.foot_radius + z])
+            n = 0
+            for (size, pos, _), r in zip(pieces, rot, strict=True):
+                local = r.reshape(3, 3).T @ (p - pos)
+                n += bool(np.all(np.abs(local) <= size + 1e-9))
+            inside_count.append(n)
+    assert min(inside_count) >= 1
+    assert max(inside_count) >= 2  # neighbours overlap
+
+
+def test_nesting_pitch_is_measured_on_the_geoms(scene):
+    """The ring of boxes and the feet set a nested cup above a round cup's pitch, by a few millimetres."""
+    p = nesting_pitch(scene)
+    assert scene.round_pitch < p < scene.round_pitch + 0.008
+    thick = replace(scene, wall=0.003)
+    assert nesting_pitch(thick) > p  # thicker walls: a taller stack
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (0.003, -0.002)])
+def test_cup_dropped_over_another_nests(scene, offset):
+    s = scene
+    model, data = cups_on_table(
+        s, {"base_left": ((0, 0, 0), 0.0), "base_centre": ((offset[0], offset[1], 0.9 * s.height), 0.5)}
+    )
+    state = CupState(model, s, set(), ("base_left", "base_centre"))
+    run(model, data, 1.5)
+    d = state.base(data, "base_centre") - state.base(data, "base_left")
+    assert np.hypot(d[0], d[1]) < 0.001  # the taper centres it
+    assert abs(d[2] - nesting_pitch(s)) < 0.001
+    assert d[2] < s.height  # its base is inside the lower cup (below that cup's rim), not perched on it
+    assert state.nested_in(data, "base_centre", "base_left")
+    assert not state.nested_in(data, "base_left", "base_centre")
+    assert state.resting(data, ["base_left", "base_centre"])
+
+
+def test_stack_of_six_stays_put(scene):
+    """A nested stack of six, settled for 1 s, then 5 s more: no jitter, no creeping through the walls."""
+    s = scene
+    model, data = cups_on_table(s, stack_placements(s))
+    state = CupState(model, s, set())
+    run(model, data, 1.0)
+    start = {c: state.base(data, c).copy() for c in CUPS}
+    worst_speed = 0.0
+    for _ in range(5):
+        run(model, data, 1.0)
+        worst_speed = max(worst_speed, max(state.speed(data, c) for c in CUPS))
+    drift = max(np.linalg.norm(state.base(data, c) - start[c]) for c in CUPS)
+    # Measured 2026-12-16: 0.05 mm over the 5 s, resting speeds ~1e-5 m/s.
+    assert drift < 2e-4, f"the stack crept {drift * 1000:.3f} mm in 5 s"
+    assert worst_speed < 1e-3
+    assert state.stack(data, list(CUPS))
+    assert not state.stack(data, list(reversed(CUPS)))
+
+
+def test_start_pyramid_is_stable(scene):
+    s = scene
+    pos = pyramid_positions(s, (0.02, -0.01), (0.3, 1.0))
+    model, data = cups_on_table(s, {n: (p, 0.3 * i) for i, (n, p) in enumerate(pos.items())})  # any turn of a cup
+    state = CupState(model, s, set())
+    run(model, data, 1.0)
+    start = {c: state.base(data, c).copy() for c in CUPS}
+    run(model, data, 5.0)
+    drift = max(np.linalg.norm(state.base(data, c) - start[c]) for c in CUPS)
+    assert drift < 2e-4, f"the pyramid moved {drift * 1000:.3f} mm in 5 s"
+    for c in CUPS:
+        assert state.axis(data, c)[2] > math.cos(0.02), f"{c} tilted"
+        assert np.linalg.norm(state.base(data, c)[:2] - np.array(pos[c][:2])) < 0.001
+    # Upper tiers stand on the rims below: a whole cup height up, not nested.
+    for upper, (a, b) in {"middle_left": ("base_left", "base_centre"), "top": ("middle_left", "middle_right")}.items():
+        assert not state.nested_in(data, upper, a) and not state.nested_in(data, upper, b)
+        assert state.base(data, upper)[2] - state.base(data, a)[2] > s.height
+    assert state.fallen(data) is None
+
+
+def _finger(spec: mujoco.MjSpec, pos) -> None:
+    """A fixed block standing in for a gripper finger."""
+    body = spec.worldbody.add_body(name="finger", pos=list(pos))
+    body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.004, 0.01, 0.01])
+
+
+def test_checks_on_hand_placed_states(scene):
+    s = scene
+    p = nesting_pitch(s)
+    # Two nested cups, a third beside them, a fourth held above the third's mouth (not yet in), a fifth touched
+    # by a finger; read as placed (no step).
+    placements = {
+        "base_left": ((0.0, 0.0, 0.0), 0.0),
+        "base_centre": ((0.0, 0.0, p), 0.2),
+        "base_right": ((0.1, 0.0, 0.0), 0.0),
+        "middle_left": ((0.1, 0.0, s.rim_inner_z + 0.001), 0.0),
+        "middle_right": ((-0.1, 0.0, 0.0), 0.0),
+        "top": ((0.0, 0.1, 0.0), 0.0),
+    }
+    finger_x = -0.1 + s.base_radius + 0.5 * s.height * math.tan(s.taper) + 0.004 + s.foot_out
+    model, data = cups_on_table(s, placements, extra=lambda spec: _finger(spec, (finger_x, 0.0, 0.5 * s.height)))
+    state = CupState(model, s, {model.body("finger").id})
+    mujoco.mj_forward(model, data)
+    assert state.nested_in(data, "base_centre", "base_left")
+    assert not state.nested_in(data, "middle_left", "base_right")  # above the mouth
+    assert not state.nested_in(data, "base_right", "base_left")  # beside
+    assert state.stack(data, ["base_left", "base_centre"])
+    assert state.touched_by_gripper(data) == {"middle_right"}
+    assert not state.resting(data, ["middle_right"])
+    assert state.resting(data, ["base_left", "base_centre", "top"])
+    assert not state.lifted(data, "top", 0.01)
+    assert state.fallen(data) is None
+    # Knocked off the table: below the table top.
+    adr = model.jnt_qposadr[model.joint("top").id]
+    data.qpos[adr : adr + 3] = [0.6, 0.0, -0.2]
+    mujoco.mj_forward(model, data)
+    assert state.fallen(data) == "top"
+
+
+def test_scene_config_is_checked(scene):
+    with pytest.raises(ValueError, match="unknown keys"):
+        CupsScene.from_cfg({"rim_radus": 0.02})
+    with pytest.raises(ValueError, match="overlap"):
+        CupsScene.from_cfg({"piece_overlap": 0.9})
+    with pytest.raises(ValueError, match="base_radius"):
+        CupsScene.from_cfg({"base_radius": 0.03})
+    assert CupsScene.from_cfg({"rim_radius": 0.02}).rim_radius == 0.02
