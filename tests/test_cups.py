@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from bihil.sim.bimanual import BIT_LEFT, BIT_OBJECT
 from bihil.sim.cups import CUPS, CupsScene, CupState, add_cup, cup_pieces, nesting_pitch, pyramid_positions
 
 # The simulator's physics options (the bimanual world uses the same; bihil/sim's worlds run at 1 ms).
@@ -88,7 +89,7 @@ def test_cup_dropped_over_another_nests(scene, offset):
     model, data = cups_on_table(
         s, {"base_left": ((0, 0, 0), 0.0), "base_centre": ((offset[0], offset[1], 0.9 * s.height), 0.5)}
     )
-    state = CupState(model, s, set(), ("base_left", "base_centre"))
+    state = CupState(model, s, {}, set(), ("base_left", "base_centre"))
     run(model, data, 1.5)
     d = state.base(data, "base_centre") - state.base(data, "base_left")
     assert np.hypot(d[0], d[1]) < 0.001  # the taper centres it
@@ -103,7 +104,7 @@ def test_stack_of_six_stays_put(scene):
     """A nested stack of six, settled for 1 s, then 5 s more: no jitter, no creeping through the walls."""
     s = scene
     model, data = cups_on_table(s, stack_placements(s))
-    state = CupState(model, s, set())
+    state = CupState(model, s, {}, set())
     run(model, data, 1.0)
     start = {c: state.base(data, c).copy() for c in CUPS}
     worst_speed = 0.0
@@ -122,7 +123,7 @@ def test_start_pyramid_is_stable(scene):
     s = scene
     pos = pyramid_positions(s, (0.02, -0.01), (0.3, 1.0))
     model, data = cups_on_table(s, {n: (p, 0.3 * i) for i, (n, p) in enumerate(pos.items())})  # any turn of a cup
-    state = CupState(model, s, set())
+    state = CupState(model, s, {}, set())
     run(model, data, 1.0)
     start = {c: state.base(data, c).copy() for c in CUPS}
     run(model, data, 5.0)
@@ -141,7 +142,7 @@ def test_start_pyramid_is_stable(scene):
 def _finger(spec: mujoco.MjSpec, pos) -> None:
     """A fixed block standing in for a gripper finger."""
     body = spec.worldbody.add_body(name="finger", pos=list(pos))
-    body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.004, 0.01, 0.01])
+    body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.004, 0.01, 0.01], contype=BIT_LEFT, conaffinity=BIT_OBJECT)
 
 
 def test_checks_on_hand_placed_states(scene):
@@ -159,16 +160,19 @@ def test_checks_on_hand_placed_states(scene):
     }
     finger_x = -0.1 + s.base_radius + 0.5 * s.height * math.tan(s.taper) + 0.004 + s.foot_out
     model, data = cups_on_table(s, placements, extra=lambda spec: _finger(spec, (finger_x, 0.0, 0.5 * s.height)))
-    state = CupState(model, s, {model.body("finger").id})
+    finger = model.body("finger").id
+    state = CupState(model, s, {"left": {finger}}, {finger})
     mujoco.mj_forward(model, data)
     assert state.nested_in(data, "base_centre", "base_left")
     assert not state.nested_in(data, "middle_left", "base_right")  # above the mouth
     assert not state.nested_in(data, "base_right", "base_left")  # beside
     assert state.stack(data, ["base_left", "base_centre"])
-    assert state.touched_by_gripper(data) == {"middle_right"}
+    assert state.touched(data) == {"middle_right"}
+    assert state.held_by(data, "middle_right", "left") and not state.held_by(data, "middle_right", "right")
     assert not state.resting(data, ["middle_right"])
     assert state.resting(data, ["base_left", "base_centre", "top"])
-    assert not state.lifted(data, "top", 0.01)
+    assert not state.lifted(data, "middle_right", "left", 0.01)  # held, but on the table
+    assert state.lifted(data, "middle_right", "left", -0.01)
     assert state.fallen(data) is None
     # Knocked off the table: below the table top.
     adr = model.jnt_qposadr[model.joint("top").id]

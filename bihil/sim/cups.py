@@ -24,6 +24,18 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from bihil.sim.alpha import tool_quat
+from bihil.sim.bimanual import BIT_LEFT, BIT_OBJECT, BIT_RIGHT, BimanualWorld, build_world
+from bihil.sim.task import (
+    GRIP_CLOSE,
+    GRIP_OPEN,
+    Scene,
+    SubtaskPlan,
+    Waypoint,
+    jitter,
+    world_to_base,
+)
+
 # Cup names, base row from the left arm's side (+y) to the right arm's side (-y), then the upper tiers.
 BASE = ("base_left", "base_centre", "base_right")
 MIDDLE = ("middle_left", "middle_right")
@@ -35,14 +47,14 @@ RESTS_ON = {
     "middle_right": ("base_centre", "base_right"),
     "top": ("middle_left", "middle_right"),
 }
-# Contact bits. Walls touch walls (a cup bumping another, a tilted cup in a cup), feet, bottoms and the
-# arms; the feet touch walls, bottoms and the table; a bottom touches walls (an upper tier standing on the
-# rims below) and feet, not the table (the feet stand it there: a cylinder on a box is one contact point).
-# MuJoCo's default bit 1 is the table's and the arms'. Two nested cups touch by the inner cup's feet on
-# the outer cup's wall only.
-BIT_DEFAULT, BIT_WALL, BIT_FOOT, BIT_BOTTOM = 1, 16, 32, 64
-WALL_BITS = (BIT_WALL, BIT_WALL | BIT_FOOT | BIT_BOTTOM | BIT_DEFAULT)
-FOOT_BITS = (BIT_FOOT, BIT_WALL | BIT_BOTTOM | BIT_DEFAULT)
+# Contact bits (bihil.sim.bimanual: the table is BIT_OBJECT, the followers BIT_LEFT / BIT_RIGHT). Walls touch
+# walls (a cup bumping another, a tilted cup in a cup), feet, bottoms and the followers; the feet touch walls,
+# bottoms and the table; a bottom touches walls (an upper tier standing on the rims below) and feet, not the
+# table (the feet stand it there: a cylinder on a box is one contact point). Two nested cups touch by the inner
+# cup's feet on the outer cup's wall only.
+BIT_WALL, BIT_FOOT, BIT_BOTTOM = 16, 32, 64
+WALL_BITS = (BIT_WALL, BIT_WALL | BIT_FOOT | BIT_BOTTOM | BIT_LEFT | BIT_RIGHT)
+FOOT_BITS = (BIT_FOOT, BIT_WALL | BIT_BOTTOM | BIT_OBJECT)
 BOTTOM_BITS = (BIT_BOTTOM, BIT_FOOT | BIT_WALL)
 CUP_RGBA = {
     "base_left": (0.85, 0.15, 0.15, 1.0),
@@ -88,10 +100,47 @@ class CupsScene:
     # Layout: the pyramid's centre cup on the table, the row along `row_dir` (unit, world xy).
     pyramid_xy: tuple[float, float] = (0.0, 0.0)
     row_dir: tuple[float, float] = (0.0, 1.0)
-    pyramid_gap: float = 0.002  # between neighbouring base rims
+    # Between neighbouring base rims: a cup going into a base cup passes the neighbour's rim this close (a
+    # carried cup hangs a few mm off the hand's axis: at 2 mm it knocked the next cup, measured 2026-12-16).
+    pyramid_gap: float = 0.010
     drop_clearance: float = 0.0005  # upper tiers start this far above their resting height
     yaw_jitter: float = 0.08  # seeded turn of the whole pyramid about its centre [rad]
+    # The scripted hands. Every grasp is from the arm's side (fingers level, pointing from the arm's base at
+    # the cup, closing across): a top-down hand would sit over the stack that another cup comes down into.
+    grasp_below_rim: float = 0.011  # TCP below the grasped (outermost) cup's rim: the pads end just under it
+    approach_up: float = 0.05  # the open hand comes down onto a cup from this far above its grasp height
+    lift_up: float = 0.02  # a picked cup rises this far before it moves sideways
+    carry_clear: float = 0.015  # ... and travels with its base this far above the rim it goes into
+    insert_depth: float = 0.014  # its base this far below that rim when the hand lets go (the taper centres it)
+    pad_clearance: float = 0.004  # the pads' lower edge at least this far above that rim at release
+    retreat_up: float = 0.05  # after letting go, the hand rises this far
+    merge_base_z: float = 0.035  # the centre stack's base height while the right stack goes into it in the air
+    merge_gap: float = 0.02  # the right stack's base above the centre stack's top rim before it goes down
+    place_press: float = 0.003  # the hand sets the final stack down this far into the table (feels it land)
+    centre_xy: tuple[float, float] = (0.0, 0.0)  # where the final stack goes: the middle of the table
+    grasp_jitter: float = 0.0015  # [m] a hand never hits the same spot twice
+    # Each hand's first move: from the arm's home (fingers forward-down) to a level hand this far ahead of its
+    # base and this high, always the same path: it passes the wrist's straight (singular) pose, where the IK's
+    # path following is fragile; every later move stays on the level hand's side of it.
+    # It is also where a hand waits, out of the other's way, after its part of a subtask.
+    ready_reach: float = 0.27
+    ready_z: float = 0.20
+    # Segment durations [s] at operator speed 1.
+    t_reach: float = 1.8
+    t_descend: float = 1.0
+    t_grip: float = 0.5
+    t_lift: float = 0.9
+    t_carry: float = 1.6
+    t_lower: float = 1.0
+    t_release: float = 0.4
+    t_retreat: float = 0.9
+    t_hold: float = 0.3  # a hand that holds a stack while the other works
+    t_park: float = 1.0  # back to the waiting pose
+    t_steady: float = 0.3  # a carried cup hangs from the pads by its rim and swings: the hand waits before letting go
     # Predicates.
+    lifted_z: float = 0.01  # a held stack counts as picked up with its base this high
+    align_tol: float = 0.006  # the right stack over the centre stack: axes this close
+    centre_tol: float = 0.015  # the final stack this close to centre_xy
     axis_tol: float = 0.004  # nested: cup axes this close in the horizontal plane
     pitch_tol: float = 0.004  # ... and the height above the outer cup this close to the nesting pitch
     tilt_tol: float = 0.12  # ... and the axes this parallel [rad]
@@ -303,18 +352,26 @@ def pyramid_positions(
 class CupState:
     """Reads the cups' poses and contacts from MjData; the predicates of the task's checks.
 
-    `gripper_bodies`: ids of the bodies whose contact with a cup means the cup is held (the followers'
-    fingers and hands); a cup touched by one of them is not resting.
+    `hands`: pair name -> ids of that follower's finger bodies (a cup they touch is held by that pair);
+    `arm_bodies`: ids of every follower body (a cup any of them touches is not resting).
     """
 
-    def __init__(self, model: mujoco.MjModel, s: CupsScene, gripper_bodies: set[int], cups: tuple[str, ...] = CUPS):
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        s: CupsScene,
+        hands: dict[str, set[int]],
+        arm_bodies: set[int],
+        cups: tuple[str, ...] = CUPS,
+    ):
         self.model = model
         self.s = s
         self.cups = tuple(cups)
         self.body = {n: model.body(n).id for n in self.cups}
         self.qvel = {n: int(model.jnt_dofadr[model.joint(n).id]) for n in self.cups}
         self.pitch = nesting_pitch(s)
-        self.gripper_bodies = set(gripper_bodies)
+        self.hand_of_body = {b: p for p, bodies in hands.items() for b in bodies}
+        self.arm_bodies = set(arm_bodies) | set(self.hand_of_body)
         self._cup_of_body = {b: n for n, b in self.body.items()}
 
     def base(self, data: mujoco.MjData, cup: str) -> np.ndarray:
@@ -327,18 +384,26 @@ class CupState:
         a = self.qvel[cup]
         return float(np.linalg.norm(data.qvel[a : a + 3]))
 
-    def touched_by_gripper(self, data: mujoco.MjData) -> set[str]:
-        """Cups in contact with a gripper body now."""
-        out = set()
+    def contacts(self, data: mujoco.MjData) -> tuple[set[str], dict[str, set[str]]]:
+        """(cups an arm touches, cup -> pairs whose fingers touch it) now."""
+        touched: set[str] = set()
+        held: dict[str, set[str]] = {}
         body_of = self.model.geom_bodyid
-        for i in range(data.ncon):
-            c = data.contact[i]
+        for c in data.contact[: data.ncon]:
             b1, b2 = int(body_of[c.geom1]), int(body_of[c.geom2])
-            if b1 in self.gripper_bodies and b2 in self._cup_of_body:
-                out.add(self._cup_of_body[b2])
-            elif b2 in self.gripper_bodies and b1 in self._cup_of_body:
-                out.add(self._cup_of_body[b1])
-        return out
+            for arm_b, cup_b in ((b1, b2), (b2, b1)):
+                if arm_b in self.arm_bodies and cup_b in self._cup_of_body:
+                    cup = self._cup_of_body[cup_b]
+                    touched.add(cup)
+                    if arm_b in self.hand_of_body:
+                        held.setdefault(cup, set()).add(self.hand_of_body[arm_b])
+        return touched, held
+
+    def touched(self, data: mujoco.MjData) -> set[str]:
+        return self.contacts(data)[0]
+
+    def held_by(self, data: mujoco.MjData, cup: str, pair: str) -> bool:
+        return pair in self.contacts(data)[1].get(cup, set())
 
     def nested_in(self, data: mujoco.MjData, inner: str, outer: str) -> bool:
         """`inner` sits in `outer` at the nesting pitch: axes within axis_tol and parallel, base height above
@@ -351,26 +416,29 @@ class CupState:
         tilt = math.acos(min(1.0, float(self.axis(data, inner) @ a_out)))
         return across <= s.axis_tol and abs(along - self.pitch) <= s.pitch_tol and tilt <= s.tilt_tol
 
+    def nested_chain(self, data: mujoco.MjData, cups: tuple[str, ...] | list[str]) -> bool:
+        """Each of `cups` nested in the one before it."""
+        return all(self.nested_in(data, b, a) for a, b in zip(cups[:-1], cups[1:], strict=False))
+
     def upright_on_table(self, data: mujoco.MjData, cup: str) -> bool:
         s = self.s
         return abs(float(self.base(data, cup)[2])) <= s.pitch_tol and self.axis(data, cup)[2] >= math.cos(s.tilt_tol)
 
-    def resting(self, data: mujoco.MjData, cups: tuple[str, ...] | list[str], touched: set[str] | None = None) -> bool:
-        """Every one of `cups` slow and touched by no gripper."""
-        touched = self.touched_by_gripper(data) if touched is None else touched
+    def resting(self, data: mujoco.MjData, cups: tuple[str, ...] | list[str]) -> bool:
+        """Every one of `cups` slow and touched by no arm."""
+        touched = self.touched(data)
         return all(self.speed(data, c) <= self.s.rest_speed and c not in touched for c in cups)
 
     def stack(self, data: mujoco.MjData, cups: tuple[str, ...] | list[str]) -> bool:
         """`cups[0]` upright on the table and each next cup nested in the one before."""
-        return self.upright_on_table(data, cups[0]) and all(
-            self.nested_in(data, b, a) for a, b in zip(cups[:-1], cups[1:], strict=False)
-        )
+        return self.upright_on_table(data, cups[0]) and self.nested_chain(data, cups)
 
-    def lifted(self, data: mujoco.MjData, cup: str, min_z: float) -> bool:
-        """The cup's base above `min_z` and the cup touched by a gripper."""
-        return float(self.base(data, cup)[2]) >= min_z and cup in self.touched_by_gripper(data)
+    def lifted(self, data: mujoco.MjData, cup: str, pair: str, min_z: float) -> bool:
+        """The cup's base above `min_z`, held by `pair`'s fingers."""
+        return float(self.base(data, cup)[2]) >= min_z and self.held_by(data, cup, pair)
 
     def fallen(self, data: mujoco.MjData) -> str | None:
+        """A cup that has left the table (its base below the table top by more than fall_z)."""
         for c in self.cups:
             if float(self.base(data, c)[2]) < self.s.fall_z:
                 return c
@@ -379,8 +447,282 @@ class CupState:
 
 def scene_facts(s: CupsScene, positions: dict[str, tuple[float, float, float]], yaw: float) -> dict[str, Any]:
     return {
-        "cups_start": {n: [round(v, 5) for v in p] for n, p in positions.items()},
-        "pyramid_yaw": round(yaw, 5),
+        "cups_start": {n: [round(v, 6) for v in p] for n, p in positions.items()},
+        "pyramid_yaw": round(yaw, 6),
         "pitch": round(nesting_pitch(s), 6),
         "scene": asdict(s),
     }
+
+
+# --- the task: scene, plan, checks (bihil.sim.task.Task) -------------------------------------------------
+
+CONFIGURATIONS = ("default",)  # the paper's task has one start layout
+CENTRE_STACK = ("base_centre", "base_left", "middle_left")
+RIGHT_STACK = ("base_right", "middle_right", "top")
+FINAL_STACK = CENTRE_STACK + RIGHT_STACK
+FINGER_BODIES = ("finger_l", "finger_r")  # bihil/sim/assets/alpha.xml
+PAD_GEOM = "pad_l"
+
+
+def build_scene(
+    scene_cfg: dict[str, Any],
+    configuration: str,
+    rng: np.random.Generator,
+    camera_cfg: dict[str, Any],
+    jitter_m: float = 0.01,
+) -> Scene:
+    """The bimanual base world (bihil.sim.bimanual) with the six cups in the 3-2-1 pyramid; the pyramid's
+    place (jitter_m in x and y) and turn (yaw_jitter) are seeded, and so is each cup's ring (nothing depends on
+    it, but no two episodes look alike)."""
+    if configuration not in CONFIGURATIONS:
+        raise ValueError(f"cups task: configuration must be one of {list(CONFIGURATIONS)}, got {configuration!r}")
+    world_cfg, own = BimanualWorld.take(scene_cfg)
+    s = CupsScene.from_cfg(own)
+    scene = build_world(world_cfg, camera_cfg)
+    centre = np.asarray(s.pyramid_xy, dtype=float) + jitter(rng, jitter_m, 2)
+    yaw = float(rng.uniform(-s.yaw_jitter, s.yaw_jitter))
+    u = np.asarray(s.row_dir, dtype=float)
+    row = (math.cos(yaw) * u[0] - math.sin(yaw) * u[1], math.sin(yaw) * u[0] + math.cos(yaw) * u[1])
+    positions = pyramid_positions(s, (float(centre[0]), float(centre[1])), row)
+    turns = rng.uniform(0.0, 2 * math.pi / s.wall_pieces, len(CUPS))
+    for name, turn in zip(CUPS, turns, strict=True):
+        add_cup(scene.spec.worldbody, s, name, positions[name], float(turn))
+    scene.facts.update(scene_facts(s, positions, yaw))
+    scene.facts["configuration"] = configuration
+    return scene
+
+
+def _pad_half_height(arm) -> float:
+    """Half the finger pad's extent across the fingers (its height in a side grasp), from the arm's MJCF."""
+    model = arm.mjcf_spec().compile()
+    return float(model.geom_size[model.geom(PAD_GEOM).id][0])
+
+
+class _Planner:
+    """Waypoints of the scripted hands (world targets mapped into each arm's base frame)."""
+
+    def __init__(self, scene: Scene, op: dict[str, Any], rng: np.random.Generator):
+        self.scene = scene
+        self.s = CupsScene.from_cfg(scene.facts["scene"])
+        self.pitch = float(scene.facts["pitch"])
+        self.rim = self.s.foot_radius + self.s.height  # a cup's rim above its base
+        self.start = {n: np.asarray(p, dtype=float) for n, p in scene.facts["cups_start"].items()}
+        self.speed = float(op["speed"])
+        self.spread = float(op["speed_jitter"])
+        self.rng = rng
+        self.quat = {}
+        self.pad_half = {}
+        # The hand level, pointing along its base's forward axis (at the other arm, across the pyramid), the
+        # fingers closing across it: the same orientation for every grasp, in the base frame.
+        level = tool_quat(np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+        for name, pair in scene.pairs.items():
+            self.quat[name] = level
+            self.pad_half[name] = _pad_half_height(pair.arm)
+
+    def dur(self, base: float) -> float:
+        return base / self.speed * float(self.rng.uniform(1 - self.spread, 1 + self.spread))
+
+    def wp(self, pair: str, xy, z: float, grip: str, base_s: float, noise: bool = True, **kw) -> Waypoint:
+        n = jitter(self.rng, self.s.grasp_jitter, 2) if noise else np.zeros(2)
+        p = world_to_base(self.scene.pairs[pair], [xy[0] + n[0], xy[1] + n[1], z])
+        pose = tuple(float(v) for v in np.concatenate([p, self.quat[pair]]))
+        return Waypoint(pose, grip, self.dur(base_s), **kw)
+
+    def ready(self, pair: str, base_s: float | None = None) -> Waypoint:
+        """The hand's first move and its waiting pose, straight ahead of the base (no variation: the same path
+        from home every time; off the base's forward plane the IK loses the path where the wrist passes
+        straight)."""
+        pose = (self.s.ready_reach, 0.0, self.s.ready_z, *(float(v) for v in self.quat[pair]))
+        return Waypoint(pose, GRIP_OPEN, self.dur(self.s.t_reach if base_s is None else base_s))
+
+    def tcp_z(self, base_z: float) -> float:
+        """The TCP height that grasps a cup whose base is at base_z."""
+        return base_z + self.rim - self.s.grasp_below_rim
+
+    def pick(self, pair: str, xy, base_z: float, lift_to: float) -> list[Waypoint]:
+        """Come down onto the cup at (xy, base_z) with the hand open, squeeze, lift its base to `lift_to`."""
+        s, z = self.s, self.tcp_z(base_z)
+        return [
+            self.wp(pair, xy, z + s.approach_up, GRIP_OPEN, s.t_reach),
+            self.wp(pair, xy, z, GRIP_OPEN, s.t_descend),
+            self.wp(pair, xy, z, GRIP_CLOSE, s.t_grip, noise=False, contact=True, dwell=0.2),
+            self.wp(pair, xy, self.tcp_z(lift_to), GRIP_CLOSE, s.t_lift, noise=False),
+        ]
+
+    def release_base(self, pair: str, into_rim: float) -> float:
+        """The carried cup's base height at release into a cup whose rim is at `into_rim`; refuses a setting
+        whose pads would come down onto that rim."""
+        s = self.s
+        base = into_rim - s.insert_depth
+        pad_low = self.tcp_z(base) - self.pad_half[pair]
+        if pad_low < into_rim + s.pad_clearance:
+            raise ValueError(
+                f"cups scene: grasp_below_rim {s.grasp_below_rim} / insert_depth {s.insert_depth} put the "
+                f"{pair} pads' lower edge {into_rim - pad_low:.4f} m below the rim it releases into"
+            )
+        return base
+
+    def place(self, pair: str, from_xy, xy, carry_base: float, into_rim: float) -> list[Waypoint]:
+        """Carry the held cup to over (xy) with its base at carry_base, lower it into the cup whose rim is at
+        into_rim, let go and rise."""
+        s = self.s
+        rel = self.tcp_z(self.release_base(pair, into_rim))
+        return [
+            self.wp(pair, xy, self.tcp_z(carry_base), GRIP_CLOSE, s.t_carry),
+            self.wp(pair, xy, rel, GRIP_CLOSE, s.t_lower),
+            self.wp(pair, xy, rel, GRIP_CLOSE, s.t_steady, noise=False, contact=True, dwell=s.t_steady),
+            self.wp(pair, xy, rel, GRIP_OPEN, s.t_release, noise=False, contact=True, dwell=0.15),
+            self.wp(pair, xy, rel + s.retreat_up, GRIP_OPEN, s.t_retreat, noise=False),
+            self.ready(pair, s.t_park),
+        ]
+
+    def pick_and_nest(self, pair: str, cup: str, cup_base: np.ndarray, into_xy, into_rim: float) -> list[Waypoint]:
+        lift = max(cup_base[2] + self.s.lift_up, into_rim + self.s.carry_clear)
+        return self.pick(pair, cup_base[:2], cup_base[2], lift) + self.place(
+            pair, cup_base[:2], into_xy, lift, into_rim
+        )
+
+
+def make_plan(
+    scene: Scene, subtasks: list[dict[str, Any]], op: dict[str, Any], rng: np.random.Generator
+) -> list[SubtaskPlan]:
+    """The scripted operator's plan, from the start layout (the taper centres each cup it drops, so the
+    planned places hold to a millimetre). The right hand works the right half of the pyramid, the left hand the
+    left half; then both pick up a stack, bring them together over the middle of the table, nest the right one
+    into the left one in the air, and the left hand sets the stack of six down."""
+    pl = _Planner(scene, op, rng)
+    s, p, rim = pl.s, pl.pitch, pl.rim
+    st = pl.start
+    xy = {n: st[n][:2] for n in CUPS}
+    base_r, base_l, base_c = st["base_right"], st["base_left"], st["base_centre"]
+    mid_r = st["middle_right"]
+    steps: dict[str, dict[str, list[Waypoint]]] = {}
+    # 1-3: the upper tiers into the base layer. The top cup goes into the right middle cup (still on the rims).
+    steps["nest_top_cup"] = {"right": pl.pick_and_nest("right", "top", st["top"], xy["middle_right"], mid_r[2] + rim)}
+    steps["nest_middle_left"] = {
+        "left": pl.pick_and_nest("left", "middle_left", st["middle_left"], xy["base_left"], base_l[2] + rim)
+    }
+    steps["nest_middle_right"] = {
+        "right": pl.pick_and_nest("right", "middle_right", mid_r, xy["base_right"], base_r[2] + rim)
+    }
+    # 4: the left stack (two cups) into the centre cup.
+    steps["nest_left_stack"] = {
+        "left": pl.pick_and_nest("left", "base_left", base_l, xy["base_centre"], base_c[2] + rim)
+    }
+    # 5-8: both hands. The centre stack (3 cups) is held low, the right stack (3) above it.
+    centre_top_rim = s.merge_base_z + 2 * p + rim
+    right_base = centre_top_rim + s.merge_gap
+    goal = np.asarray(s.centre_xy, dtype=float)
+    steps["lift_both_stacks"] = {
+        "left": pl.pick("left", xy["base_centre"], 0.0, s.merge_base_z),
+        "right": pl.pick("right", xy["base_right"], 0.0, right_base),
+    }
+    steps["align_stacks"] = {
+        "left": [pl.wp("left", goal, pl.tcp_z(s.merge_base_z), GRIP_CLOSE, s.t_carry, noise=False)],
+        "right": [pl.wp("right", goal, pl.tcp_z(right_base), GRIP_CLOSE, s.t_carry, noise=False)],
+    }
+    rel = pl.tcp_z(pl.release_base("right", centre_top_rim))
+    hold_left = pl.wp(
+        "left", goal, pl.tcp_z(s.merge_base_z), GRIP_CLOSE, s.t_hold, noise=False, contact=True, dwell=0.1
+    )
+    steps["merge_stacks"] = {
+        "left": [hold_left],
+        "right": [
+            pl.wp("right", goal, rel, GRIP_CLOSE, s.t_lower, noise=False),
+            pl.wp("right", goal, rel, GRIP_OPEN, s.t_release, noise=False, contact=True, dwell=0.3),
+            pl.wp("right", goal, rel + s.retreat_up, GRIP_OPEN, s.t_retreat, noise=False),
+            pl.ready("right", s.t_park),
+        ],
+    }
+    down = pl.tcp_z(-s.place_press)
+    steps["place_stack"] = {
+        "left": [
+            pl.wp("left", goal, down, GRIP_CLOSE, s.t_lower, noise=False, contact=True, dwell=0.2),
+            pl.wp("left", goal, down, GRIP_OPEN, s.t_release, noise=False, contact=True, dwell=0.15),
+            pl.wp("left", goal, down + s.retreat_up, GRIP_OPEN, s.t_retreat, noise=False),
+        ],
+        "right": [
+            pl.wp("right", goal + (pl.start["base_right"][:2] - goal), rel + s.retreat_up, GRIP_OPEN, s.t_retreat)
+        ],
+    }
+    plan = []
+    started: set[str] = set()
+    for sub in subtasks:
+        if sub["name"] not in steps:
+            raise ValueError(f"cups task: no operator plan for subtask {sub['name']!r}; known: {sorted(steps)}")
+        hands = dict(steps[sub["name"]])
+        for pair in hands:
+            if pair not in started:
+                hands[pair] = [pl.ready(pair), *hands[pair]]
+                started.add(pair)
+        plan.append(SubtaskPlan(sub["name"], sub["instruction"], hands))
+    return plan
+
+
+def _state(model: mujoco.MjModel, scene: Scene) -> CupState:
+    s = CupsScene.from_cfg(scene.facts["scene"])
+    hands, arm_bodies = {}, set()
+    for name, pair in scene.pairs.items():
+        hands[name] = {model.body(pair.follower + b).id for b in FINGER_BODIES}
+        arm_bodies |= {b for b in range(model.nbody) if model.body(b).name.startswith(pair.follower)}
+    return CupState(model, s, hands, arm_bodies)
+
+
+def subtask_checks(model: mujoco.MjModel, scene: Scene) -> dict[str, Any]:
+    """One predicate per subtask on the simulator state."""
+    st = _state(model, scene)
+    s = st.s
+    goal = np.asarray(s.centre_xy, dtype=float)
+
+    def nested_resting(inner: str, outer: str, data) -> bool:
+        return st.nested_in(data, inner, outer) and st.resting(data, [inner])
+
+    def aligned(data) -> bool:
+        d = st.base(data, "base_right") - st.base(data, "base_centre")
+        return (
+            st.lifted(data, "base_centre", "left", s.lifted_z)
+            and st.lifted(data, "base_right", "right", s.lifted_z)
+            and float(np.hypot(d[0], d[1])) <= s.align_tol
+            and float(d[2]) > 2 * st.pitch + s.foot_radius + s.height
+        )
+
+    def final(data) -> bool:
+        xy = st.base(data, "base_centre")[:2]
+        return (
+            st.stack(data, FINAL_STACK)
+            and st.resting(data, FINAL_STACK)
+            and float(np.linalg.norm(xy - goal)) <= s.centre_tol
+        )
+
+    return {
+        "nest_top_cup": lambda data: nested_resting("top", "middle_right", data),
+        "nest_middle_left": lambda data: nested_resting("middle_left", "base_left", data),
+        "nest_middle_right": lambda data: (
+            nested_resting("middle_right", "base_right", data) and st.nested_in(data, "top", "middle_right")
+        ),
+        "nest_left_stack": lambda data: st.stack(data, CENTRE_STACK) and st.resting(data, CENTRE_STACK),
+        "lift_both_stacks": lambda data: (
+            st.lifted(data, "base_centre", "left", s.lifted_z)
+            and st.lifted(data, "base_right", "right", s.lifted_z)
+            and st.nested_chain(data, CENTRE_STACK)
+            and st.nested_chain(data, RIGHT_STACK)
+        ),
+        "align_stacks": aligned,
+        "merge_stacks": lambda data: (
+            st.nested_chain(data, FINAL_STACK)
+            and st.held_by(data, "base_centre", "left")
+            and not st.held_by(data, "base_right", "right")
+        ),
+        "place_stack": final,
+    }
+
+
+def failure_check(model: mujoco.MjModel, scene: Scene):
+    """A cup knocked off the table cannot be recovered."""
+    st = _state(model, scene)
+
+    def failed(data) -> str | None:
+        cup = st.fallen(data)
+        return None if cup is None else f"the {cup.replace('_', ' ')} cup fell off the table"
+
+    return failed
