@@ -126,16 +126,16 @@ class CupsScene:
     ready_reach: float = 0.27
     ready_z: float = 0.20
     # Segment durations [s] at operator speed 1.
-    t_reach: float = 1.8
-    t_descend: float = 1.0
+    t_reach: float = 1.4
+    t_descend: float = 0.8
     t_grip: float = 0.5
-    t_lift: float = 0.9
-    t_carry: float = 1.6
-    t_lower: float = 1.0
+    t_lift: float = 0.7
+    t_carry: float = 1.3
+    t_lower: float = 0.9
     t_release: float = 0.4
-    t_retreat: float = 0.9
+    t_retreat: float = 0.6
     t_hold: float = 0.3  # a hand that holds a stack while the other works
-    t_park: float = 1.0  # back to the waiting pose
+    t_park: float = 0.8  # back to the waiting pose
     t_steady: float = 0.3  # a carried cup hangs from the pads by its rim and swings: the hand waits before letting go
     # Predicates.
     lifted_z: float = 0.01  # a held stack counts as picked up with its base this high
