@@ -164,6 +164,27 @@ def hole_sectors(outline: np.ndarray, half: float) -> list[np.ndarray]:
     return sectors
 
 
+def chamfered_sector_prisms(outline: np.ndarray, half: float, z0: float, z1: float, chamfer: float) -> list[np.ndarray]:
+    """The 3-D vertices of each sector of `hole_sectors`, extruded from z0 to z1, with the rim bevelled at
+    45 degrees by `chamfer` (0: square edges): at z1 the sector's inner edge lies on the outline grown by
+    `chamfer` (mitred), below z1 - chamfer on the outline itself. Neighbouring sectors share the vertices of
+    their common side at every level, so the bevel has no gaps; each sector stays on the outer side of its
+    outline edge, so none reaches into the hole."""
+    sectors = hole_sectors(outline, half)
+    if chamfer <= 0:
+        return [prism_vertices(sec, z0, z1) for sec in sectors]
+    if chamfer >= z1 - z0:
+        raise ValueError(f"chamfer {chamfer} m is not smaller than the hole depth {z1 - z0} m")
+    grown = offset_polygon(outline, chamfer)
+    n = len(outline)
+    out = []
+    for i, sec in enumerate(sectors):
+        top = sec.copy()
+        top[0], top[1] = grown[i], grown[(i + 1) % n]  # the sector's inner edge: outline[i] -> outline[i + 1]
+        out.append(np.vstack([prism_vertices(sec, z0, z1 - chamfer), np.column_stack([top, np.full(len(top), z1)])]))
+    return out
+
+
 def polygon_area(poly: np.ndarray) -> float:
     """Signed area (positive counter-clockwise)."""
     x, y = poly[:, 0], poly[:, 1]

@@ -28,7 +28,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from bihil.sim.peg_shapes import PegShape, hole_sectors, offset_polygon, peg_outline, peg_parts, prism_vertices
+from bihil.sim.peg_shapes import PegShape, chamfered_sector_prisms, offset_polygon, peg_outline, peg_parts, prism_vertices
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,7 @@ class PegsScene:
     peg_height: float = 0.050  # nominal; 40 mm scaled
     hole_depth: float = 0.025  # nominal; 20 mm scaled
     clearance: float = 0.00075  # per side, between the peg's faces and its hole's walls
+    chamfer: float = 0.002  # 45-degree bevel of the holes' rims [m] (0: square edges)
     round_sides: int = 24  # polygon sides of the round peg and its hole
     cell_half: float = 0.024  # each hole sits in a square cell of this half size
     base_thickness: float = 0.006  # the board's base plate under the cells (the holes' bottom)
@@ -168,8 +169,8 @@ def add_board(spec: mujoco.MjSpec, s: PegsScene, pos, yaw: float) -> mujoco.MjsB
     for peg in s.pegs:
         cx = layout[peg.name]
         outline = offset_polygon(peg_outline(s.shape(peg)), s.clearance)
-        for j, sector in enumerate(hole_sectors(outline, s.cell_half)):
-            verts = prism_vertices(sector + [cx, 0.0], z0, z1)
+        for j, verts in enumerate(chamfered_sector_prisms(outline, s.cell_half, z0, z1, s.chamfer)):
+            verts = verts + [cx, 0.0, 0.0]
             mesh = spec.add_mesh(name=f"board_{peg.name}_{j}", uservert=verts.ravel().tolist())
             g = body.add_geom(name=f"board_{peg.name}_{j}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh.name)
             g.rgba = list(s.board_rgba)

@@ -1,0 +1,292 @@
+"""4-Peg-in-Hole (bimanual): four FMB-style pegs (rectangle, round, hexagon, 3-prong; bihil.sim.peg_shapes) stand
+on the table, two on each arm's side; each arm picks its pegs and inserts them into the matching holes of the
+board between the arms (bihil.sim.pegs_board), alternating arms: 8 subtasks, pick and insert per peg.
+
+Layout (on the bimanual base world, bihil.sim.bimanual: origin at the table centre, left arm at +y): the board
+lies across the table centre with its holes along the world y axis, so the two holes on the +y half are the left
+arm's and the two on the -y half the right arm's; each arm's pegs stand on its side of the board, nearer the
+arm. Every position gets seeded jitter (`jitter_m`), every peg a seeded yaw; the plan reads them from the facts.
+
+Grasps are top-down, the fingers closing on two parallel faces of the peg (its local y faces; across one arm, off
+the axis, for the 3-prong), the TCP a little below the peg's top so that the pads stay clear of the board when the
+peg is home. An insertion: carry above the hole, turn the peg to the hole's yaw (the symmetric yaw nearest the
+grasp's, so the wrist turns least), come down to just above the rim and settle, then press down to beyond the
+hole's bottom (a contact move: the hand pushes and feels the peg stop), let go and retreat. The only alignment is
+the follower's tracking and what the contact forces do to the peg in the compliant grasp.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from bihil.sim.alpha import mat_to_quat
+from bihil.sim.bimanual import OBJECT_CONAFFINITY, OBJECT_CONTYPE, BimanualWorld, build_world
+from bihil.sim.pegs_board import PegsScene, PegState, add_board, add_peg, hole_layout
+from bihil.sim.task import (
+    GRIP_CLOSE,
+    GRIP_OPEN,
+    ArmPair,
+    Scene,
+    SubtaskPlan,
+    Waypoint,
+    jitter,
+    world_to_base,
+    world_to_base_quat,
+)
+
+CONFIGURATIONS = ("default",)  # the paper's task has one arrangement
+
+
+@dataclass(frozen=True)
+class PegsLayout:
+    """Where things stand and how the hands move [m, rad]. Every field can be overridden from `task.scene`."""
+
+    board_xy: tuple[float, float] = (0.06, 0.0)
+    board_yaw: float = math.pi / 2  # the board's x (its row of holes) along world +y
+    # Which pair works on which peg, and the order of the subtasks' pegs is the task config's.
+    peg_pair: tuple[tuple[str, str], ...] = (
+        ("rectangle", "right"),
+        ("round", "right"),
+        ("hexagon", "left"),
+        ("three_prong", "left"),
+    )
+    peg_xy: tuple[tuple[float, float], ...] = ((-0.09, -0.17), (0.13, -0.17), (-0.09, 0.17), (0.13, 0.17))
+    peg_yaw_jitter: float = 0.35  # [rad] each peg's start yaw, uniform around the arm's natural grasp yaw
+    grasp_below_top: float = 0.004  # the TCP this far below a peg's top when grasping
+    pad_margin: float = 0.001  # the 3-prong's pads stay this far clear of the notch beside the gripped arm
+    hover: float = 0.05  # above a peg before grasping it (TCP height over the grasp)
+    carry_gap: float = 0.02  # a carried peg's bottom above the board's top
+    above_rim: float = 0.012  # the peg's bottom over the rim before the final approach
+    rim_gap: float = 0.003  # ... and where it settles right before pressing in
+    press_past: float = 0.004  # the press aims this far below the hole's bottom (the hand feels the stop)
+    retreat: float = 0.05  # up after letting go
+    approach_s: float = 2.0  # base durations [s] (divided by sim.operator.speed, jittered)
+    descend_s: float = 1.0
+    grip_s: float = 0.6
+    lift_s: float = 0.8
+    carry_s: float = 2.0
+    align_s: float = 1.0
+    press_s: float = 1.4
+    press_dwell_s: float = 0.4
+    release_s: float = 0.5
+    retreat_s: float = 0.8
+    waypoint_noise: float = 0.001  # a hand never aims at quite the same spot (free moves only)
+
+    @classmethod
+    def take(cls, scene_cfg: dict[str, Any]) -> tuple[PegsLayout, dict[str, Any]]:
+        known = {f.name for f in fields(cls)}
+        mine = {}
+        for k, v in scene_cfg.items():
+            if k in known:
+                mine[k] = tuple(tuple(x) if isinstance(x, list | tuple) else x for x in v) if isinstance(v, list | tuple) else v
+        return cls(**mine), {k: v for k, v in scene_cfg.items() if k not in known}
+
+
+def _split_cfg(scene_cfg: dict[str, Any]) -> tuple[BimanualWorld, PegsLayout, PegsScene]:
+    world, rest = BimanualWorld.take(dict(scene_cfg))
+    layout, rest = PegsLayout.take(rest)
+    return world, layout, PegsScene.from_cfg(rest)
+
+
+def _yaw_mat(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _natural_opening(pair: ArmPair, xy: np.ndarray) -> float:
+    """The world yaw of the TCP's y (finger opening) axis for a top-down grasp at `xy` with the wrist roll at its
+    middle: across the line from the arm's base to the point."""
+    radial = math.atan2(xy[1] - pair.base_pos[1], xy[0] - pair.base_pos[0])
+    return radial + math.pi / 2
+
+
+def build_scene(
+    scene_cfg: dict[str, Any],
+    configuration: str,
+    rng: np.random.Generator,
+    camera_cfg: dict[str, Any],
+    jitter_m: float,
+) -> Scene:
+    """The bimanual base world with the board and the four pegs at their seeded poses."""
+    if configuration not in CONFIGURATIONS:
+        raise ValueError(f"pegs task: configuration must be one of {list(CONFIGURATIONS)}, got {configuration!r}")
+    world, layout, s = _split_cfg(scene_cfg)
+    names = [p.name for p in s.pegs]
+    pair_of = dict(layout.peg_pair)
+    if sorted(pair_of) != sorted(names) or len(layout.peg_xy) != len(names):
+        raise ValueError(
+            f"task.scene: peg_pair {sorted(pair_of)} and peg_xy ({len(layout.peg_xy)} positions) must cover the "
+            f"pegs {names}"
+        )
+    scene = build_world(world, camera_cfg)
+    bad = sorted(set(pair_of.values()) - set(scene.pairs))
+    if bad:
+        raise ValueError(f"task.scene.peg_pair names pairs {bad}; the world has {sorted(scene.pairs)}")
+    spec = scene.spec
+    board_xy = np.asarray(layout.board_xy, dtype=float) + jitter(rng, jitter_m, 2)
+    add_board(spec, s, (board_xy[0], board_xy[1], 0.0), layout.board_yaw)
+    pegs = {}
+    for peg, xy0 in zip(s.pegs, layout.peg_xy, strict=True):
+        xy = np.asarray(xy0, dtype=float) + jitter(rng, jitter_m, 2)
+        pair = scene.pairs[pair_of[peg.name]]
+        # The peg's y faces across the natural opening, give or take the seeded yaw.
+        yaw = _wrap(_natural_opening(pair, xy) - math.pi / 2 + float(jitter(rng, layout.peg_yaw_jitter)[0]))
+        add_peg(spec, s, peg, (xy[0], xy[1], 0.0), yaw)
+        pegs[peg.name] = {"xy": [round(float(v), 6) for v in xy], "yaw": round(yaw, 6), "pair": pair.name}
+    for g in spec.geoms:
+        if g.name.startswith(("peg_", "board_")):
+            g.contype, g.conaffinity = OBJECT_CONTYPE, OBJECT_CONAFFINITY
+    pad = scene.pairs[next(iter(scene.pairs))].arm.mjcf_spec().geom("pad_l")
+    if pad is None:
+        raise ValueError("pegs task: the arm's MJCF has no geom 'pad_l' (the finger pad the grasps are sized by)")
+    scene.facts.update(
+        {
+            "configuration": configuration,
+            "board": {"xy": [round(float(v), 6) for v in board_xy], "yaw": layout.board_yaw},
+            "pegs": pegs,
+            "pad_half_width": float(pad.size[0]),
+            "layout": {f.name: getattr(layout, f.name) for f in fields(layout)},
+            "scene": s.to_facts(),
+        }
+    )
+    return scene
+
+
+# --- the plan --------------------------------------------------------------------------------------------------
+
+
+def _tcp_quat_world(opening_yaw: float) -> np.ndarray:
+    """Top-down TCP orientation (fingers along world -z) with the left finger opening along `opening_yaw`."""
+    y = np.array([math.cos(opening_yaw), math.sin(opening_yaw), 0.0])
+    z = np.array([0.0, 0.0, -1.0])
+    return mat_to_quat(np.stack([np.cross(y, z), y, z], axis=-1))
+
+
+def _base_pose(pair: ArmPair, pos_world: np.ndarray, opening_yaw: float) -> np.ndarray:
+    q = world_to_base_quat(pair, _tcp_quat_world(opening_yaw))
+    return np.concatenate([world_to_base(pair, pos_world), q / np.linalg.norm(q)])
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """How a peg sits in the hand: the grasp point in the peg's frame and which way the fingers open."""
+
+    point: np.ndarray  # (3,) in the peg frame
+    flip: float  # 0 or pi: the TCP's y along the peg's +y or -y
+
+
+def peg_grasp(s: PegsScene, layout: PegsLayout, peg_name: str, pad_half: float, yaw: float, natural: float) -> Grasp:
+    shape = s.shape(next(p for p in s.pegs if p.name == peg_name))
+    gx = 0.0
+    if shape.shape == "three_prong":
+        arm, width = shape.dims
+        notch_x = width / 2 / math.tan(math.pi / 3)
+        gx = notch_x + pad_half + layout.pad_margin
+        if gx > arm:
+            raise ValueError(f"pegs task: the {peg_name} peg's arm ({arm} m) is too short for the pads ({pad_half} m)")
+    point = np.array([gx, 0.0, s.height - layout.grasp_below_top])
+    flip = min((0.0, math.pi), key=lambda f: abs(_wrap(yaw + math.pi / 2 + f - natural)))
+    return Grasp(point, flip)
+
+
+def make_plan(
+    scene: Scene, subtasks: list[dict[str, Any]], operator_cfg: dict[str, Any], rng: np.random.Generator
+) -> list[SubtaskPlan]:
+    """Per peg: `pick_<peg>` (over it, down, squeeze, lift) and `insert_<peg>` (carry over its hole, turn, settle
+    above the rim, press in, let go, retreat), by the peg's pair, in the order of the task config."""
+    facts = scene.facts
+    layout = PegsLayout(**{k: facts["layout"][k] for k in facts["layout"]})
+    s = PegsScene.from_cfg(facts["scene"])
+    pad_half = float(facts["pad_half_width"])
+    speed, spread = float(operator_cfg["speed"]), float(operator_cfg["speed_jitter"])
+    board_xy, board_yaw = np.asarray(facts["board"]["xy"]), float(facts["board"]["yaw"])
+    holes_x = hole_layout(s)
+    board_top = s.base_thickness + s.depth
+
+    def dur(base: float) -> float:
+        return base / speed * float(rng.uniform(1 - spread, 1 + spread))
+
+    steps: dict[str, tuple[str, list[Waypoint]]] = {}
+    for peg in s.pegs:
+        info = facts["pegs"][peg.name]
+        pair = scene.pairs[info["pair"]]
+        xy, yaw = np.asarray(info["xy"]), float(info["yaw"])
+        grasp = peg_grasp(s, layout, peg.name, pad_half, yaw, _natural_opening(pair, xy))
+        open_yaw = yaw + math.pi / 2 + grasp.flip
+        g_world = np.array([xy[0], xy[1], 0.0]) + _yaw_mat(yaw) @ grasp.point
+        noise = lambda: np.append(jitter(rng, layout.waypoint_noise, 2), 0.0)  # noqa: E731
+
+        def wp(pos, oyaw, grip, base_s, **kw) -> Waypoint:
+            return Waypoint(tuple(float(v) for v in _base_pose(pair, pos, oyaw)), grip, dur(base_s), **kw)
+
+        lift_z = board_top + layout.carry_gap + grasp.point[2]
+        pick = [
+            wp(g_world + [0, 0, layout.hover] + noise(), open_yaw, GRIP_OPEN, layout.approach_s),
+            wp(g_world, open_yaw, GRIP_OPEN, layout.descend_s),
+            wp(g_world, open_yaw, GRIP_CLOSE, layout.grip_s, contact=True, dwell=0.2),
+            wp(np.array([g_world[0], g_world[1], lift_z]), open_yaw, GRIP_CLOSE, layout.lift_s),
+        ]
+        # The hole: its centre and yaw in the world; the peg's yaw there is the symmetric one nearest its grasp's.
+        hole = np.array([board_xy[0], board_xy[1], s.base_thickness]) + _yaw_mat(board_yaw) @ [holes_x[peg.name], 0, 0]
+        period = 2 * math.pi / s.shape(peg).symmetry
+        k = round(_wrap(yaw - board_yaw) / period)
+        ins_yaw = board_yaw + k * period
+        ins_open = ins_yaw + math.pi / 2 + grasp.flip
+        offset = _yaw_mat(ins_yaw) @ grasp.point  # grasp point from the peg's bottom centre
+
+        def at(bottom_z: float) -> np.ndarray:
+            return np.array([hole[0], hole[1], bottom_z]) + offset
+
+        insert = [
+            wp(at(board_top + layout.carry_gap) + noise(), ins_open, GRIP_CLOSE, layout.carry_s),
+            wp(at(board_top + layout.above_rim), ins_open, GRIP_CLOSE, layout.descend_s),
+            wp(at(board_top + layout.rim_gap), ins_open, GRIP_CLOSE, layout.align_s),
+            wp(at(hole[2] - layout.press_past), ins_open, GRIP_CLOSE, layout.press_s, contact=True, dwell=layout.press_dwell_s),
+            wp(at(hole[2] - layout.press_past), ins_open, GRIP_OPEN, layout.release_s, contact=True, dwell=0.2),
+            wp(at(board_top + layout.retreat) + noise(), ins_open, GRIP_OPEN, layout.retreat_s),
+        ]
+        steps[f"pick_{peg.name}"] = (pair.name, pick)
+        steps[f"insert_{peg.name}"] = (pair.name, insert)
+    plan = []
+    for sub in subtasks:
+        if sub["name"] not in steps:
+            raise ValueError(f"pegs task: no operator plan for subtask {sub['name']!r}; known: {sorted(steps)}")
+        pair_name, wps = steps[sub["name"]]
+        plan.append(SubtaskPlan(sub["name"], sub["instruction"], {pair_name: wps}))
+    return plan
+
+
+# --- checks ----------------------------------------------------------------------------------------------------
+
+
+def peg_state(model: mujoco.MjModel, scene: Scene) -> PegState:
+    s = PegsScene.from_cfg(scene.facts["scene"])
+    pads = {name: (pair.follower + "pad_l", pair.follower + "pad_r") for name, pair in scene.pairs.items()}
+    return PegState(model, s, pads)
+
+
+def subtask_checks(model: mujoco.MjModel, scene: Scene) -> dict[str, Any]:
+    """`pick_<peg>`: both finger pads of the peg's pair touch it; `insert_<peg>`: it fills at least
+    `inserted_fraction` of its hole's depth, axis aligned and centred, and no hand holds it."""
+    st = peg_state(model, scene)
+    pair_of = {n: v["pair"] for n, v in scene.facts["pegs"].items()}
+    checks = {}
+    for n in st.names:
+        checks[f"pick_{n}"] = lambda data, n=n: st.held_by(n, data) == pair_of[n]
+        checks[f"insert_{n}"] = lambda data, n=n: st.inserted(n, data)
+    return checks
+
+
+def failure_check(model: mujoco.MjModel, scene: Scene):
+    """A peg off the table cannot be recovered."""
+    st = peg_state(model, scene)
+    return st.fallen

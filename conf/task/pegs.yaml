@@ -1,0 +1,31 @@
+# @package _global_
+# 4-Peg-in-Hole (bimanual, bihil/sim/pegs.py): four FMB-style pegs (rectangle, round, hexagon, 3-prong) at 0.8
+# scale, picked and inserted into a board with 0.75 mm clearance per side; the right arm works on the rectangle and
+# the round peg, the left arm on the hexagon and the 3-prong, taking turns. One configuration, as the paper's task.
+# This file also sets the scripted hand's gains for the ALPHA-alpha arm (sim.operator.*.alpha), which the task
+# needs and the 4-DOF defaults do not have.
+task:
+  name: pegs
+  sim_module: bihil.sim.pegs
+  bimanual: true
+  cameras: [top, side, left_gripper, right_gripper]
+  configurations: [default]
+  time_limit_s: 90.0
+  subtasks:
+    - {name: pick_rectangle, instruction: "pick up the red rectangular peg with the right arm"}
+    - {name: insert_rectangle, instruction: "insert the rectangular peg into the rectangular hole"}
+    - {name: pick_hexagon, instruction: "pick up the blue hexagonal peg with the left arm"}
+    - {name: insert_hexagon, instruction: "insert the hexagonal peg into the hexagonal hole"}
+    - {name: pick_round, instruction: "pick up the yellow round peg with the right arm"}
+    - {name: insert_round, instruction: "insert the round peg into the round hole"}
+    - {name: pick_three_prong, instruction: "pick up the green three-prong peg with the left arm"}
+    - {name: insert_three_prong, instruction: "insert the three-prong peg into the three-prong hole"}
+  scene: {}
+sim:
+  operator:
+    stiffness: {alpha: [12.0, 16.0, 12.0, 6.0, 6.0, 4.0, 40.0]}
+    damping: {alpha: [0.7, 0.9, 0.7, 0.25, 0.25, 0.15, 2.0]}
+    # A person lines a peg up over its hole more carefully than a ball over a drawer: the hand moves on once the
+    # leader is within 4 mrad of each waypoint (about 1 mm at the TCP), not 30 mrad.
+    converge_tol: 0.004
+    converge_timeout_s: 2.0
