@@ -65,6 +65,10 @@ class PegsLayout:
     rim_gap: float = 0.003  # ... and where it settles right before pressing in
     press_past: float = 0.004  # the press aims this far below the hole's bottom (the hand feels the stop)
     retreat: float = 0.05  # up after letting go
+    # ... then out of the other arm's way: a hand parked over the board blocks the other arm at the next hole
+    # (measured: seed 0's round peg missed its hole by 5 mm with the left hand parked over the hexagon's).
+    park_ahead: float = 0.14  # [m] in front of the arm's base, on its own side of the board
+    park_z: float = 0.16
     approach_s: float = 2.0  # base durations [s] (divided by sim.operator.speed, jittered)
     descend_s: float = 1.0
     grip_s: float = 0.6
@@ -75,6 +79,7 @@ class PegsLayout:
     press_dwell_s: float = 0.4
     release_s: float = 0.5
     retreat_s: float = 0.8
+    park_s: float = 1.2
     waypoint_noise: float = 0.001  # a hand never aims at quite the same spot (free moves only)
 
     @classmethod
@@ -83,7 +88,11 @@ class PegsLayout:
         mine = {}
         for k, v in scene_cfg.items():
             if k in known:
-                mine[k] = tuple(tuple(x) if isinstance(x, list | tuple) else x for x in v) if isinstance(v, list | tuple) else v
+                mine[k] = (
+                    tuple(tuple(x) if isinstance(x, list | tuple) else x for x in v)
+                    if isinstance(v, list | tuple)
+                    else v
+                )
         return cls(**mine), {k: v for k, v in scene_cfg.items() if k not in known}
 
 
@@ -96,6 +105,12 @@ def _split_cfg(scene_cfg: dict[str, Any]) -> tuple[BimanualWorld, PegsLayout, Pe
 def _yaw_mat(yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _quat_rotate(q, v) -> np.ndarray:
+    out = np.zeros(3)
+    mujoco.mju_rotVecQuat(out, np.asarray(v, dtype=float), np.asarray(q, dtype=float))
+    return out
 
 
 def _wrap(a: float) -> float:
@@ -243,6 +258,10 @@ def make_plan(
         ins_open = ins_yaw + math.pi / 2 + grasp.flip
         offset = _yaw_mat(ins_yaw) @ grasp.point  # grasp point from the peg's bottom centre
 
+        base_rot = np.array(pair.base_quat)
+        park = np.asarray(pair.base_pos) + _quat_rotate(base_rot, [layout.park_ahead, 0.0, 0.0])
+        park[2] = layout.park_z
+
         def at(bottom_z: float) -> np.ndarray:
             return np.array([hole[0], hole[1], bottom_z]) + offset
 
@@ -250,9 +269,17 @@ def make_plan(
             wp(at(board_top + layout.carry_gap) + noise(), ins_open, GRIP_CLOSE, layout.carry_s),
             wp(at(board_top + layout.above_rim), ins_open, GRIP_CLOSE, layout.descend_s),
             wp(at(board_top + layout.rim_gap), ins_open, GRIP_CLOSE, layout.align_s),
-            wp(at(hole[2] - layout.press_past), ins_open, GRIP_CLOSE, layout.press_s, contact=True, dwell=layout.press_dwell_s),
+            wp(
+                at(hole[2] - layout.press_past),
+                ins_open,
+                GRIP_CLOSE,
+                layout.press_s,
+                contact=True,
+                dwell=layout.press_dwell_s,
+            ),
             wp(at(hole[2] - layout.press_past), ins_open, GRIP_OPEN, layout.release_s, contact=True, dwell=0.2),
             wp(at(board_top + layout.retreat) + noise(), ins_open, GRIP_OPEN, layout.retreat_s),
+            wp(park + noise(), _natural_opening(pair, park[:2]), GRIP_OPEN, layout.park_s),
         ]
         steps[f"pick_{peg.name}"] = (pair.name, pick)
         steps[f"insert_{peg.name}"] = (pair.name, insert)

@@ -28,7 +28,14 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from bihil.sim.peg_shapes import PegShape, chamfered_sector_prisms, offset_polygon, peg_outline, peg_parts, prism_vertices
+from bihil.sim.peg_shapes import (
+    PegShape,
+    chamfered_sector_prisms,
+    offset_polygon,
+    peg_outline,
+    peg_parts,
+    prism_vertices,
+)
 
 
 @dataclass(frozen=True)

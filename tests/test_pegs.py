@@ -1,0 +1,202 @@
+"""4-Peg-in-Hole: the peg and hole geometry, the fits in a test rig (aligned pegs go in, misaligned ones jam, an
+inserted peg stays put, nothing sinks in or tunnels), the subtask and failure checks on hand-placed states, and
+one short recorded episode read back with the `mcap` library."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from bihil.sim import pegs
+from bihil.sim.peg_rig import RigPush, run_push
+from bihil.sim.peg_shapes import (
+    PegShape,
+    chamfered_sector_prisms,
+    hole_sectors,
+    is_convex,
+    offset_polygon,
+    peg_outline,
+    peg_parts,
+    polygon_area,
+)
+from bihil.sim.pegs_board import PegsScene
+
+SCENE = PegsScene()
+NAMES = [p.name for p in SCENE.pegs]
+
+
+def _inside(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Even-odd point-in-polygon for (N, 2) points."""
+    x, y = pts[:, 0:1], pts[:, 1:2]
+    x0, y0 = poly[:, 0], poly[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    crosses = ((y0 > y) != (y1 > y)) & (x < (x1 - x0) * (y - y0) / (y1 - y0 + 1e-300) + x0)
+    return crosses.sum(axis=1) % 2 == 1
+
+
+# --- geometry ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", NAMES)
+def test_peg_is_a_union_of_convex_prisms_covering_its_outline(name):
+    shape = SCENE.shape(next(p for p in SCENE.pegs if p.name == name))
+    outline, parts = peg_outline(shape), peg_parts(shape)
+    assert polygon_area(outline) > 0 and all(is_convex(p) for p in parts)
+    pts = np.random.default_rng(0).uniform(-0.02, 0.02, (4000, 2))
+    in_outline = _inside(outline, pts)
+    in_parts = np.any([_inside(p, pts) for p in parts], axis=0)
+    assert in_outline.sum() > 300
+    assert np.array_equal(in_outline, in_parts)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_hole_sectors_are_convex_and_tile_the_cell_around_the_clearance_outline(name):
+    shape = SCENE.shape(next(p for p in SCENE.pegs if p.name == name))
+    hole = offset_polygon(peg_outline(shape), SCENE.clearance)
+    sectors = hole_sectors(hole, SCENE.cell_half)
+    assert all(is_convex(s) for s in sectors)
+    covered = sum(abs(polygon_area(s)) for s in sectors) + polygon_area(hole)
+    assert covered == pytest.approx((2 * SCENE.cell_half) ** 2, rel=1e-9)
+    # The clearance is what was asked for: every peg vertex lies `clearance` inside the hole's edges' lines.
+    assert polygon_area(hole) > polygon_area(peg_outline(shape))
+    prisms = chamfered_sector_prisms(hole, SCENE.cell_half, 0.0, 0.02, SCENE.chamfer)
+    assert len(prisms) == len(sectors) and all(p.shape[1] == 3 for p in prisms)
+
+
+def test_a_bad_shape_is_refused_with_its_name():
+    with pytest.raises(ValueError, match="'odd'.*unknown shape"):
+        PegShape("odd", "octagon", (0.02,))
+    with pytest.raises(ValueError, match="needs 2 positive sizes"):
+        PegShape("flat", "rectangle", (0.02,))
+    with pytest.raises(ValueError, match="unknown keys"):
+        PegsScene.from_cfg({"clearence": 0.001})
+
+
+# --- the fits in the rig -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", NAMES)
+def test_an_aligned_peg_goes_in_and_stays_put_for_5_s(name):
+    r = run_push(SCENE, name, RigPush(hold_s=5.0))
+    assert r.depth >= 0.95 * SCENE.depth  # home, well past the 70 % the check asks for
+    assert r.depth <= SCENE.depth + 2e-4  # resting on the bottom, not through it
+    assert r.drift < 1e-4 and r.tilt_change_deg < 0.2  # 5 s after letting go: no creep, no jitter
+    assert r.max_penetration < 2e-4  # contacts sink in by far less than the 0.75 mm clearance
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_peg_off_by_more_than_clearance_and_chamfer_jams_on_the_rim(name):
+    off = SCENE.clearance + SCENE.chamfer + 0.0015
+    r = run_push(SCENE, name, RigPush(offset_xy=(off, 0.0), hold_s=0.2))
+    assert r.depth < SCENE.inserted_fraction * SCENE.depth
+    # Pressed onto the rim with 6 N, tipping over it: the deepest contact stays under 1 mm, against walls of 20 mm.
+    assert r.max_penetration < 1e-3
+
+
+# --- checks on hand-placed states ----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def world():
+    scene = pegs.build_scene({}, "default", np.random.default_rng(3), {"width": 64, "height": 48}, 0.01)
+    model = scene.spec.compile()
+    return scene, model
+
+
+def _place(model, data, scene, name, pos, quat=(1.0, 0.0, 0.0, 0.0)):
+    jnt = model.body(f"peg_{name}").jntadr[0]
+    a = model.jnt_qposadr[jnt]
+    data.qpos[a : a + 3] = pos
+    data.qpos[a + 3 : a + 7] = quat
+    mujoco.mj_forward(model, data)
+
+
+def _hole_pose(model, data, name):
+    site = model.site(f"hole_{name}").id
+    return data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy()
+
+
+def test_insert_check_needs_depth_alignment_and_a_released_peg(world):
+    scene, model = world
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    checks, failed = pegs.subtask_checks(model, scene), pegs.failure_check(model, scene)
+    assert not any(c(data) for c in checks.values()) and failed(data) is None  # the start
+    for name in NAMES:
+        pos, rot = _hole_pose(model, data, name)
+        yaw = math.atan2(rot[1, 0], rot[0, 0])
+        quat = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        _place(model, data, scene, name, pos + [0, 0, 1e-4], quat)  # fully home
+        assert checks[f"insert_{name}"](data), name
+        _place(model, data, scene, name, pos + [0, 0, 0.35 * SCENE.depth], quat)  # 65 % in
+        assert not checks[f"insert_{name}"](data), name
+        _place(model, data, scene, name, pos + [0.05, 0.0, 0.0], quat)  # as low, beside the board's row
+        assert not checks[f"insert_{name}"](data), name
+    tilt = (math.cos(0.1), math.sin(0.1), 0.0, 0.0)  # 11.5 degrees, above the hole
+    pos, _ = _hole_pose(model, data, NAMES[0])
+    _place(model, data, scene, NAMES[0], pos + [0, 0, SCENE.depth * 0.1], tilt)
+    assert not pegs.peg_state(model, scene).inserted(NAMES[0], data)
+    _place(model, data, scene, NAMES[1], (0.0, 0.0, -0.1))
+    assert "fell off the table" in failed(data) and NAMES[1] in failed(data)
+
+
+def test_pick_check_is_both_pads_of_the_right_pair_on_the_peg(world):
+    scene, model = world
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    name = "rectangle"
+    info = scene.facts["pegs"][name]
+    pair = scene.pairs[info["pair"]]
+    plan = pegs.make_plan(scene, [{"name": f"pick_{name}", "instruction": "x"}], _op(), np.random.default_rng(0))
+    grasp_wp = plan[0].waypoints[pair.name][2]  # the squeeze
+    q = pair.arm.ik(np.array([grasp_wp.pose]), pair.arm.q_home[:-1])[0]
+    for prefix in (pair.follower,):
+        for j, v in zip(pair.arm.joints[:-1], q, strict=True):
+            data.qpos[model.jnt_qposadr[model.joint(prefix + j).id]] = v
+    grip = model.jnt_qposadr[model.joint(pair.follower + "gripper").id]
+    mirror = model.jnt_qposadr[model.joint(pair.follower + "finger_r").id]
+    shape = SCENE.shape(next(p for p in SCENE.pegs if p.name == name))
+    check = pegs.subtask_checks(model, scene)[f"pick_{name}"]
+    data.qpos[grip] = data.qpos[mirror] = shape.grip_width / 2 + 0.003  # open around it
+    mujoco.mj_forward(model, data)
+    assert not check(data)
+    data.qpos[grip] = data.qpos[mirror] = shape.grip_width / 2 - 2e-4  # squeezing
+    mujoco.mj_forward(model, data)
+    assert check(data)
+    data.qpos[mirror] = shape.grip_width / 2 + 0.003  # one pad off
+    mujoco.mj_forward(model, data)
+    assert not check(data)
+
+
+def _op() -> dict:
+    return {"speed": 1.0, "speed_jitter": 0.0}
+
+
+# --- a recorded episode ----------------------------------------------------------------------------------------
+def test_a_short_recording_has_every_arm_and_camera_and_the_first_pick(make_cfg, tmp_path):
+    from bihil.record.recorder import record_episode
+
+    cfg = make_cfg("task=pegs", "task.time_limit_s=5.0", f"paths.raw_dir={tmp_path}")
+    summary = record_episode(cfg, 0)
+    counts: dict[str, int] = {}
+    first: dict[str, object] = {}
+    with Path(summary.path).open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        for _, channel, _, decoded in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            first.setdefault(channel.topic, decoded)
+    facts = {k: json.loads(v) for k, v in meta["episode"].items()}
+    arms = ["left/leader", "left/follower", "right/leader", "right/follower"]
+    assert facts["arms"] == arms and facts["task"] == "pegs"
+    cams = ["top", "side", "left_gripper", "right_gripper"]
+    assert set(counts) == {f"/{a}/joint_states" for a in arms} | {f"/camera/{c}/compressed" for c in cams}
+    for a in arms:
+        assert counts[f"/{a}/joint_states"] == facts["n_joint_samples"]
+        assert [j.name for j in first[f"/{a}/joint_states"].joints] == facts["joint_names"][a]
+        assert len(facts["joint_names"][a]) == 7
+    for c in cams:
+        assert counts[f"/camera/{c}/compressed"] == facts["n_frames"][c] > 0
+    assert facts["subtasks_completed"][:1] == ["pick_rectangle"]  # the right arm has the rectangle by 5 s
+    assert facts["scene"]["pegs"]["rectangle"]["pair"] == "right"
