@@ -100,7 +100,8 @@ def summarise(path: Path) -> None:
         f = np.array([r["peak_force_n"].get(n, 0.0) for r in rows])
         inserted = sum(f"insert_{n}" in r["completed"] for r in rows)
         print(
-            f"  {n:12s} inserted {inserted}/{len(rows)}; peak peg-board force median {np.median(f):.1f} N, max {f.max():.1f} N"
+            f"  {n:12s} inserted {inserted}/{len(rows)}; peak peg-board force median {np.median(f):.1f} N, "
+            f"max {f.max():.1f} N"
         )
     fails = [r["failure"] for r in rows if r["failure"]]
     if fails:

@@ -240,7 +240,7 @@ def make_plan(
         g_world = np.array([xy[0], xy[1], 0.0]) + _yaw_mat(yaw) @ grasp.point
         noise = lambda: np.append(jitter(rng, layout.waypoint_noise, 2), 0.0)  # noqa: E731
 
-        def wp(pos, oyaw, grip, base_s, **kw) -> Waypoint:
+        def wp(pos, oyaw, grip, base_s, pair=pair, **kw) -> Waypoint:
             return Waypoint(tuple(float(v) for v in _base_pose(pair, pos, oyaw)), grip, dur(base_s), **kw)
 
         lift_z = board_top + layout.carry_gap + grasp.point[2]
@@ -262,7 +262,7 @@ def make_plan(
         park = np.asarray(pair.base_pos) + _quat_rotate(base_rot, [layout.park_ahead, 0.0, 0.0])
         park[2] = layout.park_z
 
-        def at(bottom_z: float) -> np.ndarray:
+        def at(bottom_z: float, hole=hole, offset=offset) -> np.ndarray:
             return np.array([hole[0], hole[1], bottom_z]) + offset
 
         insert = [
