@@ -200,3 +200,31 @@ def test_a_short_recording_has_every_arm_and_camera_and_the_first_pick(make_cfg,
         assert counts[f"/camera/{c}/compressed"] == facts["n_frames"][c] > 0
     assert facts["subtasks_completed"][:1] == ["pick_rectangle"]  # the right arm has the rectangle by 5 s
     assert facts["scene"]["pegs"]["rectangle"]["pair"] == "right"
+
+
+# --- the bilateral figures of an insertion -------------------------------------------------------------------
+def test_the_right_pair_reflects_the_insertion_forces(make_cfg):
+    """11 s: the right arm picks the rectangle and inserts it (the left one holds still). Measured on this seed
+    (2026-12-16): tracking 0.4 mrad RMS in free motion; 1.4 s of contact with |tau_l| 0.133 and |tau_f| 0.138 N m
+    on average and |tau_l + tau_f| 0.016 N m (12 %); the RFOB 14 % relative RMS off the true contact torque on the
+    pitch joints, correlation >= 0.86."""
+    from bihil.sim.bilateral_figures import pair_figures
+    from bihil.sim.episode import episode_seed, run_episode
+
+    r = run_episode(
+        make_cfg("task=pegs", "task.time_limit_s=11"),
+        "t",
+        "default",
+        episode_seed(0, 0),
+        render=False,
+        diagnostics=True,
+    )
+    assert r.completed == ["pick_rectangle", "insert_rectangle"] and r.failure is None
+    f = pair_figures(r, "right", [1, 2, 4])  # shoulder, elbow and wrist pitch: what pressing down loads
+    assert f.free_fraction > 0.2 and f.tracking_rms_rad < 2e-3
+    assert f.contact_s > 0.5
+    each = min(f.mean_abs_tau_leader, f.mean_abs_tau_follower)
+    assert each > 0.05 and f.mean_abs_tau_sum < 0.3 * each
+    assert f.rfob_rel_rms < 0.25 and f.rfob_corr_min > 0.8
+    still = pair_figures(r, "left", [1, 2, 4])
+    assert still.contact_s == 0.0 and still.tracking_rms_rad < 1e-4
