@@ -233,31 +233,21 @@ class PegState:
         hole_z = data.site_xmat[self.site[name]].reshape(3, 3)[:, 2]
         return float(peg_z @ hole_z)
 
-    def touching(self, data: mujoco.MjData) -> dict[int, set[int]]:
-        """Peg index -> the geoms in contact with it."""
-        out: dict[int, set[int]] = {}
+    def _touching(self, name: str, data: mujoco.MjData) -> np.ndarray:
+        """The geoms in contact with a peg (vectorised over the contact list: the checks run at the camera rate)."""
         if data.ncon == 0:
-            return out
+            return np.zeros(0, dtype=int)
         g = data.contact.geom[: data.ncon]
-        for a, b in g:
-            pa, pb = self.geom_peg[a], self.geom_peg[b]
-            if pa >= 0:
-                out.setdefault(int(pa), set()).add(int(b))
-            if pb >= 0:
-                out.setdefault(int(pb), set()).add(int(a))
-        return out
+        i = self.names.index(name)
+        return np.concatenate([g[self.geom_peg[g[:, 0]] == i, 1], g[self.geom_peg[g[:, 1]] == i, 0]])
 
     def held_by(self, name: str, data: mujoco.MjData) -> str | None:
         """The pair whose two finger pads both touch the peg, if any."""
-        touch = self.touching(data).get(self.names.index(name), set())
+        touch = self._touching(name, data)
         for pair, (a, b) in self.pad_ids.items():
-            if a in touch and b in touch:
+            if np.any(touch == a) and np.any(touch == b):
                 return pair
         return None
-
-    def touched_by_pad(self, name: str, data: mujoco.MjData) -> bool:
-        touch = self.touching(data).get(self.names.index(name), set())
-        return any(a in touch or b in touch for a, b in self.pad_ids.values())
 
     def inserted(self, name: str, data: mujoco.MjData) -> bool:
         """At least `inserted_fraction` of the hole's depth filled, axis aligned and centred, released."""
