@@ -87,13 +87,16 @@ def test_an_aligned_peg_goes_in_and_stays_put_for_5_s(name):
     assert r.max_penetration < 2e-4  # contacts sink in by far less than the 0.75 mm clearance
 
 
+@pytest.mark.parametrize("offset", [0.0015, SCENE.clearance + SCENE.chamfer + 0.0015], ids=["1.5mm", "beyond_chamfer"])
 @pytest.mark.parametrize("name", NAMES)
-def test_a_peg_off_by_more_than_clearance_and_chamfer_jams_on_the_rim(name):
-    off = SCENE.clearance + SCENE.chamfer + 0.0015
-    r = run_push(SCENE, name, RigPush(offset_xy=(off, 0.0), hold_s=0.2))
+def test_a_peg_pushed_down_off_centre_jams_on_the_rim(name, offset):
+    """The rig holds the peg laterally stiff (300 N/m at its centre of mass) and presses with 6 N: off by 1.5 mm the
+    peg wedges tilted in the chamfer or tips over the rim (bench/pegs_fit.py: 3.8-6.7 mm deep, or above the rim)."""
+    r = run_push(SCENE, name, RigPush(offset_xy=(offset, 0.0), hold_s=0.2))
     assert r.depth < SCENE.inserted_fraction * SCENE.depth
-    # Pressed onto the rim with 6 N, tipping over it: the deepest contact stays under 1 mm, against walls of 20 mm.
-    assert r.max_penetration < 1e-3
+    # No tunnelling: the deepest contact, when a tipping peg rocks on the rim, stays near 1 mm (1.1 mm measured,
+    # round peg off 1.5 mm), against walls at least 7 mm thick.
+    assert r.max_penetration < 1.5e-3
 
 
 # --- checks on hand-placed states ----------------------------------------------------------------------------
