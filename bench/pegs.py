@@ -1,12 +1,12 @@
 """4-Peg-in-Hole: how often the scripted demonstrations complete, and what the force channel does for insertion.
 
-    .venv/bin/python bench/pegs.py OUT.jsonl FIRST COUNT [hydra overrides...]
+    .venv/bin/python bench/pegs.py OUT.jsonl FIRST COUNT [--unilateral] [hydra overrides...]
 
 Runs episodes FIRST .. FIRST+COUNT-1 of `task=pegs` (the recorder's seeds, `profile=test` unless overridden),
 without cameras (the checks do not look at images), and appends one JSON line per episode to OUT.jsonl: the
 subtasks completed, the failure, the episode length, and per peg the peak total normal force between the peg
-and the board (sampled at the checks' rate, `sim.camera.rate_hz`). `sim.controller.kf=0` switches the force
-channel of the bilateral law off (position-only coupling, bihil/sim/controller.py), the comparison the paper
+and the board (sampled at the checks' rate, `sim.camera.rate_hz`). `--unilateral` teleoperates without the
+force channel: a free leader and a position-servo follower (bihil/sim/unilateral.py), the comparison the paper
 draws. `summarise OUT.jsonl` prints the table.
 """
 
@@ -27,8 +27,14 @@ def run(out: Path, first: int, count: int, overrides: list[str]) -> None:
 
     from bihil.config import compose_config, to_dict
     from bihil.record.recorder import episode_plan
-    from bihil.sim import pegs
+    from bihil.sim import episode, pegs
     from bihil.sim.episode import run_episode
+    from bihil.sim.unilateral import UnilateralController
+
+    unilateral = "--unilateral" in overrides
+    overrides = [o for o in overrides if o != "--unilateral"]
+    if unilateral:
+        episode.BilateralController = UnilateralController  # the loop builds one controller per pair by this name
 
     cfg = to_dict(compose_config(["task=pegs", "profile=test", *overrides]))
     peaks: dict[str, float] = {}
@@ -66,6 +72,7 @@ def run(out: Path, first: int, count: int, overrides: list[str]) -> None:
             "index": index,
             "seed": seed,
             "overrides": overrides,
+            "control": "unilateral" if unilateral else "bilateral",
             "completed": r.completed,
             "n_subtasks": len(cfg["task"]["subtasks"]),
             "failure": r.failure,
