@@ -231,3 +231,22 @@ def test_the_right_pair_reflects_the_insertion_forces(make_cfg):
     assert f.rfob_rel_rms < 0.25 and f.rfob_corr_min > 0.8
     still = pair_figures(r, "left", [1, 2, 4])
     assert still.contact_s == 0.0 and still.tracking_rms_rad < 1e-4
+
+
+# --- unilateral control: the comparison without the force channel ------------------------------------------
+def test_unilateral_control_leaves_the_leader_free_and_servoes_the_follower():
+    from bihil.sim.controller import Gains
+    from bihil.sim.unilateral import UnilateralController
+
+    gains = Gains(kp=900.0, kd=60.0, kf=1.0, g_dob=200.0, g_vel=400.0)
+    j = np.array([0.02])
+    c = UnilateralController(np.zeros(1), np.zeros(1), j, gains, 1e-3, np.array([5.0]))
+    theta = np.array([0.1, 0.0])  # the leader moved by the hand, the follower not yet
+    model = np.array([0.3, -0.2])  # gravity + friction of each arm
+    tau = c.step(theta, model)
+    assert tau[0] == pytest.approx(0.3)  # the leader only cancels its own gravity and friction: it feels nothing
+    assert tau[1] > 0.5 * j[0] * gains.kp * 0.1 - 0.2 - 1e-9  # the follower is pulled towards the leader
+    # A blocked follower (it cannot move) gets the same leader torque: no force reflection.
+    for _ in range(200):
+        tau = c.step(theta, model)
+    assert tau[0] == pytest.approx(0.3) and tau[1] == pytest.approx(5.0)  # pushing at its limit
