@@ -206,6 +206,7 @@ def test_a_short_recording_has_every_arm_and_camera_and_the_first_pick(make_cfg,
 
 
 # --- the bilateral figures of an insertion -------------------------------------------------------------------
+@pytest.mark.slow  # 11 s simulated with the contact-torque diagnostics at every step: ~26 s of CPU
 def test_the_right_pair_reflects_the_insertion_forces(make_cfg):
     """11 s: the right arm picks the rectangle and inserts it (the left one holds still). Measured on this seed
     (2026-12-16): tracking 0.4 mrad RMS in free motion; 1.4 s of contact with |tau_l| 0.133 and |tau_f| 0.138 N m
