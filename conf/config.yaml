@@ -5,6 +5,7 @@ defaults:
   - task: balls
   - encoder: offline  # frozen encoders (conf/encoder/): offline | clip
   - profile: quick
+  - source: sim  # where convert reads recordings from (conf/source/): sim | ros2 | ros2_bimanual
   - _self_
   # Hydra's application (only `-m` / `--cfg` ... use it, bihil/cli.py): leave logging to Prefect, keep
   # its run and sweep folders under runs/.

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from bihil.config.source import SourceConfig
 
 
 @dataclass
@@ -20,3 +22,5 @@ class ConvertConfig:
     force: bool = False  # reconvert every episode, even those whose source and schema version are unchanged
     # Drop episodes whose MCAP file is gone from the table (and delete their joint/frame files).
     prune_missing: bool = True
+    # Where the recordings come from: our own (`sim`) or a ROS 2 bag's topic map (`ros2`); the group conf/source/.
+    source: SourceConfig = field(default_factory=SourceConfig)

@@ -43,7 +43,8 @@ from bihil.data.layout import (
     episode_id_from_mcap,
     joint_column,
 )
-from bihil.record.reader import RecordingError, read_episode_mcap
+from bihil.data.sources import read_source_episode
+from bihil.record.reader import RecordingError
 from bihil.record.writer import EpisodeRecording
 
 log = logging.getLogger(__name__)
@@ -288,7 +289,7 @@ def _convert(path: Path, layout: DatasetLayout, cfg: ConvertConfig) -> tuple[dic
     except OSError as e:
         raise RecordingError(path, f"cannot read: {e}") from e
     sha = sha256_of(data)  # of the very bytes converted, so the row cannot describe another version
-    rec = read_episode_mcap(path, data=data)
+    rec = read_source_episode(path, data, cfg.source, layout.task)  # conf/source/: sim or ros2
     del data
     check_episode(path, rec, layout.task, cfg)
     joints, frames = joint_table(rec), frame_table(rec)
