@@ -1,6 +1,7 @@
 """The convert stage as a Prefect flow: MCAP recordings of a task -> its Parquet dataset.
 
     .venv/bin/python flows/convert.py task=balls [hydra overrides...]
+    .venv/bin/python flows/convert.py report source=ros2 [overrides...]   each bag's topics; nothing written
 
 Tasks are thin: the work is in `bihil.data.convert`. Episodes are mapped over the task runner the config
 names (`runner.kind`); a bad recording is reported by name and the others still convert."""
@@ -95,4 +96,15 @@ if __name__ == "__main__":
             print(f"FAILED {name}: {error}", file=sys.stderr)
         return 1 if report["failed"] else 0
 
-    stage_main(run, print_report)
+    args = sys.argv[1:]
+    if args and args[0] == "report":
+        from bihil.data.ros2 import format_report
+        from bihil.data.sources import report_sources
+
+        def print_bags(reports: list[Any]) -> int:
+            print(format_report(reports))
+            return 1 if any(r.error for r in reports) else 0
+
+        stage_main(report_sources, print_bags, args[1:])
+    else:
+        stage_main(run, print_report, args)

@@ -408,6 +408,7 @@ class BagReport:
     file: str
     topics: list[TopicReport] = field(default_factory=list)
     error: str | None = None  # what conversion would refuse the bag for (None: it converts)
+    checked: bool = True  # false: only listed (a source other than ros2 is checked by the conversion)
 
 
 def _header_stamps(t: _Topic) -> np.ndarray | None:
@@ -445,7 +446,7 @@ def report_bag(path: str | Path, cfg: Ros2Config, task: str, check: bool = True)
         st = stream_stats(stamps, gap * NS_PER_S / rate if rate else np.inf)
         rows.append((name, t, role, st, which))
     t0 = min((st.first_ns for *_, st, _ in rows if st.n), default=0)
-    report = BagReport(path.name)
+    report = BagReport(path.name, checked=check)
     for name, t, role, st, which in rows:
         report.topics.append(
             TopicReport(
@@ -464,7 +465,8 @@ def report_bag(path: str | Path, cfg: Ros2Config, task: str, check: bool = True)
 def format_report(reports: list[BagReport]) -> str:
     lines = []
     for r in reports:
-        lines.append(f"{r.file}: {'converts' if r.error is None else 'REFUSED: ' + r.error}")
+        verdict = "REFUSED: " + r.error if r.error else "converts" if r.checked else "listed only"
+        lines.append(f"{r.file}: {verdict}")
         if r.topics:
             lines.append(
                 f"  {'topic':<40} {'type':<32} {'role':<18} {'msgs':>7} {'stamp':>6} {'rate Hz':>9} "
