@@ -274,3 +274,39 @@ def foxglove_twin(
         camera_t_ns={c: ct.copy() for c in src.cameras},
         camera_jpeg={c: list(jpegs[c][:n_f]) for c in src.cameras},
     )
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Write stand-in bags for the README's worked example: `python -m bihil.data.ros2_synthetic OUT.mcap ...`."""
+    import argparse
+
+    from bihil.config import compose_config, to_dict
+    from bihil.config.source import source_config
+
+    ap = argparse.ArgumentParser(
+        description="Write a synthetic ROS 2 bag of a leader-follower rig (mcap ROS 2 writer)."
+    )
+    ap.add_argument("out", nargs="+", type=Path, help="bag file(s) to write, e.g. data/raw/balls/balls_002.mcap")
+    ap.add_argument("--source", default="ros2", help="the conf/source/ topic map to write (ros2 | ros2_bimanual)")
+    ap.add_argument("--duration", type=float, default=3.0, help="seconds")
+    ap.add_argument("--width", type=int, default=64)
+    ap.add_argument("--height", type=int, default=48)
+    ap.add_argument("--configurations", default="left,right", help="given to the bags in turn")
+    args = ap.parse_args(argv)
+    src = source_config(to_dict(compose_config([f"source={args.source}"]))["convert"]["source"]).ros2
+    confs = args.configurations.split(",")
+    n_frames = round(args.duration * src.camera_rate_hz)
+    for i, out in enumerate(args.out):
+        motion = smooth_motion(
+            [dataset_arm(a) for a in src.arms], len(next(iter(src.arms.values())).joint_names), seed=i
+        )
+        jpegs = {
+            c: distinct_jpegs(n_frames, args.width, args.height, seed=10 * i + k) for k, c in enumerate(src.cameras)
+        }
+        plan = bag_plan(motion, src, duration_s=args.duration, jpegs=jpegs, seed=i, configuration=confs[i % len(confs)])
+        out.parent.mkdir(parents=True, exist_ok=True)
+        print(f"{out}: {write_bag(out, plan) / 1e6:.1f} MB")
+
+
+if __name__ == "__main__":
+    main()

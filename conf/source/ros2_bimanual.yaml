@@ -39,3 +39,7 @@ convert:
 data:
   annotate:
     sources: ["annotations/*.json", "*.annotations.csv"]
+# Record, aggregate and evaluate run the simulator: they would write simulated episodes beside the bags and
+# roll the policy out in the simulated scene, not on the rig.
+pipeline:
+  stages: {record: false, aggregate: false, evaluate: false}
