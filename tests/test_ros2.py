@@ -375,3 +375,48 @@ def test_report_lists_each_topic_and_what_would_refuse_a_bag(uni):
     text = format_report(reports)
     assert "balls_000.mcap: converts" in text and "balls_001.mcap: REFUSED" in text and LEADER in text
     assert not DatasetLayout.from_config(uni).processed_dir.exists()  # a report writes nothing
+
+
+# --- the bulk JointState decode ------------------------------------------------------------------------------
+
+
+def test_bulk_joint_state_decode_matches_the_ros2_decoder(uni):
+    from mcap_ros2.decoder import DecoderFactory
+
+    from bihil.data.cdr import decode_joint_states_bulk
+    from bihil.data.ros2 import _topics
+
+    path, plan = _bag(uni, duration_s=0.3)
+    topics, _ = _topics(path, path.read_bytes())
+    t = topics[LEADER]
+    bulk = decode_joint_states_bulk(t.messages)
+    assert bulk is not None and bulk.values["position"].shape == (len(t.messages), N_JOINTS)
+    decode = DecoderFactory().decoder_for("cdr", t.schema)
+    for i, m in enumerate(t.messages):
+        msg = decode(m)
+        assert bulk.stamps_ns[i] == msg.header.stamp.sec * NS_PER_S + msg.header.stamp.nanosec
+        for q in QUANTITIES:
+            assert bulk.values[q][i].tolist() == list(getattr(msg, q))
+    # one message of another size (not the common layout): no bulk decode, the caller decodes one by one
+    assert decode_joint_states_bulk(t.messages[:5] + [t.messages[5][:-8]]) is None
+
+
+def test_bulk_and_message_by_message_decodes_give_the_same_episode(uni, monkeypatch):
+    import bihil.data.ros2 as ros2_mod
+
+    def frame_id_in_one(plan: BagPlan) -> None:  # breaks the common layout of the follower's topic only
+        plan.topics[FOLLOWER].messages[50][1]["header"]["frame_id"] = "base_link"
+
+    path, _ = _bag(uni, duration_s=0.3, mutate=frame_id_in_one)
+    data, src = path.read_bytes(), uni["convert"]["source"]
+    calls = []
+    real = ros2_mod.decode_joint_states_bulk
+    monkeypatch.setattr(ros2_mod, "decode_joint_states_bulk", lambda m: calls.append(r := real(m)) or r)
+    fast = read_source_episode(path, data, src, "balls")
+    assert [c is not None for c in calls] == [True, False]  # leader in bulk, follower message by message
+    monkeypatch.setattr(ros2_mod, "decode_joint_states_bulk", lambda m: None)
+    slow = read_source_episode(path, data, src, "balls")
+    assert np.array_equal(fast.joint_t_ns, slow.joint_t_ns)
+    for arm in fast.joints:
+        for q in QUANTITIES:
+            assert np.array_equal(fast.joints[arm][q], slow.joints[arm][q]), (arm, q)

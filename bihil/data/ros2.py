@@ -4,7 +4,8 @@ so convert writes the very tables it writes for them (docs/contracts.md).
 The topic map is `convert.source.ros2` (`bihil/config/source.py`, `conf/source/ros2*.yaml`): which
 `sensor_msgs/msg/JointState` topic is which arm, which `sensor_msgs/msg/CompressedImage` (JPEG) topic is which
 camera, the joint order, the effort unit. Records are walked and CRC-checked by `bihil.record.reader`'s walker;
-every message is decoded by the `mcap` library's ROS 2 decoder (`mcap_ros2`, no ROS install). Each topic's
+messages are decoded by the `mcap` library's ROS 2 decoder (`mcap_ros2`, no ROS install), the JointStates of
+a topic in one layout in bulk (`bihil/data/cdr.py`, checked against that decoder). Each topic's
 stamps must increase, run at its grid's rate and have no gap past the tolerance; then joint states are
 interpolated onto the joint grid and frames taken onto the camera grid (rules: `bihil/data/resample.py`).
 Every problem raises a named `Ros2BagError` (a `RecordingError`: convert reports it and writes nothing).
@@ -25,6 +26,7 @@ from mcap.records import Channel, Schema
 from mcap_ros2.decoder import DecoderFactory
 
 from bihil.config.source import Ros2ArmConfig, Ros2Config
+from bihil.data.cdr import QUANTITIES, JointStates, decode_joint_states_bulk
 from bihil.data.resample import NS_PER_S, StreamStats, grid, interpolate, nearest, stream_stats
 from bihil.record.reader import RecordingError, _walk_file
 from bihil.record.writer import METADATA_NAME, EpisodeRecording
@@ -131,17 +133,18 @@ def _decoder(path: Path, t: _Topic) -> Any:
         ) from e
 
 
+def _decode_one(path: Path, t: _Topic, decode: Any, i: int) -> Any:
+    try:
+        return decode(t.messages[i])
+    except Exception as e:  # a short or corrupt CDR buffer: struct.error, IndexError, UnicodeDecodeError...
+        raise Ros2BagError(
+            path, f"topic {t.channel.topic}: message {i} does not decode as {t.schema.name}: {e!r}"
+        ) from e
+
+
 def _decode_all(path: Path, t: _Topic) -> list[Any]:
     decode = _decoder(path, t)
-    out = []
-    for i, m in enumerate(t.messages):
-        try:
-            out.append(decode(m))
-        except Exception as e:  # a short or corrupt CDR buffer: struct.error, IndexError, UnicodeDecodeError...
-            raise Ros2BagError(
-                path, f"topic {t.channel.topic}: message {i} does not decode as {t.schema.name}: {e!r}"
-            ) from e
-    return out
+    return [_decode_one(path, t, decode, i) for i in range(len(t.messages))]
 
 
 def _stamp_ns(msg: Any) -> int:
@@ -192,37 +195,67 @@ class _Arm:
     effort: np.ndarray  # N m (N), after the unit conversion
 
 
+def _perm(path: Path, arm: str, topic: str, i: int, names: tuple[str, ...], want: list[str]) -> list[int]:
+    """Indices that put a message's joints into the configured order; JointNamesError if they are others."""
+    if sorted(names) != sorted(want):
+        missing = [j for j in want if j not in names]
+        extra = [j for j in names if j not in want]
+        repeated = sorted({j for j in names if names.count(j) > 1})
+        raise JointNamesError(
+            path,
+            f"arm {arm}: topic {topic} message {i} names joints {list(names)}; configured "
+            f"{want} (missing {missing}, extra {extra}, repeated {repeated})",
+        )
+    return [names.index(j) for j in want]
+
+
+def _bulk(path: Path, t: _Topic, decode: Any) -> JointStates | None:
+    """The bulk decode (`bihil/data/cdr.py`), if it applies and agrees with the ROS 2 decoder on the first,
+    middle and last messages; None otherwise (the caller decodes message by message)."""
+    bulk = decode_joint_states_bulk(t.messages)
+    if bulk is None:
+        return None
+    n = len(t.messages)
+    for i in sorted({0, n // 2, n - 1}):
+        m = _decode_one(path, t, decode, i)
+        if _stamp_ns(m) != int(bulk.stamps_ns[i]) or any(
+            list(getattr(m, q)) != bulk.values[q][i].tolist() for q in QUANTITIES
+        ):
+            return None
+    return bulk
+
+
 def _arm_states(path: Path, t: _Topic, arm: str, acfg: Ros2ArmConfig, stamp: str) -> _Arm:
     topic = t.channel.topic
-    msgs = _decode_all(path, t)
     want = list(acfg.joint_names)
-    n, nj = len(msgs), len(want)
-    pos, vel, eff = np.empty((n, nj)), np.empty((n, nj)), np.empty((n, nj))
-    stamps = np.empty(n, dtype=np.int64)
-    last_names: tuple[str, ...] | None = None
-    perm: list[int] = []
-    for i, m in enumerate(msgs):
-        names = tuple(m.name)
-        if names != last_names:
-            if sorted(names) != sorted(want):
-                missing = [j for j in want if j not in names]
-                extra = [j for j in names if j not in want]
-                repeated = sorted({j for j in names if names.count(j) > 1})
-                raise JointNamesError(
-                    path,
-                    f"arm {arm}: topic {topic} message {i} names joints {list(names)}; configured "
-                    f"{want} (missing {missing}, extra {extra}, repeated {repeated})",
-                )
-            perm, last_names = [names.index(j) for j in want], names
-        for q, arr in (("position", m.position), ("velocity", m.velocity), ("effort", m.effort)):
-            if len(arr) != len(names):
-                raise Ros2BagError(
-                    path, f"arm {arm}: topic {topic} message {i} has {len(arr)} {q} values for {len(names)} joints"
-                )
-        pos[i] = [m.position[k] for k in perm]
-        vel[i] = [m.velocity[k] for k in perm]
-        eff[i] = [m.effort[k] for k in perm]
-        stamps[i] = _stamp_ns(m) if stamp == "header" else 0
+    decode = _decoder(path, t)
+    bulk = _bulk(path, t, decode)
+    if bulk is not None:  # one layout: the names are the first message's in every message
+        perm = _perm(path, arm, topic, 0, tuple(_decode_one(path, t, decode, 0).name), want)
+        pos, vel, eff = (bulk.values[q][:, perm] for q in QUANTITIES)
+        stamps = bulk.stamps_ns
+    else:
+        msgs = [_decode_one(path, t, decode, i) for i in range(len(t.messages))]
+        n, nj = len(msgs), len(want)
+        pos, vel, eff = np.empty((n, nj)), np.empty((n, nj)), np.empty((n, nj))
+        stamps = np.empty(n, dtype=np.int64)
+        last_names: tuple[str, ...] | None = None
+        perm: list[int] = []
+        for i, m in enumerate(msgs):
+            names = tuple(m.name)
+            if names != last_names:
+                perm, last_names = _perm(path, arm, topic, i, names, want), names
+            for q in QUANTITIES:
+                if len(getattr(m, q)) != len(names):
+                    raise Ros2BagError(
+                        path,
+                        f"arm {arm}: topic {topic} message {i} has {len(getattr(m, q))} {q} values for "
+                        f"{len(names)} joints",
+                    )
+            pos[i] = [m.position[k] for k in perm]
+            vel[i] = [m.velocity[k] for k in perm]
+            eff[i] = [m.effort[k] for k in perm]
+            stamps[i] = _stamp_ns(m)
     if stamp == "log":
         stamps = t.log_ns.copy()
     if acfg.effort_unit == "current":
