@@ -54,7 +54,8 @@ class Ros2Config:
     joint_max_gap_periods: float = 5.0
     camera_max_gap_periods: float = 2.5
     # Decode every N-th selected camera frame with OpenCV (1: all) to prove it is an image; every frame is
-    # checked for the JPEG start/end markers. Decoding costs ~0.1 ms a 128x96 frame.
+    # checked for the JPEG start/end markers. Decoding costs ~0.5 ms a 128x96 frame (400 in 0.23 s, profiled on
+    # the loaded 2-core development machine, 2026-12-16).
     decode_every: int = 1
     # Facts a bag does not hold, for a bag without an `episode` metadata record (the name and JSON values
     # our recordings use; keys: configuration, success, seed, subtasks_completed).

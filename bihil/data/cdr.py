@@ -1,11 +1,12 @@
 """All `sensor_msgs/msg/JointState` messages of one topic decoded at once, when they share one CDR layout.
 
-The ROS 2 decoder (`mcap_ros2`) costs ~0.2 ms a JointState in Python (bench/convert.py), i.e. ~12 s per arm
-for a minute at 1 kHz. A rig's joint-state publisher sends the same frame_id and joint names in every
-message, so every message has the same size and the same bytes except the stamp and the doubles: this module
-finds that layout in the first message and reads the stamps and doubles of all of them with numpy. It
-returns None whenever the messages are not all in that one layout (the caller then decodes each with the
-ROS 2 decoder); the caller also compares a few messages against the ROS 2 decoder before trusting it.
+The ROS 2 decoder (`mcap_ros2`) costs ~0.16 ms a JointState in Python (20,000 in 3.2 s on the loaded 2-core
+development machine, 2026-12-16), i.e. ~10 s per arm for a minute at 1 kHz. A rig's joint-state publisher
+sends the same frame_id and joint names in every message, so every message has the same size and the same
+bytes except the stamp and the doubles: this module finds that layout in the first message and reads the
+stamps and doubles of all of them with numpy. It returns None whenever the messages are not all in that one
+layout (the caller then decodes each with the ROS 2 decoder); the caller also compares a few messages
+against the ROS 2 decoder before trusting it.
 
 CDR (XCDR1, little-endian, the encapsulation ROS 2 writes): a 4-byte encapsulation header, then fields
 aligned to their size counted from the end of that header; strings and sequences are a uint32 count first.
