@@ -420,3 +420,16 @@ def test_bulk_and_message_by_message_decodes_give_the_same_episode(uni, monkeypa
     for arm in fast.joints:
         for q in QUANTITIES:
             assert np.array_equal(fast.joints[arm][q], slow.joints[arm][q]), (arm, q)
+
+
+def test_the_source_group_composes(make_cfg):
+    sim = make_cfg("task=balls")
+    assert sim["convert"]["source"]["kind"] == "sim" and sim["pipeline"]["stages"]["record"]
+    ros = _make(make_cfg, "ros2", "sim.camera.rate_hz=50")
+    src = _src(ros)
+    assert src.camera_rate_hz == 50.0 and list(src.arms) == ["leader", "follower"]  # the task's camera grid
+    stages = ros["pipeline"]["stages"]
+    assert not stages["record"] and not stages["aggregate"] and not stages["evaluate"] and stages["convert"]
+    assert "annotations/*.json" in ros["data"]["annotate"]["sources"]
+    with pytest.raises(Exception, match="topics"):
+        make_cfg("source=ros2", "convert.source.ros2.topics=x")
