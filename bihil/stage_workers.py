@@ -10,7 +10,6 @@ exactly as the stage would in the pipeline's own process."""
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from collections.abc import Mapping
@@ -21,9 +20,14 @@ from bihil.pipeline import TRAINING_STAGE_NAMES
 
 
 def threads_per_worker(cfg: Mapping[str, Any], workers: int) -> int:
-    """`train.num_threads` if set, else the cores shared out between the workers (at least one each)."""
+    """`train.num_threads` when > 0: the count a training run alone (`flows/train.py`, the aggregate stage's
+    rounds) uses too, so a worker trains the same weights as the stage on its own. 0: the cores shared out
+    between the workers (at least one each), which depends on the machine and is not what the stage alone
+    uses (every core): other weights (bihil.train.loop.resolve_num_threads)."""
+    from bihil.train.loop import available_cores, resolve_num_threads
+
     n = int(cfg["train"]["num_threads"])
-    return n if n > 0 else max(1, (os.cpu_count() or 1) // max(1, workers))
+    return resolve_num_threads(n) if n > 0 else max(1, available_cores() // max(1, workers))
 
 
 def run_training_stage(

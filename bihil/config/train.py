@@ -16,9 +16,13 @@ from omegaconf import II
 class TrainConfig:
     device: str = "auto"  # auto (cuda if available, else cpu) | cpu | cuda | cuda:N
     num_workers: int = 0  # DataLoader worker processes; 0 decodes in the training process
-    # torch intra-op threads (0: torch's default, one per core). On a machine shared with other work, 1
-    # avoids OpenMP threads spinning against each other (measured here: 10-50x slower steps at 2 of 2).
-    num_threads: int = 0
+    # torch intra-op threads. The weights depend on it, so it is a fixed count: a training in the pipeline's
+    # workers, one run alone (flows/train.py) and the aggregate stage's rounds all use it and train the same
+    # weights on any machine with the same CPU kernels (tests/test_determinism.py). 0: every core (alone) or
+    # the cores shared out (pipeline workers): faster on an idle machine, but other weights on another
+    # machine and alone than in the pipeline. 1 also avoids OpenMP threads spinning against each other on a
+    # shared machine (measured here: 10-50x slower steps at 2 of 2).
+    num_threads: int = 1
     seed: int = II("seed")  # seeds torch, numpy, python and the sampling order
     resume: bool = True  # continue from <run_dir>/checkpoints/last.pt when it exists
     keep_checkpoints: int = 2  # step checkpoints kept besides last.pt and best.pt (0: only those)

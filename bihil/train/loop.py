@@ -101,6 +101,24 @@ def lr_factor(step: int, sched: ScheduleConfig) -> float:
     return sched.min_lr_ratio + (1.0 - sched.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask; all of the machine's without one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity masks on this platform
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_num_threads(num_threads: int) -> int:
+    """The torch intra-op threads a training runs with: `train.num_threads`, or (0) every core this process
+    may use. The thread count splits the reductions of the matmuls and convolutions, so it changes the
+    trained weights: a tiny low-level training (test profile, 24 steps) gave other weights with 2 threads
+    than with 1, and the same weights each time at the same count (tests/test_determinism.py)."""
+    if num_threads < 0:
+        raise ValueError(f"train.num_threads={num_threads}: must be >= 0 (0: every core of this machine)")
+    return num_threads if num_threads > 0 else available_cores()
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -277,8 +295,10 @@ def fit(
     if sched.warmup_steps < 0 or not 0.0 <= sched.min_lr_ratio <= 1.0:
         raise ValueError(f"schedule: warmup_steps must be >= 0 and min_lr_ratio in [0, 1], got {sched}")
 
-    if tcfg.num_threads > 0:
-        torch.set_num_threads(tcfg.num_threads)
+    # Always set (and restored after): a count left in the process by earlier work (the evaluation's
+    # eval.torch_threads, another training) must not decide the weights.
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(resolve_num_threads(tcfg.num_threads))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = resolve_device(tcfg.device, local_rank)
     ctx: DistContext = init_distributed(device, tcfg.ddp_backend)
@@ -289,6 +309,7 @@ def fit(
         )  # fmt: skip
     finally:
         shutdown_distributed(ctx)
+        torch.set_num_threads(threads_before)
 
 
 def _fit(
@@ -332,6 +353,10 @@ def _fit(
         fit_params = {f"fit.{k}": v for k, v in asdict(sched).items()}
         fit_params.update({"fit.n_parameters": n_params, "fit.world_size": ctx.world_size})
         fit_params["fit.device"] = str(device)
+        # What the weights depend on besides the config and the data: the thread count and the CPU kernels
+        # torch dispatches to (ATEN_CPU_CAPABILITY=default instead of avx2 gave other weights too).
+        fit_params["fit.num_threads"] = torch.get_num_threads()
+        fit_params["fit.cpu_capability"] = torch.backends.cpu.get_cpu_capability()
         with contextlib.suppress(mlflow.exceptions.MlflowException):  # same keys on resume
             mlflow.log_params({k: str(v) for k, v in fit_params.items()})
 
