@@ -18,7 +18,7 @@ from bihil.paths import PROJECT_ROOT
 VARIANT = "bi_act"  # no instruction: the synthetic dataset needs no embedding cache
 
 
-def _overrides(data_dirs: dict[str, str], runs_dir: Path, num_threads: int) -> list[str]:
+def _overrides(data_dirs: dict[str, str], runs_dir: Path | str, num_threads: int) -> list[str]:
     over = {**data_dirs, "paths.runs_dir": str(runs_dir)}
     return [
         "profile=test",
@@ -93,8 +93,10 @@ def test_fit_sets_its_thread_count_whatever_the_process_had(tmp_path):
 @pytest.mark.slow
 def test_pipeline_worker_and_standalone_flow_train_the_same_weights(data_dirs, tmp_path, prefect_harness):
     """The pipeline's entry (a spawned stage worker, threads from `threads_per_worker` for 2 workers) and the
-    stage's own command line (`flows/train.py low`, a process of its own), each in a fresh process, with the
-    default thread count: the same weights to the bit, and the same thread count in MLflow."""
+    stage's own command line (`flows/train.py low`, a process of its own, started in another directory), each
+    in a fresh process, with the default thread count: the same weights to the bit, and the same thread
+    count in MLflow. (With train.num_threads=0 on 2 cores the worker trains on 1 thread, the stage alone on
+    2: other weights.)"""
     from prefect.settings import PREFECT_API_URL
 
     from bihil import pipeline as pl
@@ -116,8 +118,9 @@ def test_pipeline_worker_and_standalone_flow_train_the_same_weights(data_dirs, t
         worker = res.result(timeout=600)
 
     env = {**os.environ, "PREFECT_API_URL": str(PREFECT_API_URL.value())}  # the session's test server
-    cmd = [sys.executable, str(PROJECT_ROOT / "flows" / "train.py"), "low", *_overrides(data_dirs, runs_b, threads)]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    # Run from another directory with a relative runs dir: the outputs land under that directory.
+    cmd = [sys.executable, str(PROJECT_ROOT / "flows" / "train.py"), "low", *_overrides(data_dirs, runs_b.name, threads)]
+    done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
 
     a, b = _weights(runs_a), _weights(runs_b)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 @dataclass
 class PathsConfig:
-    raw_dir: str = "data/raw"  # relative paths are relative to the project root
+    raw_dir: str = "data/raw"  # relative paths: under the directory the command is run from (bihil/paths.py)
     processed_dir: str = "data/processed"
     runs_dir: str = "runs"  # checkpoints, reports
 
