@@ -119,7 +119,8 @@ def test_pipeline_worker_and_standalone_flow_train_the_same_weights(data_dirs, t
 
     env = {**os.environ, "PREFECT_API_URL": str(PREFECT_API_URL.value())}  # the session's test server
     # Run from another directory with a relative runs dir: the outputs land under that directory.
-    cmd = [sys.executable, str(PROJECT_ROOT / "flows" / "train.py"), "low", *_overrides(data_dirs, runs_b.name, threads)]
+    flow = str(PROJECT_ROOT / "flows" / "train.py")
+    cmd = [sys.executable, flow, "low", *_overrides(data_dirs, runs_b.name, threads)]
     done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
 
