@@ -46,7 +46,11 @@ class DlsSettings:
     tol_pos: float = 1e-5  # [m] converged (100x tighter than the 1 mm the operator needs)
     tol_rot: float = 1e-4  # [rad]
     max_iter: int = 200  # from a cold seed; a warm start along a path needs 1-3
-    stall: float = 1e-9  # [m] a sample whose weighted error changes less than this in an iteration is given up on
+    # A sample whose weighted error has not shrunk by this fraction below its best for `patience` iterations is
+    # given up on: converging samples shrink it by > 50 % an iteration, ones stuck on a limit or at the edge of
+    # the reach hardly or not at all (or oscillate).
+    stall: float = 1e-3
+    patience: int = 10
     # A path is solved in sequence at knots this far apart along it (position + rot_weight x angle), each from the
     # previous knot's solution, then refined in one batch from the knots' interpolation: a 2000-sample move costs
     # a few dozen sequential solves instead of 2000.
@@ -205,6 +209,14 @@ def chain_from_model(model: mujoco.MjModel, path: Path) -> Chain:
     )
 
 
+@dataclass(frozen=True)
+class IkResult:
+    q: np.ndarray  # (..., 6) the best joint angles found, within the limits
+    pos_err: np.ndarray  # (...,) [m]
+    rot_err: np.ndarray  # (...,) [rad]
+    ok: np.ndarray  # (...,) within DlsSettings' tolerance
+
+
 @dataclass(frozen=True, eq=False)
 class AlphaArm:
     """ALPHA-alpha: 6 revolute joints + a one-DOF gripper (assets/alpha.xml)."""
@@ -314,14 +326,17 @@ class AlphaArm:
         active = np.arange(len(q))
         w = np.array([1.0, 1.0, 1.0, s.rot_weight, s.rot_weight, s.rot_weight])
         lam2 = s.damping**2 * np.eye(6)
-        cost = np.full(len(q), np.inf)
+        best = np.full(len(q), np.inf)
+        since_best = np.zeros(len(q), dtype=int)
         for it in range(max_iter + 1):
             e_p, e_r, jac = self._errors(q[active], p_t[active], r_t[active])
             ep[active] = np.linalg.norm(e_p, axis=-1)
             er[active] = np.linalg.norm(e_r, axis=-1)
             new_cost = ep[active] + s.rot_weight * er[active]
-            stalled = np.abs(cost[active] - new_cost) < s.stall
-            cost[active] = new_cost
+            improved = new_cost < best[active] * (1 - s.stall)
+            best[active] = np.minimum(best[active], new_cost)
+            since_best[active] = np.where(improved, 0, since_best[active] + 1)
+            stalled = since_best[active] >= s.patience
             done = ((ep[active] < s.tol_pos) & (er[active] < s.tol_rot)) | stalled
             active = active[~done]
             if len(active) == 0 or it == max_iter:
@@ -359,13 +374,13 @@ class AlphaArm:
             f"(best: {ep[i] * 1000:.2f} mm, {er[i]:.4f} rad off{limits}; {int(bad.sum())} of {len(bad)} poses)"
         )
 
-    def ik(self, poses: np.ndarray, q_seed: np.ndarray | None = None) -> np.ndarray:
-        """(..., 7) TCP poses -> (..., 6) joint angles within the limits, to DlsSettings' tolerance.
+    def solve(self, poses: np.ndarray, q_seed: np.ndarray | None = None) -> IkResult:
+        """`ik` without raising: the best joint angles found for each pose and how far they are from it.
 
         `q_seed` None: each pose independently, from home and then the restart seeds. `q_seed` of the poses'
         shape (..., 6): one seed per pose. `q_seed` (6,) with a path of poses (N, 7): the path is followed from
         the seed (sequentially at knots `knot_spacing` apart, then refined in one batch), so the solution
-        stays on the seed's branch and moves smoothly. Raises UnreachableError naming the first pose missed."""
+        stays on the seed's branch and moves smoothly."""
         poses = np.asarray(poses, dtype=float)
         if poses.shape[-1] != self.pose_dim:
             raise ValueError(
@@ -383,10 +398,23 @@ class AlphaArm:
             q, ep, er = self._solve(flat, seeds, self.dls.max_iter)
         else:
             q, ep, er = self._cold(flat)
-        bad = (ep >= self.dls.tol_pos) | (er >= self.dls.tol_rot)
-        if bad.any():
-            self._raise_unreachable(flat, q, ep, er, bad)
-        return q.reshape(*lead, self.n_arm)
+        ok = (ep < self.dls.tol_pos) & (er < self.dls.tol_rot)
+        return IkResult(q.reshape(*lead, self.n_arm), ep.reshape(lead), er.reshape(lead), ok.reshape(lead))
+
+    def ik(self, poses: np.ndarray, q_seed: np.ndarray | None = None) -> np.ndarray:
+        """(..., 7) TCP poses -> (..., 6) joint angles within the limits, to DlsSettings' tolerance (seeds as
+        `solve`). Raises UnreachableError naming the first pose missed."""
+        res = self.solve(poses, q_seed)
+        if not res.ok.all():
+            flat = np.asarray(poses, dtype=float).reshape(-1, self.pose_dim)
+            self._raise_unreachable(
+                flat,
+                res.q.reshape(-1, self.n_arm),
+                res.pos_err.reshape(-1),
+                res.rot_err.reshape(-1),
+                ~res.ok.reshape(-1),
+            )
+        return res.q
 
     def _cold(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         s = self.dls

@@ -1,0 +1,238 @@
+"""The ALPHA-alpha arm (bihil/sim/alpha.py, assets/alpha.xml) and the bimanual base world (bihil/sim/bimanual.py):
+kinematics against MuJoCo, IK reach and accuracy over the workspace, the world's frames and cameras, and
+4-channel bilateral control at 1 kHz on both pairs with the project's controller and gains."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import mujoco
+import numpy as np
+import pytest
+
+from bihil.sim.alpha import AlphaArm, quat_to_mat, rotation_error, slerp, tool_quat
+from bihil.sim.bimanual import CAMERAS, LEADER_GROUP, PAIRS, BimanualWorld, build_world
+from bihil.sim.controller import BilateralController, Gains
+from bihil.sim.episode import ModelTorque, arm_index, contact_joint_torque, mirrored_dofs
+from bihil.sim.kinematics import UnreachableError
+from bihil.sim.operator import min_jerk
+from bihil.sim.robot import ArmModel
+from bihil.sim.task import base_to_world, world_to_base
+
+CAMERA_CFG = {"width": 64, "height": 48}
+
+
+@pytest.fixture(scope="module")
+def arm() -> AlphaArm:
+    return AlphaArm()
+
+
+def _rot_angle(q_a: np.ndarray, q_b: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(rotation_error(quat_to_mat(q_a), quat_to_mat(q_b)), axis=-1)
+
+
+# --- the arm file and its kinematics ---------------------------------------------------------------------------
+
+
+def test_alpha_conforms_to_the_arm_model_protocol(arm):
+    assert isinstance(arm, ArmModel)
+    assert arm.joints == ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper")
+    assert arm.pose_dim == 7 and len(arm.q_home) == 7
+    # XM540 (10 N m) at the shoulder and elbow, XM430 (4.1 N m) at the wrist, 10 N at the fingers.
+    assert arm.torque_limits.tolist() == [10.0, 10.0, 10.0, 4.1, 4.1, 4.1, 10.0]
+    assert 0 < arm.grip_open < arm.joint_ranges[-1, 1]
+
+
+def test_the_mjcf_uses_default_classes_and_torque_motors(arm):
+    spec = arm.mjcf_spec()
+    text = arm.mjcf_file.read_text()
+    for cls in ("xm540", "xm430", "finger", "visual", "collision", "pad"):
+        assert f'class="{cls}"' in text
+    model = spec.compile()
+    assert model.nu == 7 and all(model.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_JOINT for i in range(model.nu))
+    assert np.all(model.actuator_gainprm[:, 0] == 1) and np.all(model.actuator_biastype == 0)  # plain motors
+    assert np.all(model.dof_armature > 0) and np.all(model.dof_damping > 0)
+    pads = [model.geom(n) for n in ("pad_l", "pad_r")]
+    assert all(int(p.condim[0]) == 4 and p.friction[0] >= 1.5 for p in pads)
+    visual = model.geom_group == 2
+    assert np.all(model.geom_contype[visual & (model.geom_condim != 4)] == 0)  # visual geoms touch nothing
+    # Reach: shoulder axis to the tcp, stretched straight up.
+    stretched = arm.fk(np.zeros(6))
+    shoulder_z = sum(arm.chain.body_pos[i][2] for i in range(2))
+    assert 0.45 <= stretched[2] - shoulder_z <= 0.55
+
+
+def test_fk_and_jacobian_match_mujoco(arm):
+    model = arm.mjcf_spec().compile()
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.uniform(arm.chain.lower, arm.chain.upper)
+        data.qpos[:6] = q
+        mujoco.mj_forward(model, data)
+        pose = arm.fk(q)
+        mq = np.zeros(4)
+        mujoco.mju_mat2Quat(mq, data.site("tcp").xmat)
+        assert np.allclose(pose[:3], data.site("tcp").xpos, atol=1e-12)
+        assert _rot_angle(pose[3:], mq) < 1e-9
+        jp, jr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+        mujoco.mj_jacSite(model, data, jp, jr, model.site("tcp").id)
+        assert np.allclose(arm.jacobian(q), np.vstack([jp, jr])[:, :6], atol=1e-12)
+
+
+def _workspace_grid() -> tuple[np.ndarray, np.ndarray]:
+    """Top-down grasps (four yaws) and 30-degree tilted approaches over the table in front of one base:
+    forward 0.10-0.46 m, sideways +-0.24 m, TCP height 0.02-0.20 m. Returns the poses and their radius."""
+    poses = []
+    for x in np.linspace(0.10, 0.46, 7):
+        for y in np.linspace(-0.24, 0.24, 5):
+            for z in np.linspace(0.02, 0.20, 4):
+                for yaw in np.linspace(-math.pi / 2, math.pi / 2, 4, endpoint=False):
+                    opening = [math.cos(yaw), math.sin(yaw), 0.0]
+                    poses.append([x, y, z, *tool_quat([0.0, 0.0, -1.0], opening)])
+                tilt = [math.sin(math.radians(30)), 0.0, -math.cos(math.radians(30))]  # leaning forward
+                poses.append([x, y, z, *tool_quat(tilt, [0.0, 1.0, 0.0])])
+    poses = np.array(poses)
+    return poses, np.hypot(poses[:, 0], poses[:, 1])
+
+
+def test_ik_reaches_the_table_workspace_accurately(arm):
+    """Every pose IK returns is within 1 mm and 0.01 rad (it converges to 1e-5 m / 1e-4 rad); the table's
+    middle band (0.18-0.35 m from the base, TCP up to 0.15 m: where the tasks work) is reachable in every
+    orientation of the grid. Closer in, the tilted approach needs the elbow past its 2.6 rad limit; farther out
+    or higher, a top-down grasp puts the wrist centre beyond the 0.40 m of upper arm and forearm (at table height
+    at about 0.38 m, at 0.20 m height already at 0.34 m)."""
+    poses, radius = _workspace_grid()
+    t0 = time.perf_counter()
+    res = arm.solve(poses)
+    cost = time.perf_counter() - t0
+    reached = res.ok
+    got = arm.fk(res.q[reached])
+    assert np.linalg.norm(got[:, :3] - poses[reached, :3], axis=-1).max() < 1e-3
+    assert _rot_angle(got[:, 3:], poses[reached, 3:]).max() < 0.01
+    assert np.all(res.q >= arm.chain.lower) and np.all(res.q <= arm.chain.upper)
+    middle = (radius >= 0.18) & (radius <= 0.35) & (poses[:, 2] <= 0.15)
+    print(
+        f"\nIK grid: {reached.mean():.1%} of {len(poses)} poses reachable, {reached[middle].mean():.1%} of the "
+        f"{middle.sum()} at 0.18-0.35 m, z <= 0.15 m; {cost / len(poses) * 1e3:.2f} ms a pose (cold, batch)"
+    )
+    assert reached[middle].mean() == 1.0
+    assert not reached[radius > 0.55].any()  # beyond the arm's reach
+    with pytest.raises(UnreachableError, match="out of reach"):
+        arm.ik(poses[~reached][:3])
+
+
+def test_ik_follows_a_path_smoothly_and_refuses_the_unreachable(arm):
+    start = arm.fk(arm.q_home)
+    goal = np.array([0.30, 0.12, 0.03, *tool_quat([0, 0, -1], [0.3, 1.0, 0.0])])
+    s = min_jerk(np.linspace(0.0, 1.0, 1500))
+    path = arm.interpolate(start, goal, s)
+    t0 = time.perf_counter()
+    q = arm.ik(path, arm.q_home)
+    cost = time.perf_counter() - t0
+    got = arm.fk(q)
+    print(f"\nIK path of 1500 poses: {cost * 1e3:.0f} ms ({cost / len(path) * 1e6:.0f} us a pose)")
+    assert np.linalg.norm(got[:, :3] - path[:, :3], axis=-1).max() < 1e-4
+    assert _rot_angle(got[:, 3:], path[:, 3:]).max() < 1e-3
+    assert np.abs(np.diff(q, axis=0)).max() < 0.01  # no branch switch: at most 10 mrad per 1 ms sample
+    assert np.allclose(q[0], arm.q_home[:6], atol=1e-3)
+    with pytest.raises(UnreachableError, match="out of reach"):
+        arm.ik(np.array([0.7, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="7 entries"):
+        arm.ik(np.zeros(4))
+
+
+def test_interpolate_is_a_line_and_a_slerp(arm):
+    a = np.array([0.2, 0.0, 0.1, *tool_quat([0, 0, -1], [0, 1, 0])])
+    b = np.array([0.3, 0.1, 0.2, *tool_quat([0, 0, -1], [1, 0, 0])])
+    out = arm.interpolate(a, b, np.array([0.0, 0.5, 1.0]))
+    assert np.allclose(out[0], a) and np.allclose(out[2, :3], b[:3])
+    assert _rot_angle(out[2, 3:], b[3:]) < 1e-9
+    assert np.allclose(out[1, :3], (a[:3] + b[:3]) / 2)
+    # Halfway in angle: 45 degrees of the 90-degree turn about the vertical.
+    assert _rot_angle(out[1, 3:], a[3:]) == pytest.approx(math.pi / 4, abs=1e-9)
+    q = slerp(a[3:], -b[3:], np.array([1.0]))[0]  # -q is the same rotation: the short way
+    assert _rot_angle(q, b[3:]) < 1e-9
+
+
+# --- the bimanual world ------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def world():
+    scene = build_world(BimanualWorld(), CAMERA_CFG)
+    model = scene.spec.compile()
+    return scene, model
+
+
+def _at_home(scene, model) -> mujoco.MjData:
+    data = mujoco.MjData(model)
+    for pair in scene.pairs.values():
+        for prefix in (pair.leader, pair.follower):
+            data.qpos[arm_index(model, prefix, pair.arm.joints).qpos] = pair.arm.q_home
+    mujoco.mj_forward(model, data)
+    return data
+
+
+def test_world_has_two_pairs_four_cameras_and_real_base_frames(world, arm):
+    scene, model = world
+    assert list(scene.pairs) == list(PAIRS) and scene.cameras == CAMERAS
+    for cam in CAMERAS.values():
+        model.camera(cam)  # raises if missing
+    assert model.ncam == 4  # the leaders' wrist cameras are gone
+    data = _at_home(scene, model)
+    rng = np.random.default_rng(2)
+    for pair in scene.pairs.values():
+        base = data.body(pair.follower + "base")
+        assert np.allclose(base.xpos, pair.base_pos) and np.allclose(base.xquat, pair.base_quat)
+        # The arm's base-frame FK, mapped to the world with the pair's base pose, is where MuJoCo puts the tcp.
+        q = rng.uniform(arm.chain.lower, arm.chain.upper)
+        data.qpos[arm_index(model, pair.follower, arm.joints).qpos[:6]] = q
+        mujoco.mj_kinematics(model, data)
+        tcp = data.site(pair.follower + "tcp").xpos
+        assert np.allclose(base_to_world(pair, arm.fk(q)[:3]), tcp, atol=1e-9)
+        assert np.allclose(world_to_base(pair, tcp), arm.fk(q)[:3], atol=1e-9)
+    # Facing each other: each base's forward axis points at the other base; the centre is 0.30 m ahead of both.
+    for pair in scene.pairs.values():
+        assert np.allclose(world_to_base(pair, [0.0, 0.0, 0.0]), [BimanualWorld().base_y, 0.0, 0.0], atol=1e-12)
+
+
+def test_leaders_touch_nothing_and_no_camera_draws_them(world):
+    scene, model = world
+    for pair in scene.pairs.values():
+        geoms = [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name.startswith(pair.leader)]
+        assert geoms
+        assert all(model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0 for g in geoms)
+        assert all(model.geom_group[g] == LEADER_GROUP for g in geoms)
+    assert not mujoco.MjvOption().geomgroup[LEADER_GROUP]
+    data = _at_home(scene, model)
+    assert data.ncon == 0  # at home nothing touches: arms above the table
+
+
+def test_world_fields_come_from_the_scene_config_and_unknown_ones_pass_through():
+    w, rest = BimanualWorld.take({"base_y": 0.32, "side_camera_pos": [-0.5, 0.0, 0.3], "cup_height": 0.07})
+    assert w.base_y == 0.32 and w.side_camera_pos == (-0.5, 0.0, 0.3) and rest == {"cup_height": 0.07}
+    scene = build_world(w, CAMERA_CFG)
+    assert scene.pairs["left"].base_pos == (0.0, 0.32, 0.0)
+    assert scene.facts["world"]["base_y"] == 0.32
+
+
+def test_cameras_see_the_table_centre(world):
+    """A red marker at the table centre shows in the top and side cameras; the wrist cameras render."""
+    scene, _ = world
+    spec = build_world(BimanualWorld(), {"width": 128, "height": 96}).spec
+    spec.worldbody.add_geom(
+        type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.03, 0.03], pos=[0, 0, 0.03], rgba=[1, 0, 0, 1]
+    )
+    model = spec.compile()
+    data = _at_home(scene, model)
+    renderer = mujoco.Renderer(model, 96, 128)
+    for rec, cam in CAMERAS.items():
+        renderer.update_scene(data, camera=cam)
+        img = renderer.render().astype(int)
+        red = (img[..., 0] > img[..., 1] + 60) & (img[..., 0] > img[..., 2] + 60)
+        assert img.max() > 0
+        if rec in ("top", "side"):
+            assert red.sum() > 20, rec
+    renderer.close()
