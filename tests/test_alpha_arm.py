@@ -236,3 +236,142 @@ def test_cameras_see_the_table_centre(world):
         if rec in ("top", "side"):
             assert red.sum() > 20, rec
     renderer.close()
+
+
+# --- bilateral control on both pairs -----------------------------------------------------------------------------
+
+# The test's hand: a joint impedance on each leader toward IK targets (the scripted operator's hand, without its
+# state machine). [N m/rad], [N m s/rad]; the gripper squeezed shut with GRIP_SQUEEZE [N].
+HAND_K = np.array([10.0, 12.0, 10.0, 4.0, 4.0, 2.0])
+HAND_D = np.array([0.6, 0.8, 0.6, 0.2, 0.2, 0.1])
+GRIP_SQUEEZE = 3.0
+GRIP_D = 2.0
+FREE_S = 2.4  # both arms move freely, then each presses its closed fingertips onto the table
+
+
+def _down(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:
+    return np.array([x, y, z, *tool_quat([0.0, 0.0, -1.0], [math.cos(yaw), math.sin(yaw), 0.0])])
+
+
+def _plan(x: float, y: float) -> list[tuple[np.ndarray, float]]:
+    """(base-frame target, seconds): two free moves, then down onto the table at (x, y) and a varying press
+    (the fingertips are 0.02 m below the tcp: they touch at tcp z = 0.02). The hand slows down before the table,
+    as a person does: coming down at 0.1 m/s instead, the impact's 10 ms spike (3 N m at the shoulder) is what
+    the RFOB, low-passed at 200 rad/s, misses, and its relative error over the press doubles (0.16-0.19)."""
+    return [
+        (_down(0.28, 0.10, 0.10), 1.2),
+        (_down(0.22, -0.08, 0.16, 0.6), 1.2),
+        (_down(x, y, 0.05), 0.8),
+        (_down(x, y, 0.024), 0.5),
+        (_down(x, y, 0.005), 0.5),
+        (_down(x, y, -0.01), 0.5),
+        (_down(x, y, 0.012), 0.5),
+        (_down(x, y, -0.005), 0.5),
+    ]
+
+
+@pytest.fixture(scope="module")
+def bilateral(arm):
+    """Both pairs under the project's BilateralController at 1 kHz with the config's gains (sim.controller of
+    the test profile), each leader moved by the hand, the two arms at different spots. Per pair: the observers'
+    position and reaction torque of [leader | follower] and the follower's true contact torque, per step."""
+    from bihil.config import compose_config, to_dict
+
+    sim = to_dict(compose_config(["profile=test"]))["sim"]
+    c = sim["controller"]
+    gains = Gains(c["kp"], c["kd"], c["kf"], c["g_dob"], c["g_vel"])
+    dt = float(sim["timestep"])
+    scene = build_world(BimanualWorld(), CAMERA_CFG)
+    model = scene.spec.compile()
+    model.opt.timestep = dt
+    data = _at_home(scene, model)
+    full_m = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, full_m)
+    spots = {"left": (0.25, 0.0), "right": (0.22, 0.06)}
+    n = int(sum(d for _, d in _plan(0, 0)) / dt)
+    pairs = {}
+    for name, pair in scene.pairs.items():
+        li, fi = arm_index(model, pair.leader, arm.joints), arm_index(model, pair.follower, arm.joints)
+        refs, pose, q = [], arm.fk(arm.q_home), arm.q_home
+        for goal, seconds in _plan(*spots[name]):
+            path = arm.interpolate(pose, goal, min_jerk(np.linspace(0.0, 1.0, int(round(seconds / dt)))))
+            refs.append(arm.ik(path, q))
+            q, pose = refs[-1][-1], goal
+        q_ref = np.vstack(refs)
+        mirror = mirrored_dofs(model, int(fi.dof[-1]))
+        pairs[name] = {
+            "qpos": np.concatenate([li.qpos, fi.qpos]),
+            "act": np.concatenate([li.act, fi.act]),
+            "leader_dof": li.dof,
+            "ctrl": BilateralController(
+                arm.q_home, arm.q_home, np.diag(full_m)[fi.dof].copy(), gains, dt, arm.torque_limits
+            ),
+            "model": ModelTorque(model, np.concatenate([li.dof, fi.dof]), float(c["friction_model_scale"])),
+            "q_ref": q_ref,
+            "dq_ref": np.gradient(q_ref, dt, axis=0),
+            "truth": (np.append(fi.dof, mirror), np.vstack([np.eye(7), np.eye(7)[[-1] * len(mirror)]])),
+            "theta": np.zeros((n, 14)),
+            "tau": np.zeros((n, 14)),
+            "sat": np.zeros((n, 14), bool),
+            "true": np.zeros((n, 7)),
+        }
+    for k in range(n):
+        for p in pairs.values():
+            ctrl = p["ctrl"]
+            theta = data.qpos[p["qpos"]]
+            data.ctrl[p["act"]] = tau = ctrl.step(theta, p["model"](data.qfrc_bias, ctrl.obs.w))
+            w = ctrl.obs.w
+            hand = np.empty(7)
+            hand[:6] = HAND_K * (p["q_ref"][k] - theta[:6]) + HAND_D * (p["dq_ref"][k] - w[:6])
+            hand[6] = -GRIP_SQUEEZE - GRIP_D * w[6]
+            data.qfrc_applied[p["leader_dof"]] = hand
+            p["theta"][k], p["tau"][k] = ctrl.obs.theta, ctrl.obs.tau_reac
+            p["sat"][k] = np.abs(tau) >= ctrl.tau_limit
+        mujoco.mj_step(model, data)
+        for p in pairs.values():
+            dofs, fold = p["truth"]
+            p["true"][k] = contact_joint_torque(model, data, dofs) @ fold
+    return pairs, dt
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_follower_tracks_its_leader_in_free_motion(bilateral, pair):
+    p, dt = bilateral[0][pair], bilateral[1]
+    free = np.abs(p["true"]).max(axis=1) < 1e-9
+    assert free[: int(FREE_S / dt)].all()  # the free moves touch nothing (the arms stay apart)
+    err = p["theta"][free, :6] - p["theta"][free, 7:13]
+    rms = np.sqrt(np.mean(err**2))
+    print(f"\n{pair}: free-motion tracking RMS {rms * 1e3:.3f} mrad over {free.sum()} steps")
+    # As for balls: 2 mrad RMS (~1 mm at the tcp with this arm's 0.5 m reach); measured ~0.1 mrad.
+    assert rms < 2e-3
+    assert not p["sat"].any()  # no motor ran into its torque limit
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_leader_feels_what_its_follower_feels_on_the_table(bilateral, pair):
+    p = bilateral[0][pair]
+    contact = np.abs(p["true"][:, :6]).max(axis=1) > 0.05
+    assert contact.sum() > 1000  # > 1 s of pressing
+    tau_l, tau_f = p["tau"][contact, :6], p["tau"][contact, 7:13]
+    each = min(np.abs(tau_l).mean(), np.abs(tau_f).mean())
+    ratio = np.abs(tau_l + tau_f).mean() / each
+    print(f"\n{pair}: |tau_l| {np.abs(tau_l).mean():.3f} N m, |tau_l + tau_f| / each {ratio:.3f}")
+    # Each side clearly non-zero, their sum small (balls: < 0.3 of each; measured here ~0.05).
+    assert each > 0.05
+    assert ratio < 0.3
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+def test_rfob_follows_the_true_contact_torque(bilateral, pair):
+    p = bilateral[0][pair]
+    contact = np.abs(p["true"][:, :6]).max(axis=1) > 0.05
+    kernel = np.ones(20) / 20  # 20 ms moving average on both, as for balls (the solver's force chatters at 1 kHz)
+    smooth = lambda x: np.apply_along_axis(lambda c: np.convolve(c, kernel, mode="same"), 0, x)  # noqa: E731
+    est, true = smooth(p["tau"][:, 7:13])[contact], smooth(-p["true"][:, :6])[contact]  # reaction convention
+    rel = np.sqrt(np.mean((est - true) ** 2)) / np.sqrt(np.mean(true**2))
+    corr = [np.corrcoef(est[:, j], true[:, j])[0, 1] for j in range(6)]
+    print(f"\n{pair}: RFOB relative RMS error {rel:.3f}, correlation per joint {np.round(corr, 3).tolist()}")
+    assert rel < 0.15
+    # The shoulder and wrist pitches carry the press (~0.9 and ~0.3 N m RMS): correlation > 0.95 as for balls.
+    for j in (1, 4):
+        assert corr[j] > 0.95

@@ -141,10 +141,11 @@
     <joint joint1="finger_r" joint2="gripper" polycoef="0 1 0 0 0" solref="0.005 1"/>
   </equality>
 
-  <!-- Where both arms of a pair start: the TCP 0.27 m ahead of and 0.23 m above the base, the fingers pointing
-       forward-down and open (qpos: joint1..joint6, gripper, finger_r). -->
+  <!-- Where both arms of a pair start: the TCP 0.18 m ahead of and 0.17 m above the base, the fingers pointing
+       down (14 degrees forward) and open; the two arms' grippers are then 0.24 m apart in the bimanual world
+       (qpos: joint1..joint6, gripper, finger_r). -->
   <keyframe>
-    <key name="home" qpos="0 0 1.3 0 1.5 0 0.0315 0.0315"/>
+    <key name="home" qpos="0 -0.4 2.0 0 1.3 0 0.0315 0.0315"/>
   </keyframe>
 
   <actuator>
