@@ -4,6 +4,7 @@ bilateral-control properties of a whole demonstration (tracking, force reflectio
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -47,7 +48,7 @@ def test_ik_matches_the_mjcf_model():
     """The closed-form model and the MJCF arm agree on where the TCP is."""
     cfg_cam = {"width": 64, "height": 48}
     scene = balls.build_scene({}, "left", np.random.default_rng(0), cfg_cam)
-    model = mujoco.MjModel.from_xml_string(scene.xml)
+    model = scene.spec.compile()
     data = mujoco.MjData(model)
     arm = ArmSpec()
     target = np.array([0.2, 0.05, 0.08, 2.5])
@@ -130,7 +131,8 @@ def test_plan_covers_every_subtask_and_every_waypoint_is_reachable(make_cfg, con
     assert [p.name for p in plan] == [s["name"] for s in cfg["task"]["subtasks"]]
     arm = ArmSpec()
     for sub in plan:
-        for wp in sub.waypoints:
+        assert list(sub.waypoints) == [""]  # the one pair's hand acts in every subtask
+        for wp in sub.waypoints[""]:
             inverse_kinematics(arm, np.array(wp.pose))  # raises if not
     # Green is where the configuration says.
     green_y = scene.facts["balls_xy"]["green"][1]
@@ -142,6 +144,77 @@ def test_scene_rejects_bad_configuration_and_unknown_scene_keys():
         balls.build_scene({}, "middle", np.random.default_rng(0), {"width": 8, "height": 8})
     with pytest.raises(ValueError, match="unknown keys"):
         balls.build_scene({"drawer_widht": 0.1}, "left", np.random.default_rng(0), {"width": 8, "height": 8})
+
+
+TASK_FILES = sorted((Path(__file__).resolve().parents[1] / "conf" / "task").glob("*.yaml"))
+
+
+def test_the_conformance_test_finds_the_task_files():
+    assert "balls" in [p.stem for p in TASK_FILES]
+
+
+@pytest.mark.parametrize("task_file", TASK_FILES, ids=lambda p: p.stem)
+def test_every_task_module_satisfies_the_task_protocol(make_cfg, task_file):
+    """Every `conf/task/*.yaml`: its `sim_module` has the `Task` functions with the Protocol's parameters, builds
+    a scene per configuration whose pairs are `ArmPair`s of `ArmModel`s with their joints, actuators and TCP in
+    the compiled model and the recorded cameras in it, makes a plan of reachable waypoints for named pairs, one
+    subtask per config entry, and has a check per subtask and a failure check, none of them true at the start."""
+    import inspect
+
+    from bihil.sim.operator import hand_gains
+    from bihil.sim.robot import ArmModel
+    from bihil.sim.task import TASK_FUNCTIONS, ArmPair, Scene, Task, pair_prefixes
+
+    cfg = make_cfg(f"task={task_file.stem}")
+    task, sim = cfg["task"], cfg["sim"]
+    mod = load_task_module(task["sim_module"])
+    assert isinstance(mod, Task)
+    for fn in TASK_FUNCTIONS:
+        wanted = [p for p in inspect.signature(getattr(Task, fn)).parameters if p != "self"]
+        sig = inspect.signature(getattr(mod, fn))
+        try:  # the simulator calls them positionally, with the Protocol's arguments
+            sig.bind(*wanted)
+        except TypeError as err:
+            pytest.fail(f"{task['sim_module']}.{fn}{sig} does not take the Task arguments {wanted}: {err}")
+    names = [sub["name"] for sub in task["subtasks"]]
+    assert names and len(set(names)) == len(names)
+    for conf in task["configurations"]:
+        rng = np.random.default_rng(0)
+        scene = mod.build_scene(task["scene"], conf, rng, sim["camera"], sim["position_jitter_m"])
+        assert isinstance(scene, Scene) and scene.pairs
+        assert (list(scene.pairs) == [""]) != bool(task["bimanual"])
+        model = scene.spec.compile()
+        data = mujoco.MjData(model)
+        for name, pair in scene.pairs.items():
+            assert isinstance(pair, ArmPair) and pair.name == name
+            assert isinstance(pair.arm, ArmModel)
+            assert (pair.leader, pair.follower) == pair_prefixes(name)
+            assert len(pair.base_pos) == 3 and np.linalg.norm(pair.base_quat) == pytest.approx(1.0)
+            for prefix in (pair.leader, pair.follower):
+                for j in pair.arm.joints:
+                    model.joint(prefix + j)
+                    model.actuator(prefix + j)
+            model.site(pair.follower + "tcp")
+            assert len(pair.arm.q_home) == len(pair.arm.joints) == len(pair.arm.torque_limits)
+            hand_gains(sim["operator"], pair.arm)  # the hand has gains for this arm model
+        assert set(task["cameras"]) <= set(scene.cameras)
+        for cam in task["cameras"]:
+            model.camera(scene.cameras[cam])
+        plan = mod.make_plan(scene, task["subtasks"], sim["operator"], rng)
+        assert [p.name for p in plan] == names
+        for sub in plan:
+            assert sub.instruction and sub.waypoints and set(sub.waypoints) <= set(scene.pairs), sub.name
+            for pair_name, wps in sub.waypoints.items():
+                arm = scene.pairs[pair_name].arm
+                assert wps, f"{sub.name}: an empty hand plan for {pair_name!r}"
+                for wp in wps:
+                    assert len(wp.pose) == arm.pose_dim and wp.duration > 0 and wp.grip in ("open", "close")
+                    arm.ik(np.array([wp.pose]), arm.q_home[:-1])  # reachable, or ValueError
+        checks = mod.subtask_checks(model, scene)
+        assert set(names) <= set(checks)
+        mujoco.mj_forward(model, data)
+        assert not checks[names[0]](data)
+        assert mod.failure_check(model, scene)(data) is None
 
 
 def test_task_module_interface_is_checked():
@@ -221,7 +294,7 @@ def test_scripted_demonstration_completes_all_subtasks(demo):
 
 
 def test_follower_tracks_leader_in_free_motion(demo):
-    free = np.abs(demo.true_contact_torque).max(axis=1) < 1e-9
+    free = np.abs(demo.true_contact_torque[""]).max(axis=1) < 1e-9
     err = demo.joints["leader"]["position"][free, :4] - demo.joints["follower"]["position"][free, :4]
     assert free.mean() > 0.3
     # 2 mrad RMS is ~0.5 mm at the TCP; measured ~0.3 mrad.
@@ -230,7 +303,7 @@ def test_follower_tracks_leader_in_free_motion(demo):
 
 def _contact_steps(demo) -> np.ndarray:
     """Steps where the follower's arm joints feel contact (pushing/pulling a drawer, gripping, the table)."""
-    return np.abs(demo.true_contact_torque[:, :4]).max(axis=1) > 0.05
+    return np.abs(demo.true_contact_torque[""][:, :4]).max(axis=1) > 0.05
 
 
 def test_leader_feels_what_the_follower_feels(demo):
@@ -249,7 +322,7 @@ def test_leader_feels_what_the_follower_feels(demo):
 def test_rfob_follows_the_true_external_torque(demo):
     contact = _contact_steps(demo)
     est = demo.joints["follower"]["effort"][:, 1:4]  # pitch joints: the ones loaded by pushes and pulls
-    true = -demo.true_contact_torque[:, 1:4]  # reaction convention
+    true = -demo.true_contact_torque[""][:, 1:4]  # reaction convention
     # 20 ms moving average on both: the contact solver's force chatters at 1 kHz, the RFOB is low-passed
     # at 200 rad/s (5 ms). After it the error is ~10% of the signal and the correlation > 0.99 (measured on
     # this seeded demo: 0.08-0.10 relative RMS; raw, unsmoothed correlation only 0.88-0.98).
@@ -269,19 +342,20 @@ def test_a_demo_with_the_default_wobbling_hand_succeeds(make_cfg, configuration)
 
 def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int = 0, missed=None):
     """An operator whose plan is one 4 s free move with the gripper open, then one with it closed."""
-    from bihil.sim.episode import HOME_TCP
     from bihil.sim.operator import ScriptedOperator
+    from bihil.sim.robot import OmxArm
     from bihil.sim.task import GRIP_CLOSE, GRIP_OPEN, SubtaskPlan, Waypoint
 
-    arm = ArmSpec()
-    q0 = np.append(inverse_kinematics(arm, np.array(HOME_TCP)), arm.ranges[4][1] * 0.85)
-    x, y, z, p = HOME_TCP
+    arm = OmxArm()
+    q0 = arm.q_home
+    x, y, z, p = arm.home_tcp
     plan = [
-        SubtaskPlan("a", "a", [Waypoint((x + 0.05, y, z, p), GRIP_OPEN, 4.0)]),
-        SubtaskPlan("b", "b", [Waypoint((x, y, z, p), GRIP_CLOSE, 4.0)]),
+        SubtaskPlan("a", "a", {"": [Waypoint((x + 0.05, y, z, p), GRIP_OPEN, 4.0)]}),
+        SubtaskPlan("b", "b", {"": [Waypoint((x, y, z, p), GRIP_CLOSE, 4.0)]}),
     ]
     op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=wobble_rad, pause_s=[0.1, 0.1], retries=retries)
-    return ScriptedOperator(plan, arm, op_cfg, np.random.default_rng(seed), q0, 0.001, missed=missed), q0
+    rng = np.random.default_rng(seed)
+    return ScriptedOperator(plan, {"": arm}, op_cfg, rng, {"": q0}, 0.001, missed=missed), q0
 
 
 def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
@@ -289,13 +363,13 @@ def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
     is a joint impedance: tau = k (q_ref + wobble - theta) + ...), at a frozen leader state."""
     plain, q0 = _two_move_operator(make_cfg, 0.0)
     wobbly, _ = _two_move_operator(make_cfg, 0.03)
-    k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"][:4])
+    k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"]["omx"][:4])
     offsets, phases = [], []
     for i in range(10_000):
         t = i * 0.001
-        theta, w = q0.copy(), np.zeros(5)
-        offsets.append((wobbly.torque(t, theta, w)[:4] - plain.torque(t, theta, w)[:4]) / k)
-        phases.append((wobbly.subtask_index, wobbly._phase))
+        theta, w = {"": q0.copy()}, {"": np.zeros(5)}
+        offsets.append((wobbly.torque(t, theta, w)[""][:4] - plain.torque(t, theta, w)[""][:4]) / k)
+        phases.append((wobbly.subtask_index, wobbly.hands[""]._phase))
     off = np.abs(np.stack(offsets)).max(1)
     t = np.arange(len(off)) * 0.001
     first_move = np.array([s == 0 and ph == "move" for s, ph in phases])
@@ -314,8 +388,8 @@ def test_operator_without_wobble_draws_nothing_extra(make_cfg):
     """wobble_rad = 0 leaves the operator's random stream alone: demonstrations stay what they were."""
     op, q0 = _two_move_operator(make_cfg, 0.0, seed=11)
     for i in range(12_000):  # pause, move a, 3 s patience at its waypoint, pause, move b
-        op.torque(i * 0.001, q0, np.zeros(5))
-    assert op.subtask_index == 1 and op._phase != "pause"
+        op.torque(i * 0.001, {"": q0}, {"": np.zeros(5)})
+    assert op.subtask_index == 1 and not op._pausing
     expected = np.random.default_rng(11)
     expected.uniform(0.1, 0.1, size=None), expected.uniform(0.1, 0.1, size=None)  # the two pauses, nothing else
     assert op.rng.bit_generator.state == expected.bit_generator.state
@@ -408,7 +482,7 @@ def test_frames_rendered_after_the_loop_are_the_ones_rendered_in_it(make_cfg):
 def _spans_of(op, q0, seconds: float = 40.0) -> list[tuple[str, float, float]]:
     """Drive the operator with the leader frozen at q0 (each move then ends at the patience timeout)."""
     for i in range(int(seconds / 0.001)):
-        op.torque(i * 0.001, q0, np.zeros(5))
+        op.torque(i * 0.001, {"": q0}, {"": np.zeros(5)})
         if op.done:
             break
     return [(sp.name, sp.start_s, sp.end_s) for sp in op.spans]
@@ -448,3 +522,164 @@ def test_retries_leave_a_demonstration_without_a_miss_as_it_was(make_cfg):
         for q in ("position", "velocity", "effort"):
             np.testing.assert_array_equal(plain.joints[arm][q], ready.joints[arm][q])
     assert [(s.name, s.end_s) for s in plain.spans] == [(s.name, s.end_s) for s in ready.spans]
+
+
+# --- two pairs ---------------------------------------------------------------------------------------
+def _two_pair_cfg(make_cfg) -> dict:
+    """The test-only task of tests/two_pair_task.py: two arm pairs, one hand each."""
+    cfg = make_cfg()
+    cfg["task"] = dict(
+        cfg["task"],
+        name="two_pairs",
+        sim_module="two_pair_task",
+        bimanual=True,
+        cameras=[],
+        configurations=["one"],
+        scene={},
+        time_limit_s=15.0,
+        subtasks=[
+            {"name": "reach_left", "instruction": "reach with the left arm"},
+            {"name": "reach_both", "instruction": "reach with both arms"},
+        ],
+    )
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def two_pair_demo(tmp_path_factory):
+    from bihil.config import compose_config, to_dict
+
+    cfg = to_dict(compose_config(["profile=test", f"paths.raw_dir={tmp_path_factory.mktemp('raw')}"]))
+    cfg = _two_pair_cfg(lambda: cfg)
+    return cfg, run_episode(cfg, "two_pairs_000", "one", 5, render=False, diagnostics=True)
+
+
+def test_two_pairs_each_have_a_controller_a_hand_and_a_base_pose(two_pair_demo):
+    """Each pair's follower follows its own leader; the right pair's base is turned half round, so its world
+    targets (the checks look at the TCP in the world) are reached only through world_to_base; the right hand
+    holds while only the left one is named."""
+    _, r = two_pair_demo
+    assert r.success, (r.completed, r.failure)
+    assert list(r.joints) == ["left/leader", "left/follower", "right/leader", "right/follower"]
+    assert r.joint_names["right/follower"] == [
+        f"right/follower/{j}" for j in ("joint1", "joint2", "joint3", "joint4", "gripper")
+    ]
+    left_span, both_span = r.spans
+    in_left = (r.t >= left_span.start_s) & (r.t < left_span.end_s)
+    right_q = r.joints["right/follower"]["position"][:, :4]
+    left_q = r.joints["left/follower"]["position"][:, :4]
+    assert np.ptp(left_q[in_left], axis=0).max() > 0.2  # the left arm moved ...
+    # ... the right one held (measured 4.5 mrad: the start, as its hand's impedance takes the arm's weight)
+    assert np.ptp(right_q[in_left], axis=0).max() < 0.01
+    in_both = (r.t >= both_span.start_s) & (r.t <= both_span.end_s)
+    assert np.ptp(right_q[in_both], axis=0).max() > 0.2 and np.ptp(left_q[in_both], axis=0).max() > 0.05
+    for p in ("left", "right"):
+        err = r.joints[f"{p}/leader"]["position"][:, :4] - r.joints[f"{p}/follower"]["position"][:, :4]
+        assert np.sqrt(np.mean(err**2)) < 2e-3  # each pair's own bilateral controller
+        assert np.abs(r.true_contact_torque[p]).max() < 1e-9  # nothing touched (the floor is out of reach)
+
+
+def test_two_pairs_record_one_topic_per_arm(two_pair_demo, tmp_path):
+    from mcap.reader import make_reader
+
+    from bihil.record.reader import read_episode_mcap
+    from bihil.record.recorder import to_recording
+    from bihil.record.writer import write_episode_mcap
+
+    cfg, r = two_pair_demo
+    path = tmp_path / "two_pairs_000.mcap"
+    write_episode_mcap(path, to_recording(cfg, r, "0" * 16))
+    with open(path, "rb") as f:
+        topics = sorted(c.topic for c in make_reader(f).get_summary().channels.values())
+    assert topics == [f"/{a}/joint_states" for a in ("left/follower", "left/leader", "right/follower", "right/leader")]
+    back = read_episode_mcap(path)
+    assert back.metadata["arms"] == list(r.joints) == list(back.joints)
+    assert back.metadata["joint_names"] == r.joint_names
+    np.testing.assert_array_equal(back.joints["right/follower"]["effort"], r.joints["right/follower"]["effort"])
+
+
+def test_world_to_base_inverts_base_to_world():
+    from bihil.sim.robot import OmxArm
+    from bihil.sim.task import ArmPair, base_to_world, quat_multiply, world_to_base, world_to_base_quat
+
+    half = math.sqrt(0.5)
+    pair = ArmPair("right", "right/leader/", "right/follower/", OmxArm(), (0.1, -0.3, 0.05), (half, 0.0, 0.0, half))
+    p = np.array([[0.4, 0.2, 0.1], [0.0, 0.0, 0.0]])
+    b = world_to_base(pair, p)
+    np.testing.assert_allclose(base_to_world(pair, b), p, atol=1e-12)
+    # 90 degrees about z: the world's +x is the base's -y
+    np.testing.assert_allclose(world_to_base(pair, np.array([1.1, -0.3, 0.05])), [0.0, -1.0, 0.0], atol=1e-12)
+    q = world_to_base_quat(pair, pair.base_quat)  # the base's own orientation is the identity in its frame
+    np.testing.assert_allclose(q, [1.0, 0.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(quat_multiply(pair.base_quat, q), pair.base_quat, atol=1e-12)
+
+
+def test_the_operator_refuses_a_plan_for_a_pair_the_world_lacks(make_cfg):
+    from bihil.sim.operator import ScriptedOperator
+    from bihil.sim.robot import OmxArm
+    from bihil.sim.task import GRIP_OPEN, SubtaskPlan, Waypoint
+
+    arm = OmxArm()
+    plan = [SubtaskPlan("a", "a", {"middle": [Waypoint(arm.home_tcp, GRIP_OPEN, 1.0)]})]
+    with pytest.raises(ValueError, match="names hands \\['middle'\\]"):
+        ScriptedOperator(
+            plan, {"": arm}, make_cfg()["sim"]["operator"], np.random.default_rng(0), {"": arm.q_home}, 1e-3
+        )
+
+
+def test_the_omx_file_and_the_kinematics_model_agree_on_limits():
+    """assets/omx.xml is the arm; ArmSpec holds the closed-form kinematics' copy of its limits."""
+    from bihil.sim.robot import OmxArm
+
+    arm = OmxArm()
+    model = arm.mjcf_spec().compile()
+    for j, name in enumerate(arm.joints):
+        np.testing.assert_array_equal(model.joint(name).range, arm.spec.ranges[j])
+        np.testing.assert_array_equal(model.actuator(name).ctrlrange, [-arm.torque_limits[j], arm.torque_limits[j]])
+    np.testing.assert_allclose(model.site("tcp").pos, [0, 0, arm.spec.tcp_offset])
+    assert 2 * model.geom("pad_l").size[2] == pytest.approx(arm.spec.pad_length)
+
+
+def test_hands_named_together_start_together_and_the_subtask_waits_for_the_slower(make_cfg):
+    """Two hands on one clock, leaders frozen: in subtask `a` only the left hand moves (1 s); in `b` both start at
+    the same step, the left for 1 s and the right for 3 s, and `b` ends only once the right one is through."""
+    from bihil.sim.operator import ScriptedOperator
+    from bihil.sim.robot import OmxArm
+    from bihil.sim.task import GRIP_OPEN, SubtaskPlan, Waypoint
+
+    arm = OmxArm()
+    x, y, z, p = arm.home_tcp
+    plan = [
+        SubtaskPlan("a", "a", {"left": [Waypoint((x + 0.04, y, z, p), GRIP_OPEN, 1.0)]}),
+        SubtaskPlan(
+            "b",
+            "b",
+            {
+                "left": [Waypoint((x, y, z, p), GRIP_OPEN, 1.0)],
+                "right": [Waypoint((x, y + 0.05, z, p), GRIP_OPEN, 3.0)],
+            },
+        ),
+    ]
+    op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=0.0, pause_s=[0.2, 0.2], converge_timeout_s=0.5)
+    q0 = {"left": arm.q_home, "right": arm.q_home}
+    op = ScriptedOperator(plan, {"left": arm, "right": arm}, op_cfg, np.random.default_rng(0), q0, 1e-3)
+    zero = {"left": np.zeros(5), "right": np.zeros(5)}
+    moving: dict[str, list[float]] = {"left": [], "right": []}
+    right_tau = []
+    for i in range(12_000):
+        t = i * 1e-3
+        tau = op.torque(t, q0, zero)
+        right_tau.append(tau["right"])
+        for side, hand in op.hands.items():
+            if hand._phase == "move":
+                moving[side].append(t)
+        if op.done:
+            break
+    assert op.done and [s.name for s in op.spans] == ["a", "b"]
+    a, b = op.spans
+    right_in_a = np.array(right_tau)[: int(a.end_s / 1e-3)]
+    assert np.ptp(right_in_a, axis=0).max() == 0.0  # the right hand held still: it is not named in `a`
+    left_b = [t for t in moving["left"] if t > a.end_s]
+    assert moving["right"][0] == pytest.approx(left_b[0])  # together, after the one pause
+    assert left_b[-1] < moving["right"][-1] - 1.5  # the left was through long before the right ...
+    assert b.end_s >= moving["right"][-1]  # ... and the subtask waited for the right
