@@ -143,6 +143,21 @@ def test_ik_follows_a_path_smoothly_and_refuses_the_unreachable(arm):
         arm.ik(np.zeros(4))
 
 
+def test_symmetric_grasp_keeps_the_wrist_roll_within_a_quarter_turn(arm):
+    """Whatever the fingers' closing direction, the chosen grasp (the pose or its half-turned twin) is reachable
+    from home with the wrist roll at most a quarter turn (and the arm's own yaw) from home's."""
+    home = arm.q_home[:6]
+    for yaw in np.linspace(-math.pi, math.pi, 13):
+        pose = _down(0.25, 0.05, 0.08, yaw)
+        chosen = arm.symmetric_grasp(pose)
+        assert np.allclose(chosen[:3], pose[:3])
+        # The same grasp: the fingers' axis (tool z) is the same, the closing line (tool y) the same up to sign.
+        r_p, r_c = quat_to_mat(pose[3:]), quat_to_mat(chosen[3:])
+        assert np.allclose(r_p[:, 2], r_c[:, 2]) and abs(r_p[:, 1] @ r_c[:, 1]) == pytest.approx(1.0)
+        q = arm.ik(chosen, home)
+        assert abs(q[5] - home[5]) <= math.pi / 2 + abs(q[0] - home[0]) + 1e-6
+
+
 def test_interpolate_is_a_line_and_a_slerp(arm):
     a = np.array([0.2, 0.0, 0.1, *tool_quat([0, 0, -1], [0, 1, 0])])
     b = np.array([0.3, 0.1, 0.2, *tool_quat([0, 0, -1], [1, 0, 0])])
@@ -375,3 +390,50 @@ def test_rfob_follows_the_true_contact_torque(bilateral, pair):
     # The shoulder and wrist pitches carry the press (~0.9 and ~0.3 N m RMS): correlation > 0.95 as for balls.
     for j in (1, 4):
         assert corr[j] > 0.95
+
+
+# --- the simulator's own operator and recording with the ALPHA arms ----------------------------------------------
+
+# The hand's joint impedance for this arm in the simulator's operator (sim.operator.stiffness/damping by arm
+# model): the gains of the harness above, the gripper as the 4-DOF arm's.
+ALPHA_HAND = {"stiffness": [*HAND_K.tolist(), 40.0], "damping": [*HAND_D.tolist(), 2.0]}
+
+
+@pytest.fixture(scope="module")
+def alpha_demo(tmp_path_factory):
+    from bihil.config import compose_config, to_dict
+    from bihil.sim.episode import run_episode
+
+    cfg = to_dict(compose_config(["profile=test", f"paths.raw_dir={tmp_path_factory.mktemp('raw')}"]))
+    for key, gains in ALPHA_HAND.items():
+        cfg["sim"]["operator"][key] = dict(cfg["sim"]["operator"][key], alpha=gains)
+    cfg["sim"]["operator"]["wobble_rad"] = 0.0
+    cfg["task"] = dict(
+        cfg["task"],
+        name="alpha_reach",
+        sim_module="alpha_reach_task",
+        bimanual=True,
+        cameras=list(CAMERAS),
+        configurations=["one"],
+        scene={},
+        time_limit_s=12.0,
+        subtasks=[
+            {"name": "reach_both", "instruction": "reach with both arms"},
+            {"name": "reach_left", "instruction": "reach with the left arm"},
+        ],
+    )
+    return cfg, run_episode(cfg, "alpha_reach_000", "one", 3, render=True, diagnostics=True)
+
+
+def test_the_simulators_operator_drives_both_alpha_pairs(alpha_demo):
+    cfg, r = alpha_demo
+    assert r.success, (r.completed, r.failure)
+    assert list(r.joints) == ["left/leader", "left/follower", "right/leader", "right/follower"]
+    assert r.joint_names["left/follower"] == [f"left/follower/{j}" for j in AlphaArm().joints]
+    for p in PAIRS:
+        err = r.joints[f"{p}/leader"]["position"][:, :6] - r.joints[f"{p}/follower"]["position"][:, :6]
+        rms = np.sqrt(np.mean(err**2))
+        print(f"\n{p}: tracking RMS over the episode {rms * 1e3:.3f} mrad")
+        assert rms < 2e-3
+        assert np.abs(r.true_contact_torque[p]).max() < 1e-9  # the arms stay apart and off the table
+    assert set(r.frames) == set(CAMERAS) and all(len(f) == len(r.frame_t) > 0 for f in r.frames.values())

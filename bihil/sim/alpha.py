@@ -3,7 +3,9 @@ kinematics read from its MJCF file and a damped-least-squares 6-D inverse kinema
 
 A TCP pose is (x, y, z, qw, qx, qy, qz) in the arm's BASE frame: the position of the `tcp` site and the
 orientation of its frame (z along the fingers, the approach direction; y the direction the left finger
-opens). `tool_quat` builds that quaternion from an approach and an opening direction.
+opens). `tool_quat` builds that quaternion from an approach and an opening direction; `AlphaArm.symmetric_grasp`
+picks, of a grasp and its twin turned half round about the fingers (the same grasp for two symmetric fingers),
+the one nearer to the arm's current joints: plan with it, or a wrist roll may run into its end stop.
 
 The kinematic chain (body offsets, joint axes, the tcp site) is read from the compiled MJCF once, so the
 numpy kinematics and the simulated arm cannot disagree (tests/test_alpha_arm.py checks them against
@@ -138,6 +140,21 @@ def tool_quat(approach: np.ndarray, opening: np.ndarray) -> np.ndarray:
     y = y / ny
     x = np.cross(y, z)
     return mat_to_quat(np.stack([x, y, z], axis=-1))
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The Hamilton product a * b of quaternions (w, x, y, z), (..., 4)."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -457,6 +474,20 @@ class AlphaArm:
         mid = np.unique(np.concatenate([np.arange(0, n, s.refine_stride), knots]))
         q_mid = self._solve(flat[mid], _interp_rows(mid, knots, q_k), s.max_iter)[0]
         return self._solve(flat, _interp_rows(np.arange(n), mid, q_mid), s.max_iter)
+
+    def symmetric_grasp(self, pose: np.ndarray, q_ref: np.ndarray | None = None) -> np.ndarray:
+        """The two-finger gripper grasps the same with its tcp frame turned half round about the fingers' axis:
+        of `pose` (7,) and that twin, the one whose IK solution (seeded at `q_ref`, default home) lies nearer to
+        `q_ref` in joint space (the wrist roll turns the short way, and away from its end stops). Raises
+        UnreachableError if neither is reachable."""
+        pose = np.asarray(pose, dtype=float)
+        q_ref = self.q_home[: self.n_arm] if q_ref is None else self._arm_q(q_ref)
+        twin = np.concatenate([pose[:3], quat_multiply(pose[3:], np.array([0.0, 0.0, 0.0, 1.0]))])
+        res = self.solve(np.stack([pose, twin]), np.stack([q_ref, q_ref]))
+        if not res.ok.any():
+            self.ik(pose, q_ref)  # raises, naming the pose
+        cost = np.where(res.ok, np.abs(res.q - q_ref).sum(axis=-1), np.inf)
+        return (pose, twin)[int(np.argmin(cost))]
 
     def interpolate(self, start: np.ndarray, goal: np.ndarray, s: np.ndarray) -> np.ndarray:
         """Straight line in position, slerp in orientation, at path parameters s (N,) -> (N, 7). The caller
