@@ -256,11 +256,9 @@ def test_cameras_see_the_table_centre(world):
 # --- bilateral control on both pairs -----------------------------------------------------------------------------
 
 # The test's hand: a joint impedance on each leader toward IK targets (the scripted operator's hand, without its
-# state machine). [N m/rad], [N m s/rad]; the gripper squeezed shut with GRIP_SQUEEZE [N].
-HAND_K = np.array([10.0, 12.0, 10.0, 4.0, 4.0, 2.0])
-HAND_D = np.array([0.6, 0.8, 0.6, 0.2, 0.2, 0.1])
+# state machine), with the config's gains for this arm (sim.operator.stiffness/damping.alpha); the gripper
+# squeezed shut with GRIP_SQUEEZE [N].
 GRIP_SQUEEZE = 3.0
-GRIP_D = 2.0
 FREE_S = 2.4  # both arms move freely, then each presses its closed fingertips onto the table
 
 
@@ -294,6 +292,8 @@ def bilateral(arm):
 
     sim = to_dict(compose_config(["profile=test"]))["sim"]
     c = sim["controller"]
+    hand_k = np.array(sim["operator"]["stiffness"]["alpha"])
+    hand_d = np.array(sim["operator"]["damping"]["alpha"])
     gains = Gains(c["kp"], c["kd"], c["kf"], c["g_dob"], c["g_vel"])
     dt = float(sim["timestep"])
     scene = build_world(BimanualWorld(), CAMERA_CFG)
@@ -337,8 +337,8 @@ def bilateral(arm):
             data.ctrl[p["act"]] = tau = ctrl.step(theta, p["model"](data.qfrc_bias, ctrl.obs.w))
             w = ctrl.obs.w
             hand = np.empty(7)
-            hand[:6] = HAND_K * (p["q_ref"][k] - theta[:6]) + HAND_D * (p["dq_ref"][k] - w[:6])
-            hand[6] = -GRIP_SQUEEZE - GRIP_D * w[6]
+            hand[:6] = hand_k[:6] * (p["q_ref"][k] - theta[:6]) + hand_d[:6] * (p["dq_ref"][k] - w[:6])
+            hand[6] = -GRIP_SQUEEZE - hand_d[6] * w[6]
             data.qfrc_applied[p["leader_dof"]] = hand
             p["theta"][k], p["tau"][k] = ctrl.obs.theta, ctrl.obs.tau_reac
             p["sat"][k] = np.abs(tau) >= ctrl.tau_limit
@@ -394,10 +394,6 @@ def test_rfob_follows_the_true_contact_torque(bilateral, pair):
 
 # --- the simulator's own operator and recording with the ALPHA arms ----------------------------------------------
 
-# The hand's joint impedance for this arm in the simulator's operator (sim.operator.stiffness/damping by arm
-# model): the gains of the harness above, the gripper as the 4-DOF arm's.
-ALPHA_HAND = {"stiffness": [*HAND_K.tolist(), 40.0], "damping": [*HAND_D.tolist(), 2.0]}
-
 
 @pytest.fixture(scope="module")
 def alpha_demo(tmp_path_factory):
@@ -405,8 +401,6 @@ def alpha_demo(tmp_path_factory):
     from bihil.sim.episode import run_episode
 
     cfg = to_dict(compose_config(["profile=test", f"paths.raw_dir={tmp_path_factory.mktemp('raw')}"]))
-    for key, gains in ALPHA_HAND.items():
-        cfg["sim"]["operator"][key] = dict(cfg["sim"]["operator"][key], alpha=gains)
     cfg["sim"]["operator"]["wobble_rad"] = 0.0
     cfg["task"] = dict(
         cfg["task"],
@@ -419,7 +413,7 @@ def alpha_demo(tmp_path_factory):
         time_limit_s=12.0,
         subtasks=[
             {"name": "reach_both", "instruction": "reach with both arms"},
-            {"name": "reach_left", "instruction": "reach with the left arm"},
+            {"name": "pick_box", "instruction": "pick up the box with the left arm"},
         ],
     )
     return cfg, run_episode(cfg, "alpha_reach_000", "one", 3, render=True, diagnostics=True)
@@ -435,5 +429,10 @@ def test_the_simulators_operator_drives_both_alpha_pairs(alpha_demo):
         rms = np.sqrt(np.mean(err**2))
         print(f"\n{p}: tracking RMS over the episode {rms * 1e3:.3f} mrad")
         assert rms < 2e-3
-        assert np.abs(r.true_contact_torque[p]).max() < 1e-9  # the arms stay apart and off the table
+    # The right arm touched nothing; the left one held the box between its pads (its gripper felt it).
+    assert np.abs(r.true_contact_torque["right"]).max() < 1e-9
+    pick = r.spans[1]
+    holding = (r.t > pick.end_s - 0.5) & (r.t <= pick.end_s)
+    grip = r.joints["left/follower"]["position"][holding, 6]
+    assert np.all(grip > 0.013) and np.all(grip < 0.017)  # the fingers stopped on the 30 mm box: 15 mm each
     assert set(r.frames) == set(CAMERAS) and all(len(f) == len(r.frame_t) > 0 for f in r.frames.values())

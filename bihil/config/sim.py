@@ -52,9 +52,15 @@ class OperatorConfig:
     """The scripted human: a hand holding the leader with a soft joint impedance along a plan."""
 
     # Hand impedance per arm model (bihil.sim.robot: `ArmModel.name`), one value per joint, gripper last:
-    # [N m/rad] and [N m s/rad] for the arm, [N/m] and [N s/m] for the gripper.
-    stiffness: dict[str, list[float]] = field(default_factory=lambda: {"omx": [6.0, 8.0, 6.0, 3.0, 40.0]})
-    damping: dict[str, list[float]] = field(default_factory=lambda: {"omx": [0.4, 0.5, 0.4, 0.2, 2.0]})
+    # [N m/rad] and [N m s/rad] for the arm, [N/m] and [N s/m] for the gripper. "alpha" (ALPHA-alpha, 6-DOF):
+    # stiffer at the shoulder and elbow, which carry the longer, heavier arm; the hand lags its plan by ~10 mrad RMS
+    # and the followers track to ~0.1 mrad (tests/test_alpha_arm.py, 2026-12-16).
+    stiffness: dict[str, list[float]] = field(
+        default_factory=lambda: {"omx": [6.0, 8.0, 6.0, 3.0, 40.0], "alpha": [10.0, 12.0, 10.0, 4.0, 4.0, 2.0, 40.0]}
+    )
+    damping: dict[str, list[float]] = field(
+        default_factory=lambda: {"omx": [0.4, 0.5, 0.4, 0.2, 2.0], "alpha": [0.6, 0.8, 0.6, 0.2, 0.2, 0.1, 2.0]}
+    )
     speed: float = 1.2  # scales every segment's duration by 1/speed (1.2: episodes of about a minute)
     speed_jitter: float = 0.15  # relative spread of segment durations, episode to episode
     pause_s: list[float] = field(default_factory=lambda: [0.2, 0.8])  # min/max pause between subtasks
