@@ -40,7 +40,8 @@ GRIP_OPEN_FRACTION = 0.85
 @dataclass(frozen=True)
 class DlsSettings:
     """Damped least squares, dq = J^T (J J^T + lambda^2 I)^-1 e, on e = (position error [m], orientation error
-    [rad] x `rot_weight` [m/rad]). Defaults measured on the workspace grid of tests/test_alpha_arm.py."""
+    [rad] x `rot_weight` [m/rad]). Defaults checked on the workspace grid and the path of tests/test_alpha_arm.py
+    (2026-12-16)."""
 
     damping: float = 0.01  # lambda [m]: bounds the step near singularities (wrist aligned, arm stretched)
     rot_weight: float = 0.1  # 0.01 rad of orientation weighs as 1 mm of position
@@ -54,10 +55,12 @@ class DlsSettings:
     stall: float = 1e-3
     patience: int = 10
     # A path is solved in sequence at knots this far apart along it (position + rot_weight x angle), each from the
-    # previous knot's solution, then refined in one batch from the knots' interpolation: a 2000-sample move costs
-    # a few dozen sequential solves instead of 2000.
-    knot_spacing: float = 0.02  # [m]
-    refine_stride: int = 10  # samples; linear interpolation over 10 ms of a move is within ~1e-5 m of the path
+    # previous knot's solution, then refined in one batch from the knots' interpolation: a 1500-sample move (0.3 m)
+    # costs about 7 sequential solves instead of 1500 (tests/test_alpha_arm.py).
+    knot_spacing: float = 0.05  # [m]
+    # samples: refined first at every 10th, then all from their interpolation (on that path 102 of the 1500 samples
+    # then need an iteration, the rest are within tolerance at once)
+    refine_stride: int = 10
     max_knot_jump: float = 0.5  # [rad] between neighbouring knots: more is a branch switch, not a smooth path
 
 
