@@ -225,6 +225,38 @@ def test_leaders_touch_nothing_and_no_camera_draws_them(world):
     assert data.ncon == 0  # at home nothing touches: arms above the table
 
 
+def test_followers_touch_objects_and_each_other_but_not_themselves(world):
+    scene, model = world
+
+    def collide(a: int, b: int) -> bool:
+        return bool(
+            (model.geom_contype[a] & model.geom_conaffinity[b]) or (model.geom_contype[b] & model.geom_conaffinity[a])
+        )
+
+    def geoms(prefix: str) -> list[int]:
+        bodies = [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name.startswith(prefix)]
+        return [g for g in bodies if model.geom_contype[g] or model.geom_conaffinity[g]]
+
+    left, right, table = geoms("left/follower/"), geoms("right/follower/"), model.geom("table").id
+    assert left and right
+    assert all(collide(g, table) for g in left + right)
+    assert all(collide(a, b) for a in left for b in right)
+    assert not any(collide(a, b) for a in left for b in left)
+    pads = [model.geom(f"left/follower/pad_{s}").id for s in "lr"]
+    assert set(pads) <= set(left)  # the pads are collision geoms ...
+    assert all(model.geom_group[g] == 2 for g in pads)  # ... that the cameras show
+
+
+def test_a_missing_or_broken_arm_file_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.xml"):
+        AlphaArm(mjcf_file=tmp_path / "missing.xml").mjcf_spec()
+    bad = tmp_path / "bad.xml"
+    text = AlphaArm().mjcf_file.read_text().replace('<site name="tcp"', '<site name="tool"')
+    bad.write_text(text)
+    with pytest.raises(ValueError, match="bad.xml: the arm has no site named 'tcp'"):
+        AlphaArm(mjcf_file=bad).fk(np.zeros(6))
+
+
 def test_world_fields_come_from_the_scene_config_and_unknown_ones_pass_through():
     w, rest = BimanualWorld.take({"base_y": 0.32, "side_camera_pos": [-0.5, 0.0, 0.3], "cup_height": 0.07})
     assert w.base_y == 0.32 and w.side_camera_pos == (-0.5, 0.0, 0.3) and rest == {"cup_height": 0.07}

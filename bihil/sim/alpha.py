@@ -206,10 +206,16 @@ def chain_from_model(model: mujoco.MjModel, path: Path) -> Chain:
     def quat_mat(q) -> np.ndarray:
         return quat_to_mat(np.asarray(q, dtype=float))
 
+    def named(kind: str, name: str):
+        try:
+            return getattr(model, kind)(name)
+        except KeyError as err:
+            raise ValueError(f"{path}: the arm has no {kind} named {name!r}") from err
+
     pos, rot, axes, lo, hi = [], [], [], [], []
-    prev = model.body("base").id
+    prev = named("body", "base").id
     for name in ARM_JOINTS:
-        j = model.joint(name)
+        j = named("joint", name)
         b = int(j.bodyid[0])
         if int(model.body_parentid[b]) != prev:
             raise ValueError(f"{path}: joint {name}'s body is not a child of the previous joint's body")
@@ -221,7 +227,7 @@ def chain_from_model(model: mujoco.MjModel, path: Path) -> Chain:
         lo.append(float(j.range[0]))
         hi.append(float(j.range[1]))
         prev = b
-    site = model.site(TCP_SITE)
+    site = named("site", TCP_SITE)
     if int(site.bodyid[0]) != prev:
         raise ValueError(f"{path}: site {TCP_SITE!r} must be on the body of {ARM_JOINTS[-1]}")
     return Chain(
