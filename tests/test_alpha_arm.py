@@ -42,6 +42,7 @@ def test_alpha_conforms_to_the_arm_model_protocol(arm):
     # XM540 (10 N m) at the shoulder and elbow, XM430 (4.1 N m) at the wrist, 10 N at the fingers.
     assert arm.torque_limits.tolist() == [10.0, 10.0, 10.0, 4.1, 4.1, 4.1, 10.0]
     assert 0 < arm.grip_open < arm.joint_ranges[-1, 1]
+    assert arm.pad_half_size.tolist() == [0.010, 0.003, 0.020]
 
 
 def test_the_mjcf_uses_default_classes_and_torque_motors(arm):

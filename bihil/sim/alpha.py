@@ -281,6 +281,12 @@ class AlphaArm:
         """(7, 2): the joint limits, gripper last [rad] / [m]."""
         return np.array([self._model.joint(j).range.copy() for j in self.joints])
 
+    @cached_property
+    def pad_half_size(self) -> np.ndarray:
+        """(3,) half-extents of a finger pad [m], in the tcp frame's axes: the pads are centred on the tcp along z
+        (the fingertips are pad_half_size[2] beyond it), their inner faces at +-gripper along y."""
+        return self._model.geom("pad_l").size.copy()
+
     @property
     def grip_open(self) -> float:
         return float(self.joint_ranges[-1, 1] * GRIP_OPEN_FRACTION)
