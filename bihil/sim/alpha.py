@@ -3,7 +3,9 @@ kinematics read from its MJCF file and a damped-least-squares 6-D inverse kinema
 
 A TCP pose is (x, y, z, qw, qx, qy, qz) in the arm's BASE frame: the position of the `tcp` site and the
 orientation of its frame (z along the fingers, the approach direction; y the direction the left finger
-opens). `tool_quat` builds that quaternion from an approach and an opening direction.
+opens). `tool_quat` builds that quaternion from an approach and an opening direction; `AlphaArm.symmetric_grasp`
+picks, of a grasp and its twin turned half round about the fingers (the same grasp for two symmetric fingers),
+the one nearer to the arm's current joints: plan with it, or a wrist roll may run into its end stop.
 
 The kinematic chain (body offsets, joint axes, the tcp site) is read from the compiled MJCF once, so the
 numpy kinematics and the simulated arm cannot disagree (tests/test_alpha_arm.py checks them against
@@ -38,7 +40,8 @@ GRIP_OPEN_FRACTION = 0.85
 @dataclass(frozen=True)
 class DlsSettings:
     """Damped least squares, dq = J^T (J J^T + lambda^2 I)^-1 e, on e = (position error [m], orientation error
-    [rad] x `rot_weight` [m/rad]). Defaults measured on the workspace grid of tests/test_alpha_arm.py."""
+    [rad] x `rot_weight` [m/rad]). Defaults checked on the workspace grid and the path of tests/test_alpha_arm.py
+    (2026-12-16)."""
 
     damping: float = 0.01  # lambda [m]: bounds the step near singularities (wrist aligned, arm stretched)
     rot_weight: float = 0.1  # 0.01 rad of orientation weighs as 1 mm of position
@@ -46,12 +49,18 @@ class DlsSettings:
     tol_pos: float = 1e-5  # [m] converged (100x tighter than the 1 mm the operator needs)
     tol_rot: float = 1e-4  # [rad]
     max_iter: int = 200  # from a cold seed; a warm start along a path needs 1-3
-    stall: float = 1e-9  # [m] a sample whose weighted error changes less than this in an iteration is given up on
+    # A sample whose weighted error has not shrunk by this fraction below its best for `patience` iterations is
+    # given up on: converging samples shrink it by > 50 % an iteration, ones stuck on a limit or at the edge of
+    # the reach hardly or not at all (or oscillate).
+    stall: float = 1e-3
+    patience: int = 10
     # A path is solved in sequence at knots this far apart along it (position + rot_weight x angle), each from the
-    # previous knot's solution, then refined in one batch from the knots' interpolation: a 2000-sample move costs
-    # a few dozen sequential solves instead of 2000.
-    knot_spacing: float = 0.02  # [m]
-    refine_stride: int = 10  # samples; linear interpolation over 10 ms of a move is within ~1e-5 m of the path
+    # previous knot's solution, then refined in one batch from the knots' interpolation: a 1500-sample move (0.3 m)
+    # costs about 7 sequential solves instead of 1500 (tests/test_alpha_arm.py).
+    knot_spacing: float = 0.05  # [m]
+    # samples: refined first at every 10th, then all from their interpolation (on that path 102 of the 1500 samples
+    # then need an iteration, the rest are within tolerance at once)
+    refine_stride: int = 10
     max_knot_jump: float = 0.5  # [rad] between neighbouring knots: more is a branch switch, not a smooth path
 
 
@@ -136,6 +145,21 @@ def tool_quat(approach: np.ndarray, opening: np.ndarray) -> np.ndarray:
     return mat_to_quat(np.stack([x, y, z], axis=-1))
 
 
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The Hamilton product a * b of quaternions (w, x, y, z), (..., 4)."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
 def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Spherical interpolation between unit quaternions q0, q1 (4,) at s (N,), the shorter way -> (N, 4)."""
     q0 = np.asarray(q0, dtype=float) / np.linalg.norm(q0)
@@ -182,10 +206,16 @@ def chain_from_model(model: mujoco.MjModel, path: Path) -> Chain:
     def quat_mat(q) -> np.ndarray:
         return quat_to_mat(np.asarray(q, dtype=float))
 
+    def named(kind: str, name: str):
+        try:
+            return getattr(model, kind)(name)
+        except KeyError as err:
+            raise ValueError(f"{path}: the arm has no {kind} named {name!r}") from err
+
     pos, rot, axes, lo, hi = [], [], [], [], []
-    prev = model.body("base").id
+    prev = named("body", "base").id
     for name in ARM_JOINTS:
-        j = model.joint(name)
+        j = named("joint", name)
         b = int(j.bodyid[0])
         if int(model.body_parentid[b]) != prev:
             raise ValueError(f"{path}: joint {name}'s body is not a child of the previous joint's body")
@@ -197,12 +227,20 @@ def chain_from_model(model: mujoco.MjModel, path: Path) -> Chain:
         lo.append(float(j.range[0]))
         hi.append(float(j.range[1]))
         prev = b
-    site = model.site(TCP_SITE)
+    site = named("site", TCP_SITE)
     if int(site.bodyid[0]) != prev:
         raise ValueError(f"{path}: site {TCP_SITE!r} must be on the body of {ARM_JOINTS[-1]}")
     return Chain(
         np.array(pos), np.array(rot), np.array(axes), np.array(lo), np.array(hi), site.pos.copy(), quat_mat(site.quat)
     )
+
+
+@dataclass(frozen=True)
+class IkResult:
+    q: np.ndarray  # (..., 6) the best joint angles found, within the limits
+    pos_err: np.ndarray  # (...,) [m]
+    rot_err: np.ndarray  # (...,) [rad]
+    ok: np.ndarray  # (...,) within DlsSettings' tolerance
 
 
 @dataclass(frozen=True, eq=False)
@@ -242,6 +280,12 @@ class AlphaArm:
     def joint_ranges(self) -> np.ndarray:
         """(7, 2): the joint limits, gripper last [rad] / [m]."""
         return np.array([self._model.joint(j).range.copy() for j in self.joints])
+
+    @cached_property
+    def pad_half_size(self) -> np.ndarray:
+        """(3,) half-extents of a finger pad [m], in the tcp frame's axes: the pads are centred on the tcp along z
+        (the fingertips are pad_half_size[2] beyond it), their inner faces at +-gripper along y."""
+        return self._model.geom("pad_l").size.copy()
 
     @property
     def grip_open(self) -> float:
@@ -314,14 +358,17 @@ class AlphaArm:
         active = np.arange(len(q))
         w = np.array([1.0, 1.0, 1.0, s.rot_weight, s.rot_weight, s.rot_weight])
         lam2 = s.damping**2 * np.eye(6)
-        cost = np.full(len(q), np.inf)
+        best = np.full(len(q), np.inf)
+        since_best = np.zeros(len(q), dtype=int)
         for it in range(max_iter + 1):
             e_p, e_r, jac = self._errors(q[active], p_t[active], r_t[active])
             ep[active] = np.linalg.norm(e_p, axis=-1)
             er[active] = np.linalg.norm(e_r, axis=-1)
             new_cost = ep[active] + s.rot_weight * er[active]
-            stalled = np.abs(cost[active] - new_cost) < s.stall
-            cost[active] = new_cost
+            improved = new_cost < best[active] * (1 - s.stall)
+            best[active] = np.minimum(best[active], new_cost)
+            since_best[active] = np.where(improved, 0, since_best[active] + 1)
+            stalled = since_best[active] >= s.patience
             done = ((ep[active] < s.tol_pos) & (er[active] < s.tol_rot)) | stalled
             active = active[~done]
             if len(active) == 0 or it == max_iter:
@@ -359,13 +406,13 @@ class AlphaArm:
             f"(best: {ep[i] * 1000:.2f} mm, {er[i]:.4f} rad off{limits}; {int(bad.sum())} of {len(bad)} poses)"
         )
 
-    def ik(self, poses: np.ndarray, q_seed: np.ndarray | None = None) -> np.ndarray:
-        """(..., 7) TCP poses -> (..., 6) joint angles within the limits, to DlsSettings' tolerance.
+    def solve(self, poses: np.ndarray, q_seed: np.ndarray | None = None) -> IkResult:
+        """`ik` without raising: the best joint angles found for each pose and how far they are from it.
 
         `q_seed` None: each pose independently, from home and then the restart seeds. `q_seed` of the poses'
         shape (..., 6): one seed per pose. `q_seed` (6,) with a path of poses (N, 7): the path is followed from
         the seed (sequentially at knots `knot_spacing` apart, then refined in one batch), so the solution
-        stays on the seed's branch and moves smoothly. Raises UnreachableError naming the first pose missed."""
+        stays on the seed's branch and moves smoothly."""
         poses = np.asarray(poses, dtype=float)
         if poses.shape[-1] != self.pose_dim:
             raise ValueError(
@@ -383,10 +430,23 @@ class AlphaArm:
             q, ep, er = self._solve(flat, seeds, self.dls.max_iter)
         else:
             q, ep, er = self._cold(flat)
-        bad = (ep >= self.dls.tol_pos) | (er >= self.dls.tol_rot)
-        if bad.any():
-            self._raise_unreachable(flat, q, ep, er, bad)
-        return q.reshape(*lead, self.n_arm)
+        ok = (ep < self.dls.tol_pos) & (er < self.dls.tol_rot)
+        return IkResult(q.reshape(*lead, self.n_arm), ep.reshape(lead), er.reshape(lead), ok.reshape(lead))
+
+    def ik(self, poses: np.ndarray, q_seed: np.ndarray | None = None) -> np.ndarray:
+        """(..., 7) TCP poses -> (..., 6) joint angles within the limits, to DlsSettings' tolerance (seeds as
+        `solve`). Raises UnreachableError naming the first pose missed."""
+        res = self.solve(poses, q_seed)
+        if not res.ok.all():
+            flat = np.asarray(poses, dtype=float).reshape(-1, self.pose_dim)
+            self._raise_unreachable(
+                flat,
+                res.q.reshape(-1, self.n_arm),
+                res.pos_err.reshape(-1),
+                res.rot_err.reshape(-1),
+                ~res.ok.reshape(-1),
+            )
+        return res.q
 
     def _cold(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         s = self.dls
@@ -429,6 +489,20 @@ class AlphaArm:
         mid = np.unique(np.concatenate([np.arange(0, n, s.refine_stride), knots]))
         q_mid = self._solve(flat[mid], _interp_rows(mid, knots, q_k), s.max_iter)[0]
         return self._solve(flat, _interp_rows(np.arange(n), mid, q_mid), s.max_iter)
+
+    def symmetric_grasp(self, pose: np.ndarray, q_ref: np.ndarray | None = None) -> np.ndarray:
+        """The two-finger gripper grasps the same with its tcp frame turned half round about the fingers' axis:
+        of `pose` (7,) and that twin, the one whose IK solution (seeded at `q_ref`, default home) lies nearer to
+        `q_ref` in joint space (the wrist roll turns the short way, and away from its end stops). Raises
+        UnreachableError if neither is reachable."""
+        pose = np.asarray(pose, dtype=float)
+        q_ref = self.q_home[: self.n_arm] if q_ref is None else self._arm_q(q_ref)
+        twin = np.concatenate([pose[:3], quat_multiply(pose[3:], np.array([0.0, 0.0, 0.0, 1.0]))])
+        res = self.solve(np.stack([pose, twin]), np.stack([q_ref, q_ref]))
+        if not res.ok.any():
+            self.ik(pose, q_ref)  # raises, naming the pose
+        cost = np.where(res.ok, np.abs(res.q - q_ref).sum(axis=-1), np.inf)
+        return (pose, twin)[int(np.argmin(cost))]
 
     def interpolate(self, start: np.ndarray, goal: np.ndarray, s: np.ndarray) -> np.ndarray:
         """Straight line in position, slerp in orientation, at path parameters s (N,) -> (N, 7). The caller
