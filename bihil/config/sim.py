@@ -18,7 +18,6 @@ class SubtaskConfig:
 class TaskConfig:
     name: str = MISSING
     sim_module: str = MISSING  # python module under bihil.sim that builds the scene and the operator plan
-    bimanual: bool = False
     cameras: list[str] = field(default_factory=list)
     configurations: list[str] = field(default_factory=list)
     subtasks: list[SubtaskConfig] = field(default_factory=list)

@@ -2,7 +2,6 @@
 # Configuration `left`: green ball on the left, white on the right; `right`: the two swap.
 name: balls
 sim_module: bihil.sim.balls
-bimanual: false
 cameras: [top, gripper]
 configurations: [left, right]
 time_limit_s: 120.0
