@@ -140,8 +140,8 @@ def _processed_root(cfg: Mapping[str, Any]) -> Path:
 SPECS: dict[str, StageSpec] = {
     s.name: s
     for s in (
-        # The recorder keys each episode by task, sim config, seed and version (bihil.record.recorder), not
-        # by code: a re-run after a simulator edit keeps existing recordings, so code is not hashed here.
+        # Recordings are data: an edit to the code does not re-record them by itself (hash_code=False). When
+        # the stage runs, the recorder redoes only the episodes whose key changed (bihil.record.recorder).
         StageSpec(
             "record", "flows/record.py", "run", ("task", "sim", "seed", "n_episodes", "paths.raw_dir"),
             lambda c, v: [], lambda c, v: [_layout(c).raw_dir], _raw_root, hash_code=False,
@@ -153,7 +153,8 @@ SPECS: dict[str, StageSpec] = {
             _processed_root,
         ),
         StageSpec(
-            "annotate", "flows/annotate.py", "annotate_flow", ("data.annotate", "data.labels", "task.subtasks", "task.name"),
+            "annotate", "flows/annotate.py", "annotate_flow",
+            ("data.annotate", "data.labels", "task.subtasks", "task.name"),
             lambda c, v: [_layout(c).episodes_path, _layout(c).frames_dir, *_annotation_sources(c)],
             lambda c, v: [_layout(c).annotations_path, _layout(c).processed_dir / "labels.parquet"],
             _processed_root,
@@ -184,7 +185,8 @@ SPECS: dict[str, StageSpec] = {
             _runs_task_dir,
         ),
         StageSpec(
-            "train_low", "flows/train.py", "train_low_flow", ("low", "train", "seed", "embed.text", "data.labels", "paths.runs_dir"),
+            "train_low", "flows/train.py", "train_low_flow",
+            ("low", "train", "seed", "embed.text", "data.labels", "paths.runs_dir"),
             lambda c, v: [
                 _layout(c).episodes_path, _layout(c).dabi_dir, _layout(c).frames_dir,
                 _layout(c).processed_dir / "embeddings",
@@ -201,7 +203,8 @@ SPECS: dict[str, StageSpec] = {
             _runs_task_dir,
         ),
         StageSpec(
-            "evaluate", "flows/evaluate.py", "run", ("eval", "aggregate", "high", "low", "sim", "task", "embed", "seed"),
+            "evaluate", "flows/evaluate.py", "run",
+            ("eval", "aggregate", "high", "low", "sim", "task", "embed", "seed"),
             lambda c, v: [*_eval_train_dirs(c), _encoders_dir(c), _layout(c).processed_dir / "embeddings"],
             lambda c, v: [_runs(c).eval_dir()],
             _runs_task_dir,
