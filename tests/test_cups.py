@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -189,3 +191,85 @@ def test_scene_config_is_checked(scene):
     with pytest.raises(ValueError, match="base_radius"):
         CupsScene.from_cfg({"base_radius": 0.03})
     assert CupsScene.from_cfg({"rim_radius": 0.02}).rim_radius == 0.02
+
+
+# --- the task on the bimanual world -------------------------------------------------------------------------
+
+# At the test profile's hand speed the right hand has the top cup in the right middle cup after ~6 s
+# (measured 2026-12-16); 8 s of simulation records that subtask and its check.
+SHORT_EPISODE_S = 8.0
+
+
+@pytest.fixture(scope="module")
+def cups_cfg():
+    from bihil.config import compose_config, to_dict
+
+    def make(*overrides: str) -> dict:
+        return to_dict(compose_config(["profile=test", "task=cups", *overrides]))
+
+    return make
+
+
+def test_scene_plan_and_checks_at_the_start(cups_cfg):
+    from bihil.sim import cups
+
+    cfg = cups_cfg()
+    sim = cfg["sim"]
+    scene = cups.build_scene(cfg["task"]["scene"], "default", np.random.default_rng(3), sim["camera"], 0.01)
+    model = scene.spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    assert set(scene.pairs) == {"left", "right"}
+    assert scene.pairs["left"].base_pos[1] == pytest.approx(cfg["task"]["scene"]["base_y"])
+    start = scene.facts["cups_start"]
+    assert start["top"][2] > start["middle_left"][2] > start["base_left"][2] == 0.0
+    # Seeded: the pyramid moves with the seed, and the same seed gives the same scene.
+    again = cups.build_scene(cfg["task"]["scene"], "default", np.random.default_rng(3), sim["camera"], 0.01)
+    other = cups.build_scene(cfg["task"]["scene"], "default", np.random.default_rng(4), sim["camera"], 0.01)
+    assert again.facts["cups_start"] == start and other.facts["cups_start"] != start
+    checks = cups.subtask_checks(model, scene)
+    assert set(checks) == {s["name"] for s in cfg["task"]["subtasks"]}
+    assert not any(check(data) for check in checks.values())
+    assert cups.failure_check(model, scene)(data) is None
+    plan = cups.make_plan(scene, cfg["task"]["subtasks"], sim["operator"], np.random.default_rng(3))
+    hands = [sorted(p.waypoints) for p in plan]
+    assert hands[:4] == [["right"], ["left"], ["right"], ["left"]]
+    assert all(h == ["left", "right"] for h in hands[4:])  # the last four take both arms
+    with pytest.raises(ValueError, match="configuration"):
+        cups.build_scene({}, "left", np.random.default_rng(0), sim["camera"], 0.01)
+    with pytest.raises(ValueError, match="unknown keys"):
+        cups.build_scene({"rim_radus": 0.02}, "default", np.random.default_rng(0), sim["camera"], 0.01)
+
+
+def test_short_recording_reads_back_with_the_mcap_reader(cups_cfg, tmp_path):
+    """One short episode on the test profile: the first subtask's check passes, and the MCAP file carries
+    every arm's joint states at 1 kHz and every camera, as the mcap library reads it."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from bihil.record.recorder import ANNOTATION_SUFFIX, record_episode
+
+    cfg = cups_cfg(f"paths.raw_dir={tmp_path}", f"task.time_limit_s={SHORT_EPISODE_S}")
+    summary = record_episode(cfg, 0)
+    assert summary.subtasks_completed >= 1 and summary.failure is None
+    counts: dict[str, int] = {}
+    names: dict[str, list[str]] = {}
+    with open(summary.path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        for _, channel, _, decoded in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic.endswith("joint_states"):
+                names.setdefault(channel.topic, [j.name for j in decoded.joints])
+    facts = {k: json.loads(v) for k, v in meta["episode"].items()}
+    arms = ["left/leader", "left/follower", "right/leader", "right/follower"]
+    assert facts["arms"] == arms and facts["task"] == "cups"
+    cams = ["top", "side", "left_gripper", "right_gripper"]
+    assert set(counts) == {f"/{a}/joint_states" for a in arms} | {f"/camera/{c}/compressed" for c in cams}
+    n = facts["n_joint_samples"]
+    assert n == pytest.approx(SHORT_EPISODE_S * 1000, abs=2)
+    assert all(counts[f"/{a}/joint_states"] == n for a in arms)
+    assert all(counts[f"/camera/{c}/compressed"] == facts["n_frames"][c] > 0 for c in cams)
+    assert len(names["/right/follower/joint_states"]) == 7  # six joints and the gripper
+    assert facts["subtasks_completed"][0] == "nest_top_cup"
+    assert (Path(summary.path).parent / f"{summary.episode_id}{ANNOTATION_SUFFIX}").exists()

@@ -144,7 +144,10 @@ class CupsScene:
     axis_tol: float = 0.004  # nested: cup axes this close in the horizontal plane
     pitch_tol: float = 0.004  # ... and the height above the outer cup this close to the nesting pitch
     tilt_tol: float = 0.12  # ... and the axes this parallel [rad]
-    rest_speed: float = 0.02  # a resting cup moves slower than this [m/s]
+    rest_speed: float = 0.02  # a resting cup moves slower than this [m/s] ...
+    # ... for this long, untouched: a stack let go of rocks upright for ~0.7 s (its cups leant in the grip) at
+    # up to 0.09 m/s, though it was slow at the moment the fingers opened (measured 2026-12-16, cups_001).
+    rest_hold_s: float = 0.5
     fall_z: float = -0.03  # a cup whose base is below this has left the table
 
     @classmethod
@@ -668,14 +671,34 @@ def _state(model: mujoco.MjModel, scene: Scene) -> CupState:
     return CupState(model, s, hands, arm_bodies)
 
 
+def held_for(pred, seconds: float):
+    """A predicate on MjData that is true once `pred` has been true without a break for `seconds` of
+    simulated time (data.time)."""
+    since = [None]
+
+    def check(data) -> bool:
+        if not pred(data):
+            since[0] = None
+            return False
+        if since[0] is None or data.time < since[0]:  # a new episode's data starts at t = 0 again
+            since[0] = data.time
+        return data.time - since[0] >= seconds
+
+    return check
+
+
 def subtask_checks(model: mujoco.MjModel, scene: Scene) -> dict[str, Any]:
-    """One predicate per subtask on the simulator state."""
+    """One predicate per subtask on the simulator state. A cup let go of counts once it has rested
+    (slow, untouched) for rest_hold_s."""
     st = _state(model, scene)
     s = st.s
     goal = np.asarray(s.centre_xy, dtype=float)
 
-    def nested_resting(inner: str, outer: str, data) -> bool:
-        return st.nested_in(data, inner, outer) and st.resting(data, [inner])
+    def settled(pred):
+        return held_for(pred, s.rest_hold_s)
+
+    def nested_resting(inner: str, outer: str):
+        return settled(lambda data: st.nested_in(data, inner, outer) and st.resting(data, [inner]))
 
     def aligned(data) -> bool:
         d = st.base(data, "base_right") - st.base(data, "base_centre")
@@ -695,12 +718,16 @@ def subtask_checks(model: mujoco.MjModel, scene: Scene) -> dict[str, Any]:
         )
 
     return {
-        "nest_top_cup": lambda data: nested_resting("top", "middle_right", data),
-        "nest_middle_left": lambda data: nested_resting("middle_left", "base_left", data),
-        "nest_middle_right": lambda data: (
-            nested_resting("middle_right", "base_right", data) and st.nested_in(data, "top", "middle_right")
+        "nest_top_cup": nested_resting("top", "middle_right"),
+        "nest_middle_left": nested_resting("middle_left", "base_left"),
+        "nest_middle_right": settled(
+            lambda data: (
+                st.nested_in(data, "middle_right", "base_right")
+                and st.nested_in(data, "top", "middle_right")
+                and st.resting(data, RIGHT_STACK[1:])
+            )
         ),
-        "nest_left_stack": lambda data: st.stack(data, CENTRE_STACK) and st.resting(data, CENTRE_STACK),
+        "nest_left_stack": settled(lambda data: st.stack(data, CENTRE_STACK) and st.resting(data, CENTRE_STACK)),
         "lift_both_stacks": lambda data: (
             st.lifted(data, "base_centre", "left", s.lifted_z)
             and st.lifted(data, "base_right", "right", s.lifted_z)
@@ -713,7 +740,7 @@ def subtask_checks(model: mujoco.MjModel, scene: Scene) -> dict[str, Any]:
             and st.held_by(data, "base_centre", "left")
             and not st.held_by(data, "base_right", "right")
         ),
-        "place_stack": final,
+        "place_stack": settled(final),
     }
 
 
