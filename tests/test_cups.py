@@ -273,3 +273,20 @@ def test_short_recording_reads_back_with_the_mcap_reader(cups_cfg, tmp_path):
     assert len(names["/right/follower/joint_states"]) == 7  # six joints and the gripper
     assert facts["subtasks_completed"][0] == "nest_top_cup"
     assert (Path(summary.path).parent / f"{summary.episode_id}{ANNOTATION_SUFFIX}").exists()
+
+
+def test_held_for_needs_the_state_without_a_break():
+    from types import SimpleNamespace
+
+    from bihil.sim.cups import held_for
+
+    state = {"ok": True}
+    check = held_for(lambda data: state["ok"], 0.5)
+    assert not check(SimpleNamespace(time=1.0))
+    assert not check(SimpleNamespace(time=1.4))
+    state["ok"] = False
+    assert not check(SimpleNamespace(time=1.6))  # a break starts the clock again
+    state["ok"] = True
+    assert not check(SimpleNamespace(time=1.7))
+    assert check(SimpleNamespace(time=2.2))
+    assert not check(SimpleNamespace(time=0.1))  # a new episode from t = 0
