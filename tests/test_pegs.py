@@ -75,6 +75,26 @@ def test_a_bad_shape_is_refused_with_its_name():
         PegShape("flat", "rectangle", (0.02,))
     with pytest.raises(ValueError, match="unknown keys"):
         PegsScene.from_cfg({"clearence": 0.001})
+    cam = {"width": 64, "height": 48}
+    with pytest.raises(ValueError, match=r"unknown keys \['boardxy'\]"):
+        pegs.build_scene({"boardxy": [0.0, 0.0]}, "default", np.random.default_rng(0), cam, 0.0)
+    with pytest.raises(ValueError, match="configuration must be one of"):
+        pegs.build_scene({}, "left", np.random.default_rng(0), cam, 0.0)
+    # Overrides of the world, the layout and the pegs' scene from `task.scene`, as lists from YAML.
+    scene = pegs.build_scene(
+        {
+            "board_xy": [0.05, 0.01],
+            "peg_xy": [[-0.09, -0.17], [0.13, -0.17], [-0.09, 0.17], [0.13, 0.17]],
+            "chamfer": 0.001,
+            "base_y": 0.31,
+        },
+        "default",
+        np.random.default_rng(0),
+        cam,
+        0.0,
+    )
+    assert scene.facts["board"]["xy"] == [0.05, 0.01] and scene.facts["scene"]["chamfer"] == 0.001
+    assert scene.pairs["left"].base_pos[1] == pytest.approx(0.31)
 
 
 # --- the fits in the rig -------------------------------------------------------------------------------------

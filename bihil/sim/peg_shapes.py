@@ -65,16 +65,6 @@ class PegShape:
             return d[0] * math.cos(math.pi / 6)
         return d[1]  # across one arm (the arm along +x)
 
-    @property
-    def grip_x(self) -> float:
-        """Where along the peg's local x the fingers' centre line lies: the middle of the +x arm's free side
-        faces for a 3-prong (between its notch and its tip), the axis for the others."""
-        if self.shape != "three_prong":
-            return 0.0
-        arm, width = self.dims
-        notch_x = width / 2 / math.tan(math.pi / 3)
-        return (notch_x + arm) / 2
-
 
 def _rot(a: float) -> np.ndarray:
     c, s = math.cos(a), math.sin(a)
