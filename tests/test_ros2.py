@@ -301,6 +301,7 @@ BAD = {
     "gap": (_cut(FOLLOWER, 200, 8), GapError, "gap(s) longer than 5 periods"),
     "non_monotonic": (_restamp(LEADER, _swap(100)), StampOrderError, "stamps do not increase"),
     "camera_gap": (_cut(TOP, 20, 3), GapError, "camera top"),
+    "camera_late": (_cut(TOP, 0, 5), GapError, "camera top: no frame within 12.500 ms of t = 0.000000 s"),
     "image_garbage": (_image(TOP, 7, GARBAGE), ImageDecodeError, "message 7 does not decode"),
     "image_truncated": (_image(TOP, 7, distinct_jpegs(1)[0][:100]), ImageDecodeError, "message 7 is not a complete"),
     "image_format": (_format(TOP, "png"), ImageDecodeError, "format 'png', not JPEG"),
