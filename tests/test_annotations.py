@@ -257,3 +257,80 @@ def test_annotate_flow_fails_on_a_bad_file_and_names_it(prefect_harness, dataset
     with pytest.raises(AnnotationError, match="did you mean 'pick up the red ball'"):
         state.result()
     assert not layout.annotations_path.exists()
+
+
+def _seconds_export(episode: str, subtasks, boundaries, region_times=None) -> list:
+    """A Label Studio export in the older seconds template (value.start / value.end with value.labels)."""
+    result = []
+    for i, s in enumerate(subtasks):
+        start, end = (region_times or {}).get(i, (float(boundaries[i]), float(boundaries[i + 1])))
+        result.append({"value": {"start": start, "end": end, "labels": [s["instruction"]]}, "type": "labels"})
+    return [{"data": {"episode": episode}, "annotations": [{"result": result}]}]
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), "1.5", None])
+def test_label_studio_times_that_are_not_finite_are_named(dataset, tmp_path, bad):
+    cfg, layout, syn = dataset
+    ep = syn.episodes[0]
+    doc = _seconds_export(ep, cfg["task"]["subtasks"], syn.boundaries[ep], {3: (float(syn.boundaries[ep][3]), bad)})
+    path = tmp_path / "seconds.json"
+    path.write_text(json.dumps(doc, indent=1))  # json writes NaN / Infinity, which its reader accepts
+    (problem,) = problems_of(cfg, layout, [path])  # once: not again as the gap it leaves
+    assert problem.startswith(f"{path}:39: ") and "must be finite numbers of seconds" in problem
+    # the same export with finite times imports: only the bad value was refused
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(_seconds_export(ep, cfg["task"]["subtasks"], syn.boundaries[ep])))
+    assert run_import(cfg, layout, [good]).num_rows == len(cfg["task"]["subtasks"])
+
+
+def test_label_studio_frame_ranges_with_nan_are_named(dataset, tmp_path):
+    cfg, layout, _ = dataset
+    doc = json.loads((SAMPLES / "label_studio_export.json").read_text())
+    doc[0]["annotations"][0]["result"][2]["value"]["ranges"][0]["end"] = float("nan")
+    path = tmp_path / "ls.json"
+    path.write_text(json.dumps(doc, indent=1))
+    (problem,) = problems_of(cfg, layout, [path])
+    assert "range needs integer start and end frames" in problem and "nan" in problem
+
+
+def test_label_studio_region_with_an_unknown_label_key_is_named(dataset, tmp_path):
+    cfg, layout, _ = dataset
+    doc = json.loads((SAMPLES / "label_studio_export.json").read_text())
+    value = doc[0]["annotations"][0]["result"][1]["value"]
+    value["label"] = value.pop("timelinelabels")  # a hand-edited export: "label" for "timelinelabels"
+    path = tmp_path / "ls.json"
+    text = json.dumps(doc, indent=2)
+    path.write_text(text)
+    (problem,) = problems_of(cfg, layout, [path])
+    assert problem.startswith(f"{path}:") and "no 'timelinelabels'" in problem and "label, ranges" in problem
+    # a region of another control (a comment) is still not a segment, and not a problem
+    doc = json.loads((SAMPLES / "label_studio_export.json").read_text())
+    doc[0]["annotations"][0]["result"].append({"value": {"text": ["looks fine"]}, "type": "textarea"})
+    path.write_text(json.dumps(doc, indent=2))
+    assert run_import(cfg, layout, [path]).num_rows > 0
+
+
+def test_an_episode_that_failed_to_convert_is_named_as_such(dataset, tmp_path):
+    """One bad MCAP: the annotate stage says the episode failed to convert and why, not "did you mean"."""
+    from bihil.atomic import atomic_write_text
+    from bihil.data.convert import failures_path
+
+    cfg, layout, syn = dataset
+    ep = syn.episodes[-1]
+    csv_path = layout.raw_dir / f"{ep}.annotations.csv"
+    # the episode's recording is there but not in the episode table: its conversion failed
+    table = pq.read_table(layout.episodes_path)
+    keep = [i for i, e in enumerate(table["episode_id"].to_pylist()) if e != ep]
+    pq.write_table(table.take(keep), layout.episodes_path)
+    layout.mcap_path(ep).write_bytes(b"\x89MCAP0\r\n truncated")
+    why = f"{layout.mcap_path(ep)}: not a readable MCAP file (truncated)"
+    atomic_write_text(failures_path(layout), json.dumps({layout.mcap_path(ep).name: why}))
+    with pytest.raises(AnnotationError) as err:
+        import_for_config(cfg)
+    msg = str(err.value)
+    assert f"{csv_path}:2: episode {ep} is not in {layout.episodes_path}: its recording failed to convert" in msg
+    assert why in msg and "did you mean" not in msg
+    # no record of the failure (convert not run since): it says the recording has not been converted yet
+    failures_path(layout).unlink()
+    with pytest.raises(AnnotationError, match=f"episode {ep} is not in .*has not been converted yet"):
+        import_for_config(cfg)

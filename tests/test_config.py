@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 from hydra.errors import ConfigCompositionException
 from omegaconf.errors import ValidationError
@@ -38,3 +40,29 @@ def test_unknown_task_is_refused():
     with pytest.raises(ConfigCompositionException) as err:
         compose_config(["task=not_a_task"])
     assert "not_a_task" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "override", ["n_episodes=-1", "n_episodes=0", "aggregate.rounds=-2", "low.schedule.steps=0", "eval.video.trial=-2"]
+)
+def test_counts_below_their_minimum_are_refused_by_name(override):
+    from bihil.config.counts import ConfigValueError
+
+    with pytest.raises(ConfigValueError, match=f"{re.escape(override)} \\(it must be at least"):
+        compose_config(["profile=test", override])
+
+
+def test_counts_at_their_minimum_compose():
+    cfg = to_dict(compose_config(["profile=test", "n_episodes=1", "aggregate.rounds=0", "eval.video.trial=-1"]))
+    assert cfg["n_episodes"] == 1 and cfg["eval"]["video"]["trial"] == -1
+
+
+def test_every_integer_key_has_a_range():
+    """A new integer key is checked too: at least 0 unless it is listed as signed (a seed) or has a minimum."""
+    from bihil.config.counts import MINIMUMS, SIGNED, integer_keys, minimum
+    from bihil.config.schema import Config
+
+    keys = set(integer_keys(Config))
+    assert {"n_episodes", "aggregate.rounds", "high.schedule.steps", "runner.max_workers"} <= keys
+    assert set(MINIMUMS) <= keys and SIGNED <= keys  # no entry names a key that does not exist
+    assert minimum("aggregate.rounds") == 0 and minimum("n_episodes") == 1 and minimum("seed") is None

@@ -185,12 +185,18 @@ def test_bad_recordings_are_reported_by_name_and_the_good_ones_convert(cfg, layo
         assert re.search(pattern, report.failed[name]), (name, report.failed[name])
     assert list(read_episodes(layout.episodes_path)) == ["balls_000", "balls_009"]
     assert _all_files(layout.processed_dir) == [
+        "convert_failures.json",
         "episodes.parquet",
         "frames/balls_000.parquet",
         "frames/balls_009.parquet",
         "joints/balls_000.parquet",
         "joints/balls_009.parquet",
     ]  # nothing of the bad files, no temporaries
+    # the failures are kept beside the table, for the stages after it (the annotate stage names them)
+    assert convert_mod.read_failures(layout) == report.failed
+    _write(layout, 1)  # re-recorded: the next run converts it and forgets its failure
+    assert "balls_001.mcap" not in convert_mod.read_failures(layout) or convert_dataset(cfg).converted == ["balls_001"]
+    assert "balls_001.mcap" not in convert_mod.read_failures(layout)
 
 
 def test_a_recording_gone_bad_keeps_its_earlier_conversion(cfg, layout):
@@ -250,3 +256,89 @@ def test_convert_flow_through_prefect(prefect_harness, make_cfg):
     assert list(report["failed"]) == ["balls_002.mcap"] and "truncated" in report["failed"]["balls_002.mcap"]
     assert list(read_episodes(layout.episodes_path)) == ["balls_000", "balls_001"]
     assert run(cfg)["unchanged"] == ["balls_000", "balls_001"]
+
+
+def _dataset_files(layout: DatasetLayout) -> dict[str, bytes]:
+    return {str(p): p.read_bytes() for p in sorted(layout.processed_dir.rglob("*")) if p.is_file()}
+
+
+def test_a_missing_or_empty_raw_folder_or_a_full_prune_is_refused(cfg, layout, make_cfg, tmp_path):
+    from bihil.data.convert import ConvertError
+
+    for i in range(2):
+        _write(layout, i)
+    convert_dataset(cfg)
+    before = _dataset_files(layout)
+    typo = make_cfg("task=balls", f"paths.raw_dir={tmp_path / 'rawz'}")
+    with pytest.raises(ConvertError, match=r"rawz/balls: the raw folder does not exist; nothing was converted"):
+        convert_dataset(typo)
+    (tmp_path / "rawz" / "balls").mkdir(parents=True)
+    with pytest.raises(ConvertError, match=r"rawz/balls: no recordings \(\*\.mcap\)"):
+        convert_dataset(typo)
+    other = DatasetLayout.from_config(typo)
+    write_episode_mcap(other.mcap_path("balls_007"), synthetic_recording("balls_007", duration_s=DURATION, seed=7))
+    with pytest.raises(ConvertError, match="none of the 2 converted episodes .* would prune them all"):
+        convert_dataset(typo)
+    assert _dataset_files(layout) == before  # nothing converted, pruned or rewritten
+    # asked for: the dataset is emptied on purpose
+    for p in layout.mcap_files():
+        p.unlink()
+    report = convert_dataset(make_cfg("task=balls", "convert.allow_prune_all=true"))
+    assert report.pruned == ["balls_000", "balls_001"] and pq.read_table(layout.episodes_path).num_rows == 0
+    assert not list(layout.joints_dir.glob("*.parquet")) and not list(layout.frames_dir.glob("*.parquet"))
+    # pruning some of the episodes (a recording deleted on purpose) needs no switch
+    for i in range(3):
+        _write(layout, i)
+    convert_dataset(cfg)
+    layout.mcap_path("balls_001").unlink()
+    assert convert_dataset(cfg).pruned == ["balls_001"]
+
+
+def test_a_stopped_conversion_is_taken_over_by_the_next_run(cfg, layout):
+    """A run stopped after some episodes were converted but before it wrote the episode table: the next
+    run takes those episodes over as they are (same source hash) and converts only the rest."""
+    from bihil.config.convert import ConvertConfig
+    from bihil.data.convert import plan_conversion, try_convert_episode
+
+    for i in range(3):
+        _write(layout, i)
+    ccfg = ConvertConfig(**cfg["convert"])
+    for i in range(2):  # what the stopped run got done
+        assert try_convert_episode(layout.mcap_path(f"balls_{i:03d}"), layout, ccfg).ok
+    stamp = {p: p.stat().st_mtime_ns for p in layout.processed_dir.rglob("*.parquet")}
+    plan = plan_conversion(layout, ccfg)
+    assert sorted(plan.recovered) == ["balls_000", "balls_001"] and plan.todo == [str(layout.mcap_path("balls_002"))]
+    report = convert_dataset(cfg)
+    assert report.recovered == ["balls_000", "balls_001"] and report.converted == ["balls_002"]
+    assert all(p.stat().st_mtime_ns == t for p, t in stamp.items())  # taken over, not written again
+    episodes = read_episodes(layout.episodes_path)
+    assert list(episodes) == ["balls_000", "balls_001", "balls_002"]
+    assert episodes["balls_000"]["source_sha256"] == file_sha256(layout.mcap_path("balls_000"))
+    # a recording changed since: its earlier files are not taken over
+    _write(layout, 3)
+    assert try_convert_episode(layout.mcap_path("balls_003"), layout, ccfg).ok
+    _write(layout, 3, synthetic_recording("balls_003", duration_s=DURATION, seed=99))
+    assert convert_dataset(cfg).converted == ["balls_003"]
+
+
+def test_stale_temporaries_of_killed_writes_are_removed(cfg, layout):
+    import subprocess
+    import sys
+
+    from bihil.atomic import remove_stale_temporaries, temp_path_for
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # its pid is gone: a temporary named after it is provably stale
+    _write(layout, 0)
+    layout.joints_dir.mkdir(parents=True)
+    stale = layout.joints_dir / f".balls_000.parquet.{dead.pid}.tmp"
+    stale_old_form = layout.frames_dir / f".balls_000.parquet.{dead.pid}.tmp"
+    stale_old_form.parent.mkdir(parents=True)
+    live = temp_path_for(layout.joints_dir / "balls_009.parquet")  # this process's: being written
+    other_host = layout.joints_dir / f".balls_000.parquet.{dead.pid}.another-host.tmp"
+    for p in (stale, stale_old_form, live, other_host):
+        p.write_bytes(b"half-written")
+    convert_dataset(cfg)
+    assert not stale.exists() and not stale_old_form.exists()
+    assert live.exists() and other_host.exists()  # not provably stale: left alone
+    assert remove_stale_temporaries(layout.joints_dir) == []

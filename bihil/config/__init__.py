@@ -11,6 +11,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig, OmegaConf
 
+from bihil.config.counts import check_counts
 from bihil.config.schema import Config
 from bihil.paths import CONF_DIR
 
@@ -31,6 +32,7 @@ def compose_config(overrides: list[str] | None = None) -> DictConfig:
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose(config_name="config", overrides=list(overrides or []))
+    check_counts(to_dict(cfg))  # ranges the types cannot say (n_episodes=-1): refused here, by key
     return cfg
 
 

@@ -20,3 +20,6 @@ class ConvertConfig:
     force: bool = False  # reconvert every episode, even those whose source and schema version are unchanged
     # Drop episodes whose MCAP file is gone from the table (and delete their joint/frame files).
     prune_missing: bool = True
+    # A run whose raw folder is missing or empty, or that would prune every episode, is refused (a mistyped
+    # paths.raw_dir must not delete the dataset); true: empty the dataset on purpose.
+    allow_prune_all: bool = False

@@ -52,6 +52,9 @@ class Problem:
     file: str
     line: int | None
     message: str
+    # The episode a reading problem spoils (its other segments are not checked then: a segment that could
+    # not be read would also show up as a gap or a missing subtask, the same mistake reported twice).
+    episode: str | None = None
 
     def __str__(self) -> str:
         return f"{self.file}:{self.line}: {self.message}" if self.line else f"{self.file}: {self.message}"
@@ -129,9 +132,7 @@ def read_csv(path: str | Path) -> tuple[list[RawSegment], list[Problem]]:
             times.append(value)
         if None in times:
             continue
-        segs.append(
-            RawSegment(str(path), line, values["episode"], times[0], times[1], unit, values["instruction"])
-        )
+        segs.append(RawSegment(str(path), line, values["episode"], times[0], times[1], unit, values["instruction"]))
     if not segs and not problems:
         bad(None, "no segments")
     return segs, problems
@@ -176,13 +177,25 @@ def _ls_episode(task: dict[str, Any], known: set[str]) -> str | None:
     return stripped if stripped in known else next((e for e in known if stem.endswith("-" + e)), stripped)
 
 
+_SEGMENT_TYPES = ("timelinelabels", "labels")  # the region types of the two templates we read
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _looks_like_segment(region: dict[str, Any], value: dict[str, Any]) -> bool:
+    """A region meant as a segment (its type says so, or it has frame ranges or start/end times)."""
+    return region.get("type") in _SEGMENT_TYPES or "ranges" in value or ("start" in value and "end" in value)
+
+
 def read_label_studio(path: str | Path, known_episodes: set[str]) -> tuple[list[RawSegment], list[Problem]]:
     path = Path(path)
     segs: list[RawSegment] = []
     problems: list[Problem] = []
 
-    def bad(line: int | None, msg: str) -> None:
-        problems.append(Problem(str(path), line, msg))
+    def bad(line: int | None, msg: str, episode: str | None = None) -> None:
+        problems.append(Problem(str(path), line, msg, episode))
 
     try:
         tasks, lines = _load_json_with_lines(path.read_text(encoding="utf-8"))
@@ -206,9 +219,7 @@ def read_label_studio(path: str | Path, known_episodes: set[str]) -> tuple[list[
         if episode is None:
             bad(tline, "task names no episode: give it data.episode or a video file named <episode_id>.mp4")
             continue
-        anns = [
-            a for a in task.get("annotations") or [] if isinstance(a, dict) and not a.get("was_cancelled")
-        ]
+        anns = [a for a in task.get("annotations") or [] if isinstance(a, dict) and not a.get("was_cancelled")]
         if len(anns) != 1:
             bad(
                 tline,
@@ -222,33 +233,56 @@ def read_label_studio(path: str | Path, known_episodes: set[str]) -> tuple[list[
                 continue
             labels = value.get("timelinelabels", value.get("labels"))
             if labels is None:
+                if _looks_like_segment(region, value):  # a segment whose labels are under a key we do not read
+                    keys = ", ".join(sorted(map(str, value)))
+                    bad(
+                        rline,
+                        f"region has times but no 'timelinelabels' (or 'labels') key for its instruction; "
+                        f"its value has keys {keys}",
+                        episode,
+                    )
                 continue  # a region of another control (a comment, a box): not a segment
             if not isinstance(labels, list) or len(labels) != 1 or not isinstance(labels[0], str):
-                bad(rline, f"a segment carries one instruction; found {labels!r}")
+                bad(rline, episode=episode, msg=f"a segment carries one instruction; found {labels!r}")
                 continue
             if "ranges" in value:
                 for rng in value["ranges"] or []:
                     start, end = (rng.get(k) if isinstance(rng, dict) else None for k in ("start", "end"))
                     line = lines.get(id(rng), rline)
                     if not all(isinstance(v, int) and not isinstance(v, bool) for v in (start, end)):
-                        bad(line, f"range needs integer start and end frames; found {rng!r}")
+                        bad(line, episode=episode, msg=f"range needs integer start and end frames; found {rng!r}")
                     elif start < 1:
-                        bad(line, f"out-of-range start frame {start}: Label Studio frames start at 1")
+                        bad(
+                            line,
+                            episode=episode,
+                            msg=f"out-of-range start frame {start}: Label Studio frames start at 1",
+                        )
                     else:
                         segs.append(RawSegment(str(path), line, episode, start, end, LS_FRAMES, labels[0]))
-            elif isinstance(value.get("start"), int | float) and isinstance(value.get("end"), int | float):
+            elif _is_number(value.get("start")) and _is_number(value.get("end")):
                 start, end = float(value["start"]), float(value["end"])
+                if not (math.isfinite(start) and math.isfinite(end)):
+                    bad(
+                        rline,
+                        episode=episode,
+                        msg=f"start {value['start']!r} and end {value['end']!r} must be finite numbers of seconds",
+                    )
+                    continue
                 segs.append(RawSegment(str(path), rline, episode, start, end, SECONDS, labels[0]))
+            elif "start" in value or "end" in value:
+                bad(
+                    rline,
+                    f"start {value.get('start')!r} and end {value.get('end')!r} must be finite numbers of seconds",
+                    episode,
+                )
             else:
-                bad(rline, "region has labels but neither ranges (frames) nor start/end (seconds)")
+                bad(rline, episode=episode, msg="region has labels but neither ranges (frames) nor start/end (seconds)")
     if not segs and not problems:
         bad(None, "no segments")
     return segs, problems
 
 
-def read_annotation_file(
-    path: str | Path, known_episodes: set[str]
-) -> tuple[list[RawSegment], list[Problem]]:
+def read_annotation_file(path: str | Path, known_episodes: set[str]) -> tuple[list[RawSegment], list[Problem]]:
     path = Path(path)
     if not path.is_file():
         return [], [Problem(str(path), None, "annotation file not found")]
@@ -406,24 +440,33 @@ def import_annotations(
     episodes: dict[str, dict[str, Any]],
     annotate_cfg: dict[str, Any],
     episodes_file: str = "episodes.parquet",
+    unconverted: dict[str, str] | None = None,
 ) -> pa.Table:
-    """Read and validate every file; the annotation table, or one AnnotationError listing every problem."""
+    """Read and validate every file; the annotation table, or one AnnotationError listing every problem.
+    `unconverted`: episode id -> why it is not in the episode table although its recording exists (it
+    failed to convert, or was not converted yet), said instead of a closest-name suggestion."""
+    unconverted = unconverted or {}
     vocab = Vocabulary(subtasks, float(annotate_cfg["suggest_cutoff"]))
     known = set(episodes)
     problems: list[Problem] = []
     by_episode: dict[str, list[RawSegment]] = {}
+    spoiled: set[str] = set()
     for f in files:
         segs, probs = read_annotation_file(f, known)
         problems += probs
+        spoiled |= {p.episode for p in probs if p.episode is not None}
         for seg in segs:
             by_episode.setdefault(seg.episode_id, []).append(seg)
     rows: list[dict[str, Any]] = []
     for ep, segs in by_episode.items():
         files_of = sorted({s.file for s in segs})
+        if ep not in known and ep in unconverted:
+            for f in files_of:
+                line = min(s.line for s in segs if s.file == f)
+                problems.append(Problem(f, line, f"episode {ep} is not in {episodes_file}: {unconverted[ep]}"))
+            continue
         if ep not in known:
-            hint = difflib.get_close_matches(
-                ep, sorted(known), n=1, cutoff=float(annotate_cfg["suggest_cutoff"])
-            )
+            hint = difflib.get_close_matches(ep, sorted(known), n=1, cutoff=float(annotate_cfg["suggest_cutoff"]))
             for f in files_of:
                 line = min(s.line for s in segs if s.file == f)
                 msg = f"unknown episode {ep!r} (not in {episodes_file})"
@@ -434,6 +477,8 @@ def import_annotations(
                 line = min(s.line for s in segs if s.file == f)
                 problems.append(Problem(f, line, f"episode {ep} is annotated in {files_of[0]} too"))
             continue
+        if ep in spoiled:
+            continue  # its reading problem is reported; the gaps it leaves would be the same mistake again
         ep_rows, probs = validate_episode(ep, segs, episodes[ep], vocab, annotate_cfg)
         rows += ep_rows
         problems += probs
@@ -476,15 +521,30 @@ def source_files(layout: DatasetLayout, sources: list[str]) -> list[Path]:
     for pattern in sources:
         p = Path(pattern).expanduser()
         if any(ch in pattern for ch in "*?["):
-            base, pat = (
-                (Path(p.anchor), str(p.relative_to(p.anchor)))
-                if p.is_absolute()
-                else (layout.raw_dir, pattern)
-            )
+            base, pat = (Path(p.anchor), str(p.relative_to(p.anchor))) if p.is_absolute() else (layout.raw_dir, pattern)
             out += sorted(f for f in base.glob(pat) if not f.name.startswith("."))
         else:
             out.append(p if p.is_absolute() else layout.raw_dir / p)
     return list(dict.fromkeys(out))
+
+
+def unconverted(layout: DatasetLayout, episodes: dict[str, Any]) -> dict[str, str]:
+    """Episodes whose recording is in the raw folder but not in the episode table, and why: the error of
+    the last conversion run (`convert_failures.json`), or that none has converted it yet."""
+    from bihil.data.convert import read_failures
+    from bihil.data.layout import episode_id_from_mcap
+
+    failed = {episode_id_from_mcap(Path(name)): error for name, error in read_failures(layout).items()}
+    out = {}
+    for mcap in layout.mcap_files():
+        ep = episode_id_from_mcap(mcap)
+        if ep in episodes:
+            continue
+        if ep in failed:
+            out[ep] = f"its recording failed to convert ({failed[ep]}); fix or re-record it, then convert again"
+        else:
+            out[ep] = f"its recording {mcap} has not been converted yet; run the convert stage first"
+    return out
 
 
 def import_for_config(cfg: dict[str, Any]) -> Path:
@@ -504,7 +564,7 @@ def import_for_config(cfg: dict[str, Any]) -> Path:
             ]
         )
     table = import_annotations(
-        files, list(cfg["task"]["subtasks"]), episodes, acfg, str(layout.episodes_path)
+        files, list(cfg["task"]["subtasks"]), episodes, acfg, str(layout.episodes_path), unconverted(layout, episodes)
     )
     with atomic_path(layout.annotations_path) as tmp:
         pq.write_table(table, tmp)

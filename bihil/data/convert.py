@@ -6,7 +6,12 @@ together once both are complete. Then `episodes.parquet`, one row per converted 
 sha256 and the schema version, replaced atomically: it is the dataset's index, so a half-finished run
 never shows. A re-run converts only files whose hash or schema version changed. A bad recording
 (truncated, corrupt, missing channel, rates or counts disagreeing with its metadata, NaNs) is reported by
-name and skipped; its earlier conversion, if any, stays as it was.
+name and skipped; its earlier conversion, if any, stays as it was; the failures are listed in
+`convert_failures.json` beside the table, so a later stage can say why an episode is missing.
+
+A run refuses (ConvertError, nothing changed) when the raw folder is missing or holds no recording, or when
+it would prune every episode of the table: a mistyped `paths.raw_dir` must not delete the dataset.
+`convert.allow_prune_all=true` lets such a run empty the dataset on purpose.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bihil.atomic import atomic_path
+from bihil.atomic import atomic_path, atomic_write_text, remove_stale_temporaries
 from bihil.config.convert import ConvertConfig
 from bihil.data.layout import (
     CAMERA,
@@ -60,6 +65,7 @@ REQUIRED_METADATA = (
     "arms",
 )
 _JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+_ROW_KEY = "bihil.episode_row"  # joint-table footer key: the episode's row, for a stopped run's successor
 _FRAME_SCHEMA = pa.schema(
     [
         (CAMERA, pa.string()),
@@ -71,6 +77,26 @@ _FRAME_SCHEMA = pa.schema(
 )
 
 
+FAILURES_NAME = "convert_failures.json"  # beside episodes.parquet: the last run's failed recordings
+
+
+class ConvertError(ValueError):
+    """A conversion run that would do harm (or nothing useful); the message names the folder and the fix."""
+
+
+def failures_path(layout: DatasetLayout) -> Path:
+    return layout.processed_dir / FAILURES_NAME
+
+
+def read_failures(layout: DatasetLayout) -> dict[str, str]:
+    """The recordings (file name -> error) the last conversion run could not convert; {} if none or unknown."""
+    try:
+        doc = json.loads(failures_path(layout).read_text())
+    except (OSError, ValueError):
+        return {}
+    return {str(k): str(v) for k, v in doc.items()} if isinstance(doc, dict) else {}
+
+
 def convert_config(cfg: dict[str, Any] | ConvertConfig) -> ConvertConfig:
     return cfg if isinstance(cfg, ConvertConfig) else ConvertConfig(**cfg)
 
@@ -78,9 +104,7 @@ def convert_config(cfg: dict[str, Any] | ConvertConfig) -> ConvertConfig:
 # --- checks ------------------------------------------------------------------------------------------------
 
 
-def _check_stream(
-    path: Path, what: str, t_ns: np.ndarray, rate_hz: float, expected_n: Any, cfg: ConvertConfig
-) -> None:
+def _check_stream(path: Path, what: str, t_ns: np.ndarray, rate_hz: float, expected_n: Any, cfg: ConvertConfig) -> None:
     n = int(t_ns.shape[0])
     if expected_n is not None and int(expected_n) != n:
         raise RecordingError(path, f"{what}: {n} samples, the metadata says {int(expected_n)}")
@@ -116,9 +140,7 @@ def check_episode(path: Path, rec: EpisodeRecording, task: str, cfg: ConvertConf
     for key in ("joint_rate_hz", "camera_rate_hz"):
         if not isinstance(meta[key], int | float) or not meta[key] > 0:
             raise RecordingError(path, f"metadata {key} = {meta[key]!r} is not a positive number")
-    _check_stream(
-        path, "joint states", rec.joint_t_ns, float(meta["joint_rate_hz"]), meta.get("n_joint_samples"), cfg
-    )
+    _check_stream(path, "joint states", rec.joint_t_ns, float(meta["joint_rate_hz"]), meta.get("n_joint_samples"), cfg)
     n_frames = meta.get("n_frames")
     for cam, t in rec.camera_t_ns.items():
         expected = n_frames.get(cam) if isinstance(n_frames, dict) else n_frames
@@ -188,9 +210,7 @@ def frame_table(rec: EpisodeRecording) -> pa.Table:
 
 def read_frame(path: str | Path, camera: str, frame_index: int) -> bytes:
     """One frame's JPEG, reading only the row groups whose statistics can hold it."""
-    table = pq.read_table(
-        path, columns=[JPEG], filters=[(CAMERA, "=", camera), (FRAME_INDEX, "=", int(frame_index))]
-    )
+    table = pq.read_table(path, columns=[JPEG], filters=[(CAMERA, "=", camera), (FRAME_INDEX, "=", int(frame_index))])
     if table.num_rows != 1:
         raise KeyError(f"{path}: {table.num_rows} rows for camera {camera!r} frame {frame_index}")
     return table[JPEG][0].as_py()
@@ -230,9 +250,7 @@ def write_episode_table(path: Path, rows: list[dict[str, Any]]) -> None:
     """Replace the episode table atomically; rows sorted by episode id, contract columns first."""
     rows = sorted(rows, key=lambda r: str(r[EPISODE_ID]))
     keys: list[str] = [k for k in EPISODE_METADATA_KEYS if any(k in r for r in rows)]
-    extra = sorted(
-        {k for r in rows for k in r} - set(keys) - {SOURCE_FILE, SOURCE_SHA256, SCHEMA_VERSION_COL}
-    )
+    extra = sorted({k for r in rows for k in r} - set(keys) - {SOURCE_FILE, SOURCE_SHA256, SCHEMA_VERSION_COL})
     keys += extra + [SOURCE_FILE, SOURCE_SHA256, SCHEMA_VERSION_COL]
     table = (
         pa.table({k: _column(k, [r.get(k) for r in rows]) for k in keys})
@@ -257,9 +275,7 @@ def read_episode_rows(path: Path) -> list[dict[str, Any]]:
     try:
         return pq.read_table(path).to_pylist()
     except (pa.ArrowInvalid, OSError) as e:
-        raise RecordingError(
-            path, f"episode table unreadable ({e}); delete it to convert from scratch"
-        ) from e
+        raise RecordingError(path, f"episode table unreadable ({e}); delete it to convert from scratch") from e
 
 
 # --- one episode -------------------------------------------------------------------------------------------
@@ -293,6 +309,12 @@ def _convert(path: Path, layout: DatasetLayout, cfg: ConvertConfig) -> tuple[dic
     check_episode(path, rec, layout.task, cfg)
     joints, frames = joint_table(rec), frame_table(rec)
     ep = rec.episode_id
+    # relative to data/raw/<task>/, so the table stays valid when the project moves
+    source = path.relative_to(layout.raw_dir).as_posix() if path.is_relative_to(layout.raw_dir) else str(path)
+    row = episode_row(rec, source, sha)
+    # The row rides in the joint table's footer: a run killed before it wrote the episode table leaves
+    # episodes that the next run takes over as they are (`recovered_row`) instead of converting them again.
+    joints = joints.replace_schema_metadata({**joints.schema.metadata, _ROW_KEY: json.dumps(row, default=str)})
     # both files reach their final names only once both are written
     with contextlib.ExitStack() as stack:
         j_tmp = stack.enter_context(atomic_path(layout.joints_path(ep)))
@@ -305,9 +327,29 @@ def _convert(path: Path, layout: DatasetLayout, cfg: ConvertConfig) -> tuple[dic
             row_group_size=cfg.frame_row_group_size,
             use_dictionary=[CAMERA],
         )
-    # relative to data/raw/<task>/, so the table stays valid when the project moves
-    source = path.relative_to(layout.raw_dir).as_posix() if path.is_relative_to(layout.raw_dir) else str(path)
-    return episode_row(rec, source, sha), frames.num_rows
+    return row, frames.num_rows
+
+
+def recovered_row(layout: DatasetLayout, mcap: Path, sha256: str) -> dict[str, Any] | None:
+    """The episode-table row of a conversion of exactly this recording (same sha256, same schema version)
+    whose joint and frame files are in place but which is not in the table (its run was stopped before it
+    wrote the table); None otherwise. The joint file is renamed last, so a current one means both are."""
+    ep = episode_id_from_mcap(mcap)
+    joints, frames = layout.joints_path(ep), layout.frames_path(ep)
+    if not (joints.is_file() and frames.is_file()):
+        return None
+    try:
+        meta = pq.read_schema(joints).metadata or {}
+        row = json.loads(meta[_ROW_KEY.encode()])
+    except (OSError, ValueError, KeyError, pa.ArrowInvalid):
+        return None
+    current = (
+        isinstance(row, dict)
+        and row.get(SOURCE_SHA256) == sha256
+        and row.get(SCHEMA_VERSION_COL) == SCHEMA_VERSION
+        and str(row.get(EPISODE_ID)) == ep
+    )
+    return row if current else None
 
 
 @dataclass
@@ -330,12 +372,8 @@ def try_convert_episode(mcap_path: str | Path, layout: DatasetLayout, cfg: Conve
         row, n_frames = _convert(path, layout, cfg)
     except RecordingError as e:
         log.error("%s", e)
-        return EpisodeResult(
-            path.name, False, error=str(e), seconds=time.perf_counter() - t0, source_bytes=size
-        )
-    return EpisodeResult(
-        path.name, True, row=row, seconds=time.perf_counter() - t0, source_bytes=size, frames=n_frames
-    )
+        return EpisodeResult(path.name, False, error=str(e), seconds=time.perf_counter() - t0, source_bytes=size)
+    return EpisodeResult(path.name, True, row=row, seconds=time.perf_counter() - t0, source_bytes=size, frames=n_frames)
 
 
 # --- the dataset -------------------------------------------------------------------------------------------
@@ -346,15 +384,21 @@ class ConvertPlan:
     todo: list[str]  # MCAP files to convert (absolute paths)
     unchanged: list[str]  # episode ids whose row is current
     missing: list[str]  # episode ids in the table whose source file is gone
+    # episode id -> row: converted by an earlier run that was stopped before it wrote the episode table
+    recovered: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 def plan_conversion(layout: DatasetLayout, cfg: ConvertConfig) -> ConvertPlan:
     """Which recordings need converting: new ones, changed ones (sha256), older schema versions."""
     rows = {str(r[EPISODE_ID]): r for r in read_episode_rows(layout.episodes_path)}
     files = layout.mcap_files()
-    todo, unchanged = [], []
+    check_sources(layout, cfg, files, set(rows))
+    for folder in (layout.joints_dir, layout.frames_dir, layout.processed_dir):
+        remove_stale_temporaries(folder)  # what a killed earlier run left under temporary names
+    todo, unchanged, recovered = [], [], {}
     for f in files:
-        row = rows.get(episode_id_from_mcap(f))
+        ep = episode_id_from_mcap(f)
+        row = rows.get(ep)
         current = (
             row is not None
             and not cfg.force
@@ -365,10 +409,35 @@ def plan_conversion(layout: DatasetLayout, cfg: ConvertConfig) -> ConvertPlan:
         )
         if current:
             unchanged.append(str(row[EPISODE_ID]))  # type: ignore[index]
+            continue
+        again = None if cfg.force or not layout.joints_path(ep).is_file() else recovered_row(layout, f, file_sha256(f))
+        if again is not None:
+            recovered[ep] = again
         else:
             todo.append(str(f))
     present = {episode_id_from_mcap(f) for f in files}
-    return ConvertPlan(todo, unchanged, sorted(set(rows) - present))
+    return ConvertPlan(todo, unchanged, sorted(set(rows) - present), recovered)
+
+
+def check_sources(layout: DatasetLayout, cfg: ConvertConfig, files: list[Path], converted: set[str]) -> None:
+    """Refuse a run whose raw folder is missing or empty, or that would prune every converted episode
+    (unless `convert.allow_prune_all`): most likely a mistyped `paths.raw_dir` or task, not a wish to
+    delete the dataset."""
+    if cfg.allow_prune_all:
+        return
+    fix = "check paths.raw_dir and task (or set convert.allow_prune_all=true to empty the dataset on purpose)"
+    if not layout.raw_dir.is_dir():
+        raise ConvertError(f"{layout.raw_dir}: the raw folder does not exist; nothing was converted or pruned; {fix}")
+    if not files:
+        raise ConvertError(
+            f"{layout.raw_dir}: no recordings (*.mcap) in the raw folder; nothing was converted or pruned; {fix}"
+        )
+    present = {episode_id_from_mcap(f) for f in files}
+    if cfg.prune_missing and converted and not converted & present:
+        raise ConvertError(
+            f"{layout.raw_dir}: none of the {len(converted)} converted episodes of {layout.episodes_path} has its "
+            f"recording there, so this run would prune them all; nothing was converted or pruned; {fix}"
+        )
 
 
 @dataclass
@@ -378,6 +447,7 @@ class ConvertReport:
     unchanged: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)  # source file name -> error
     pruned: list[str] = field(default_factory=list)
+    recovered: list[str] = field(default_factory=list)  # converted by a stopped earlier run, taken over
     seconds: float = 0.0
     source_bytes: int = 0
     frames: int = 0
@@ -392,6 +462,9 @@ def finish_conversion(
     """Merge the results into the episode table (one atomic replace) and prune vanished episodes."""
     rows = {str(r[EPISODE_ID]): r for r in read_episode_rows(layout.episodes_path)}
     report = ConvertReport(str(layout.episodes_path), unchanged=list(plan.unchanged))
+    for ep, row in plan.recovered.items():
+        rows[ep] = row
+        report.recovered.append(ep)
     for res in results:
         report.seconds += res.seconds
         report.source_bytes += res.source_bytes
@@ -402,10 +475,16 @@ def finish_conversion(
         else:
             report.failed[res.source_file] = res.error or "failed"  # an earlier row, if any, stays
     if cfg.prune_missing:
+        if plan.missing and not cfg.allow_prune_all and not set(rows) - set(plan.missing):
+            raise ConvertError(
+                f"{layout.episodes_path}: this run would prune all {len(rows)} episodes; nothing was pruned "
+                "(set convert.allow_prune_all=true to empty the dataset on purpose)"
+            )
         for ep in plan.missing:
             rows.pop(ep, None)
             report.pruned.append(ep)
     write_episode_table(layout.episodes_path, list(rows.values()))
+    atomic_write_text(failures_path(layout), json.dumps(report.failed, indent=1))
     if cfg.prune_missing:
         for ep in plan.missing:
             layout.joints_path(ep).unlink(missing_ok=True)
