@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import os
+import subprocess
 from typing import Any
 
 RUNNER_KINDS = ("process", "thread", "sequential", "dask")
@@ -15,8 +17,11 @@ def task_runner(cfg: dict[str, Any]):
 
     kind, workers = cfg["runner"]["kind"], int(cfg["runner"]["max_workers"])
     if kind == "process":
+        from bihil.cli import debugging
+        from bihil.interrupt import worker_init
+
         share_api_server()
-        return ProcessPoolTaskRunner(max_workers=workers)
+        return ProcessPoolTaskRunner(max_workers=workers, initializer=worker_init, initargs=(not debugging(),))
     if kind == "thread":
         return ThreadPoolTaskRunner(max_workers=workers)
     if kind == "sequential":
@@ -35,12 +40,40 @@ def share_api_server() -> None:
     """With no Prefect server configured, each worker process of a process pool would start a temporary
     server of its own (tens of seconds each on a loaded machine). Start this process's temporary server
     now (the same singleton Prefect's ephemeral mode uses) and point the workers at it."""
+    server = start_api_server()
+    if server is not None:
+        os.environ["PREFECT_API_URL"] = server.api_url
+
+
+def start_api_server():
+    """Start this process's temporary Prefect server (None when a server is configured) in a session of its
+    own: a terminal's Ctrl-C reaches the whole foreground process group, and a server that died with it
+    leaves the stage waiting minutes on API calls (bihil/interrupt.py). Prefect's ephemeral mode uses the
+    same singleton, and stops it at exit."""
     from prefect.settings import get_current_settings
 
     if os.environ.get("PREFECT_API_URL") or get_current_settings().api.url:
-        return
+        return None
     from prefect.server.api.server import SubprocessASGIServer
 
     server = SubprocessASGIServer()
-    server.start()
-    os.environ["PREFECT_API_URL"] = server.api_url
+    if not server.running:
+        popen = subprocess.Popen
+        subprocess.Popen = functools.partial(popen, start_new_session=True)  # type: ignore[misc]
+        try:  # Prefect builds the server's command line; only how the process starts is changed
+            server.start()
+        finally:
+            subprocess.Popen = popen  # type: ignore[misc]
+    return server
+
+
+def api_server_pid() -> int | None:
+    """The pid of this process's temporary Prefect server, if it started one (a signal must spare it)."""
+    import sys
+
+    module = sys.modules.get("prefect.server.api.server")
+    if module is None:
+        return None
+    server = module.SubprocessASGIServer._instances.get(None)
+    proc = getattr(server, "server_process", None)
+    return proc.pid if proc is not None else None

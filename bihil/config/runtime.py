@@ -20,6 +20,9 @@ class RunnerConfig:
     kind: str = "process"
     max_workers: int = 2
     dask_address: str = ""
+    # After Ctrl-C / SIGTERM a stage unwinds (temporaries removed) and stops; one still running this long
+    # after is killed with its workers (bihil/interrupt.py). A killed write leaves only a temporary.
+    stop_grace_s: float = 5.0
 
 
 @dataclass

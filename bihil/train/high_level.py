@@ -30,7 +30,7 @@ from bihil.policy.high_level import (
     variant_name,
     with_variant,
 )
-from bihil.train.loop import FitResult, fit
+from bihil.train.loop import FitResult, fit, logged, mark_logged
 
 STAGE = "high"
 
@@ -200,12 +200,13 @@ def train_high_level(
                 seen.add(r.episode_id)
                 path = plot_rollout(r, names, run_dir / "plots" / f"{r.episode_id}.png", f"{r.episode_id} ({variant})")
                 plots.append(path)
-        if active is not None:
-            import mlflow
+        if active is not None and not (res.nothing_new and logged(run_dir, "final", res.step)):
+            import mlflow  # a no-op rerun of a finished run logs nothing new
 
             mlflow.log_metrics({f"final/{k}": v for k, v in metrics.items() if not math.isnan(v)}, step=res.step)
             for p in plots:
                 mlflow.log_artifact(str(p), artifact_path="rollouts")
+            mark_logged(run_dir, "final", res.step)
         return HighLevelResult(
             model=model,
             variant=variant,

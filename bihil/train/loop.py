@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import json
 import logging
 import math
 import os
@@ -37,7 +38,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-from bihil.atomic import atomic_path
+from bihil.atomic import atomic_path, atomic_write_text
 from bihil.config.train import ScheduleConfig, TrainConfig
 from bihil.train.distributed import (
     DistContext,
@@ -73,6 +74,9 @@ class FitResult:
     model_uri: str | None  # the logged MLflow model, when there was an active run
     history: list[dict[str, float]] = field(default_factory=list)  # {"step", metric...} per log
     seconds: float = 0.0  # wall time of this call's training steps
+    # No step to do: a finished run resumed (a cached or no-op rerun). What it logged to MLflow then stands
+    # and is not logged again (`logged`).
+    nothing_new: bool = False
 
 
 def _as(cls: type, cfg: Any) -> Any:
@@ -242,6 +246,41 @@ def _prune(ckpt_dir: Path, keep: int) -> None:
 
 def _scalar(v: Any) -> torch.Tensor:
     return v.detach().float() if isinstance(v, torch.Tensor) else torch.tensor(float(v))
+
+
+LOGGED_FILE = "mlflow_logged.json"  # in checkpoints/: what this run dir's MLflow run already holds
+
+
+def _logged_path(run_dir: str | Path) -> Path:
+    return checkpoint_dir(run_dir) / LOGGED_FILE
+
+
+def logged(run_dir: str | Path, what: str, step: int) -> Any:
+    """What `mark_logged(run_dir, what, step, value)` stored, if it was for the active MLflow run at this
+    step; None otherwise (then it is logged again: a run stopped before it logged everything completes)."""
+    run = mlflow.active_run()
+    try:
+        doc = json.loads(_logged_path(run_dir).read_text())
+    except (OSError, ValueError):
+        return None
+    entry = doc.get(what) if isinstance(doc, dict) and run is not None else None
+    if isinstance(entry, dict) and entry.get("run_id") == run.info.run_id and entry.get("step") == step:
+        return entry.get("value", True)
+    return None
+
+
+def mark_logged(run_dir: str | Path, what: str, step: int, value: Any = True) -> None:
+    """Remember that the active MLflow run holds `what` (the model, the final metrics) of `step`."""
+    run = mlflow.active_run()
+    if run is None:
+        return
+    path = _logged_path(run_dir)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        doc = {}
+    doc[what] = {"run_id": run.info.run_id, "step": step, "value": value}
+    atomic_write_text(path, json.dumps(doc, indent=1))
 
 
 def _log_mlflow(metrics: Mapping[str, float], step: int) -> None:
@@ -448,9 +487,14 @@ def _fit(
     if main and (ckpt_dir / BEST).exists():
         result.best_checkpoint = ckpt_dir / BEST
 
-    if tracking and tcfg.log_model:
+    result.nothing_new = start_step >= sched.steps
+    earlier = logged(run_dir, "model", result.step) if tracking and result.nothing_new else None
+    if earlier is not None:
+        result.model_uri = str(earlier)  # the finished run's model is in MLflow already: log nothing new
+    elif tracking and tcfg.log_model:
         try:
             result.model_uri = log_model(model, export, model_name)
+            mark_logged(run_dir, "model", result.step, result.model_uri)
         except Exception as err:  # the trained weights are in the checkpoint: do not lose the run over this
             msg = f"{model_name}: logging the MLflow model failed ({type(err).__name__}: {err})"
             _log.warning("%s; the weights are in %s", msg, result.last_checkpoint)

@@ -34,7 +34,7 @@ from bihil.policy.low_level import (
     save_policy,
 )
 from bihil.train.distributed import is_main_process
-from bihil.train.loop import FitResult, fit
+from bihil.train.loop import FitResult, fit, logged, mark_logged
 
 STAGE = "low"
 POLICY_FILE = "policy.pt"
@@ -190,6 +190,7 @@ def train_low_level(
         policy_path = run_dir / POLICY_FILE
         if is_main_process():  # under torchrun every rank holds the same weights; one writes them
             save_policy(policy_path, policy, {"step": result.step})
-        if run is not None:
-            mlflow.log_artifact(str(policy_path))
+        if run is not None and not (result.nothing_new and logged(run_dir, "policy", result.step)):
+            mlflow.log_artifact(str(policy_path))  # a no-op rerun of a finished run logs nothing new
+            mark_logged(run_dir, "policy", result.step)
     return LowLevelResult(policy, variant, policy_path, result, run.info.run_id if run is not None else None)
