@@ -207,6 +207,51 @@ def print_summary(cfg: dict[str, Any]) -> None:
     show(doc)
 
 
+class _Interrupted(KeyboardInterrupt):
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupt(signum: int, frame) -> None:  # noqa: ANN001 (a signal handler's frame)
+    raise _Interrupted(signum)
+
+
+class _no_interrupts:
+    """While the processes started here are being stopped: Ctrl-C / SIGTERM are noted, not raised (each
+    `stop` escalates to SIGKILL after pipeline.server.stop_timeout_s on its own)."""
+
+    def __enter__(self) -> None:
+        self.old = {sig: signal.signal(sig, self._note) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _note(self, signum: int, frame) -> None:  # noqa: ANN001
+        print("serve: still stopping the processes (each is killed after pipeline.server.stop_timeout_s)",
+              flush=True)  # fmt: skip
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self.old.items():
+            signal.signal(sig, handler)
+
+
+def stages_progress(cfg: dict[str, Any], since: float) -> str:
+    """Which stages finished in this run (their stage record written since `since`), which were done
+    before, and which did not finish; a rerun skips the finished ones and resumes training."""
+    from bihil import pipeline as pl
+
+    done, before, todo = [], [], []
+    for stage in pl.plan(cfg):
+        if pl.switched_off(cfg, stage):
+            continue
+        path = pl.record_path(cfg, stage)
+        mtime = path.stat().st_mtime if path.is_file() else None
+        (todo if mtime is None else done if mtime >= since else before).append(stage.id)
+    parts = [f"finished in this run: {', '.join(done) or 'none'}"]
+    if before:
+        parts.append(f"done before: {', '.join(before)}")
+    parts.append(f"not finished: {', '.join(todo) or 'none'}")
+    return "; ".join(parts) + ". Run the same command again to resume."
+
+
 def main(argv: list[str] | None = None) -> int:
     from bihil.config import compose_config, to_dict
 
@@ -217,6 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     server = cfg["pipeline"]["server"]
     env = prefect_env(server)
     srv = serving = None
+    interrupted, started = 0, time.time()
+    for sig in (signal.SIGINT, signal.SIGTERM):  # both stop everything (SIGINT even where it was ignored)
+        signal.signal(sig, _raise_interrupt)
     try:
         srv = start_server(server, env)
         if ui_only:
@@ -230,12 +278,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"serve: deployment run finished with status {code} after {time.monotonic() - t0:.0f} s", flush=True)
         print_summary(cfg)
         return code
-    except KeyboardInterrupt:
-        print("serve: interrupted; stopping", flush=True)
-        return 130
+    except KeyboardInterrupt as err:
+        signum = getattr(err, "signum", signal.SIGINT)
+        print(f"serve: {signal.Signals(signum).name}: stopping the run, the runner and the server", flush=True)
+        interrupted = 128 + int(signum)
+        return interrupted
     finally:
-        stop(serving, float(server["stop_timeout_s"]), signal.SIGINT)  # the runner shuts down on SIGINT
-        stop(srv, float(server["stop_timeout_s"]))
+        with _no_interrupts():  # a second Ctrl-C must not leave the processes below running
+            # SIGTERM: Prefect's runner cancels its flow runs and exits on it at once; it let a SIGINT wait out
+            # the whole stop_timeout_s (30 s) on 2026-12-16 (a served test-profile pipeline stopped mid-training).
+            stop(serving, float(server["stop_timeout_s"]))
+            stop(srv, float(server["stop_timeout_s"]))
+        if interrupted and not ui_only:
+            print(f"serve: stopped. {stages_progress(cfg, started)}", flush=True)
 
 
 if __name__ == "__main__":

@@ -37,9 +37,13 @@ def export_lerobot_task(cfg: dict[str, Any]) -> str:
 
 @flow(name="bihil-augment")
 def augment_flow(cfg: dict[str, Any]) -> dict[str, str]:
-    dabi = dabi_task(cfg)
-    splits = split_task(cfg, wait_for=[dabi])
-    return {"dabi": dabi, "splits": splits}
+    from bihil.atomic import folder_lock
+    from bihil.data.layout import DatasetLayout
+
+    with folder_lock(DatasetLayout.from_config(cfg).processed_dir, "augment"):  # one augment per dataset at a time
+        dabi = dabi_task(cfg)
+        splits = split_task(cfg, wait_for=[dabi])
+        return {"dabi": dabi, "splits": splits}
 
 
 @flow(name="bihil-export-lerobot")
