@@ -84,14 +84,17 @@ def quiet_prefect_errors() -> None:
                 handler.addFilter(PrefectTracebackFilter())
 
 
-def run_plain(fn: Callable[[dict[str, Any]], Any], argv: Sequence[str], stage: str = "") -> Any:
+def run_plain(fn: Callable[[dict[str, Any]], Any], argv: Sequence[str], stage: str = "", server: bool = False) -> Any:
+    """`fn` on the composed config, stopped as bihil/interrupt.py says on Ctrl-C / SIGTERM. `server`: start
+    the temporary Prefect server first (a stage flow's command line), in a session of its own."""
     from bihil.config import compose_config, to_dict
     from bihil.interrupt import stop_on_signal
     from bihil.runners import start_api_server
     from bihil.stage_progress import for_stage
 
     cfg = to_dict(compose_config(list(argv)))
-    start_api_server()  # before the flow: in a session of its own, so a Ctrl-C does not take it down first
+    if server:
+        start_api_server()  # before the flow: in a session of its own, so a Ctrl-C does not take it down first
     with stop_on_signal(stage or "stage", for_stage(stage, cfg), float(cfg["runner"]["stop_grace_s"])):
         return fn(cfg)
 
@@ -142,7 +145,7 @@ def stage_main(
     try:
         if wants_hydra_app(argv):
             sys.exit(run_hydra_app(fn, argv, report))
-        result = run_plain(fn, argv, stage)
+        result = run_plain(fn, argv, stage, server=True)
     except KeyboardInterrupt as err:
         exit_now(err.exit_code if isinstance(err, Interrupted) else EXIT_INTERRUPTED)
     except Exception as err:

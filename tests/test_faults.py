@@ -38,11 +38,11 @@ START_TIMEOUT_S = 300.0  # a subprocess's imports and first flow run on a loaded
 EPISODE_S = 0.3  # synthetic recordings: 300 joint samples, 30 frames per camera
 
 
-def tally(case: str, caught: bool, data_lost: bool) -> None:
+def tally(case: str, caught: bool, data_lost: bool, detail: str = "") -> None:
     assert case in CASES
     TALLY[case] = {"caught": caught, "data_lost": data_lost}
-    assert caught, f"{case}: not caught with a clear message"
-    assert not data_lost, f"{case}: data lost"
+    assert caught, f"{case}: not caught with a clear message {detail}"
+    assert not data_lost, f"{case}: data lost {detail}"
 
 
 # --- helpers ---------------------------------------------------------------------------------------------
@@ -291,7 +291,9 @@ def test_a_killed_write_leaves_no_final_file_and_its_temporary_is_removed(tmp_pa
 def test_ctrl_c_during_convert_stops_reports_and_the_rerun_takes_over(api_env, tmp_path):
     from bihil.data.episodes import read_episodes
 
-    layout = DatasetLayout(task="balls", raw_dir=tmp_path / "raw" / "balls", processed_dir=tmp_path / "processed" / "balls")
+    layout = DatasetLayout(
+        task="balls", raw_dir=tmp_path / "raw" / "balls", processed_dir=tmp_path / "processed" / "balls"
+    )
     write_recordings(layout.raw_dir, 6, duration_s=3.0)
     log = tmp_path / "convert.log"
     proc = start_stage(api_env, "convert", overrides(tmp_path, "runner.kind=sequential"), log)
@@ -342,17 +344,20 @@ def test_ctrl_c_and_sigterm_during_train_stop_and_training_resumes(api_env, tmp_
     # SIGTERM to the stage's process alone (as `kill` sends it): the same; and the rerun resumed, as the
     # first checkpoint it wrote is past the one the first run stopped at
     proc = start_stage(api_env, "train", ["low", *args], log)
-    wait_for(lambda: _steps(ckpts)[-1] > first, proc, log)
+    log_interval = 4  # the test profile's low.schedule.log_interval: a loss logged past the first run's stop
+    wait_for(lambda: _steps(ckpts)[-1] >= first + log_interval, proc, log)
     code, took = interrupt(proc, signal.SIGTERM, group=False)
     second = load_checkpoint(ckpts / "last.pt")["step"]
     caught = code == 143 and took < STOP_WITHIN_S and f"last checkpoint at step {second} of 1000" in log.read_text()
-    # resumed, not started again: the run's loss history (one MLflow run, continued) has no step twice
+    # resumed, not started again: in the run's loss history (one MLflow run, continued) no step up to the
+    # first run's last checkpoint shows twice (a step after it may: logged, then cut off before its checkpoint)
     client = mlflow.tracking.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     run_id = (ckpts.parent / RUN_ID_FILE).read_text().strip()
     steps = [m.step for m in client.get_metric_history(run_id, "train/loss")]
-    resumed = len(steps) == len(set(steps)) and max(steps) > first
+    resumed = all(steps.count(s) == 1 for s in steps if s <= first) and max(steps) > first
     lost = bool(temporaries(ckpts)) or second <= first
-    tally("SIGTERM during train", caught and resumed and group_gone(proc.pid), lost)
+    detail = f"(exit {code} after {took:.1f} s, loss logged at steps {steps}, first run at {first}):\n{log.read_text()}"
+    tally("SIGTERM during train", caught and resumed and group_gone(proc.pid), lost, detail)
 
 
 def test_ctrl_c_during_record_leaves_no_partial_recording(api_env, tmp_path):
