@@ -21,7 +21,9 @@ class RunnerConfig:
     max_workers: int = 2
     dask_address: str = ""
     # After Ctrl-C / SIGTERM a stage unwinds (temporaries removed) and stops; one still running this long
-    # after is killed with its workers (bihil/interrupt.py). A killed write leaves only a temporary.
+    # after is killed with its workers (bihil/interrupt.py). A killed write leaves only a temporary. Measured
+    # 2026-12-16 on the 2-core machine at load 9-20 (test profile): a training stopped 0.8 s after SIGTERM and
+    # 3.0 s after Ctrl-C, a recording 1.8 s, a conversion with process workers 5-6 s.
     stop_grace_s: float = 5.0
 
 
