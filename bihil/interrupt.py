@@ -83,13 +83,23 @@ def kill_children(timeout_s: float, spare: set[int] | frozenset[int] = frozenset
     psutil.wait_procs(alive, timeout=timeout_s)
 
 
-def worker_init(quiet: bool) -> None:
+_active = threading.Event()  # set while a `stop_on_signal` body runs in this process
+
+
+def stopping_here() -> bool:
+    """Whether this process stops its workers itself on a signal (it runs under `stop_on_signal`)."""
+    return _active.is_set()
+
+
+def worker_init(quiet: bool, own_group: bool) -> None:
     """Initializer of a process-pool worker (bihil/runners.py): a process group of its own, so a terminal's
     Ctrl-C reaches the stage's process alone, which then stops the workers once (SIGINT: a worker unwinds,
     its temporaries removed) instead of each printing its own tracebacks of the same interrupt; and, unless
-    debugging, Prefect's tracebacks kept off its console."""
-    with contextlib.suppress(OSError):
-        os.setpgrp()
+    debugging, Prefect's tracebacks kept off its console. `own_group` only where the parent stops its
+    workers itself (`stopping_here`): elsewhere (a served flow run) the group's signal must reach them."""
+    if own_group:
+        with contextlib.suppress(OSError):
+            os.setpgrp()
     if quiet:
         from bihil.cli import quiet_prefect_errors
 
@@ -223,6 +233,7 @@ def stop_on_signal(what: str, progress: Callable[[], str] | None, grace_s: float
         signal.signal(sig, stopper.handle)
     old_fd = signal.set_wakeup_fd(stopper.write_fd, warn_on_full_buffer=False)
     stopper.watcher.start()
+    _active.set()
     try:
         yield
     except BaseException as err:
@@ -239,6 +250,7 @@ def stop_on_signal(what: str, progress: Callable[[], str] | None, grace_s: float
         stopper.report()
         raise Interrupted(stopper.first) from None
     finally:
+        _active.clear()
         signal.set_wakeup_fd(old_fd)
         for sig, handler in old.items():
             signal.signal(sig, handler)

@@ -18,10 +18,11 @@ def task_runner(cfg: dict[str, Any]):
     kind, workers = cfg["runner"]["kind"], int(cfg["runner"]["max_workers"])
     if kind == "process":
         from bihil.cli import debugging
-        from bihil.interrupt import worker_init
+        from bihil.interrupt import stopping_here, worker_init
 
         share_api_server()
-        return ProcessPoolTaskRunner(max_workers=workers, initializer=worker_init, initargs=(not debugging(),))
+        init = (not debugging(), stopping_here())
+        return ProcessPoolTaskRunner(max_workers=workers, initializer=worker_init, initargs=init)
     if kind == "thread":
         return ThreadPoolTaskRunner(max_workers=workers)
     if kind == "sequential":
