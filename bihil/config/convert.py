@@ -24,3 +24,6 @@ class ConvertConfig:
     prune_missing: bool = True
     # Where the recordings come from: our own (`sim`) or a ROS 2 bag's topic map (`ros2`); the group conf/source/.
     source: SourceConfig = field(default_factory=SourceConfig)
+    # A run whose raw folder is missing or empty, or that would prune every episode, is refused (a mistyped
+    # paths.raw_dir must not delete the dataset); true: empty the dataset on purpose.
+    allow_prune_all: bool = False

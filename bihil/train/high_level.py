@@ -31,7 +31,7 @@ from bihil.policy.high_level import (
 from bihil.runs_layout import HIGH, RunsLayout
 from bihil.train.high_level_dataset import EpisodeSeries, HighLevelWindowDataset
 from bihil.train.high_level_rollout import plot_rollout, rollout_episodes, rollout_metrics
-from bihil.train.loop import FitResult, fit
+from bihil.train.loop import FitResult, fit, logged, mark_logged
 
 STAGE = "high"
 
@@ -201,12 +201,13 @@ def train_high_level(
                 seen.add(r.episode_id)
                 path = plot_rollout(r, names, run_dir / "plots" / f"{r.episode_id}.png", f"{r.episode_id} ({variant})")
                 plots.append(path)
-        if active is not None:
-            import mlflow
+        if active is not None and not (res.nothing_new and logged(run_dir, "final", res.step)):
+            import mlflow  # a no-op rerun of a finished run logs nothing new
 
             mlflow.log_metrics({f"final/{k}": v for k, v in metrics.items() if not math.isnan(v)}, step=res.step)
             for p in plots:
                 mlflow.log_artifact(str(p), artifact_path="rollouts")
+            mark_logged(run_dir, "final", res.step)
         return HighLevelResult(
             model=model,
             variant=variant,
