@@ -27,7 +27,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from bihil.paths import PROJECT_ROOT, resolve
+from bihil.paths import PROJECT_ROOT, resolve, run_root
 from bihil.runs_layout import RunsLayout
 
 FLOW_FILE = PROJECT_ROOT / "flows" / "pipeline.py"
@@ -138,7 +138,7 @@ def start_server(server: dict[str, Any], env: dict[str, str]) -> subprocess.Pope
     cmd = [_prefect_bin(), "server", "start", "--host", host, "--port", str(port), "--analytics-off"]
     with log_path.open("ab") as log:
         proc = subprocess.Popen(cmd, env={**os.environ, **env}, stdout=log, stderr=subprocess.STDOUT,
-                                cwd=PROJECT_ROOT, start_new_session=True)  # fmt: skip
+                                cwd=run_root(), start_new_session=True)  # fmt: skip
     deadline = time.monotonic() + float(server["startup_timeout_s"])
     while not healthy(url):
         if proc.poll() is not None:
@@ -167,7 +167,7 @@ def start_serving(server: dict[str, Any], env: dict[str, str]) -> subprocess.Pop
     """`python flows/pipeline.py --serve`, and wait until it has (re)registered the deployment."""
     since = datetime.now().astimezone()
     proc = subprocess.Popen([sys.executable, str(FLOW_FILE), "--serve"], env={**os.environ, **env},
-                            cwd=PROJECT_ROOT, start_new_session=True)  # fmt: skip
+                            cwd=run_root(), start_new_session=True)  # fmt: skip
     deadline = time.monotonic() + float(server["deployment_timeout_s"])
     while True:
         updated = _deployment_updated(env["PREFECT_API_URL"])
@@ -186,7 +186,7 @@ def run_deployment(overrides: list[str], server: dict[str, Any], env: dict[str, 
     """`prefect deployment run bihil/full-pipeline --watch` with the overrides; its exit status."""
     params = json.dumps({"overrides": list(overrides)})
     cmd = [_prefect_bin(), "deployment", "run", DEPLOYMENT, "--params", params, "--watch"]
-    proc = subprocess.Popen(cmd, env={**os.environ, **env}, cwd=PROJECT_ROOT, start_new_session=True)
+    proc = subprocess.Popen(cmd, env={**os.environ, **env}, cwd=run_root(), start_new_session=True)
     try:
         while proc.poll() is None:
             if serving.poll() is not None:

@@ -15,7 +15,7 @@ from typing import Any
 import mlflow
 from mlflow.exceptions import MlflowException
 
-from bihil.paths import PROJECT_ROOT, resolve
+from bihil.paths import resolve
 
 DEFAULT_DB_NAME = "mlflow.db"
 ARTIFACT_DIR = "mlartifacts"  # beside a sqlite store: the artifacts of its experiments
@@ -40,11 +40,11 @@ def _mlflow_section(cfg: Mapping[str, Any]) -> Mapping[str, Any]:
 
 
 def tracking_uri(cfg: Mapping[str, Any]) -> str:
-    """`mlflow.tracking_uri` as given, or `sqlite:///<project root>/mlflow.db` (absolute) when empty.
-    A relative sqlite path in the config is taken relative to the project root."""
+    """`mlflow.tracking_uri` as given, or `sqlite:///<run dir>/mlflow.db` (absolute) when empty.
+    A relative sqlite path in the config is taken relative to the directory the command is run from."""
     uri = str(_mlflow_section(cfg).get("tracking_uri", "") or "")
     if not uri:
-        return f"sqlite:///{(PROJECT_ROOT / DEFAULT_DB_NAME).resolve()}"
+        return f"sqlite:///{resolve(DEFAULT_DB_NAME).resolve()}"
     prefix = "sqlite:///"
     if uri.startswith(prefix) and not uri[len(prefix) :].startswith("/"):
         return f"{prefix}{resolve(uri[len(prefix) :])}"
