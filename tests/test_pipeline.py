@@ -607,4 +607,7 @@ def test_prefect_yaml_deploys_to_a_process_pool_that_a_worker_runs(tmp_path):
         doc = json.loads(summary.read_text())
         assert doc["status"] == "completed" and doc["overrides"] == args, out[-3000:]
     finally:
-        stop(server, 30.0)
+        stop(server, 30.0, signal.SIGINT)  # as Ctrl-C: bihil.serve then stops the server it started
+    from bihil.serve import healthy
+
+    assert not healthy(f"http://127.0.0.1:{port}/api")
