@@ -8,7 +8,6 @@
 task:
   name: cups
   sim_module: bihil.sim.cups
-  bimanual: true
   cameras: [top, side, left_gripper, right_gripper]
   configurations: [default]
   time_limit_s: 75.0

@@ -7,7 +7,6 @@
 task:
   name: pegs
   sim_module: bihil.sim.pegs
-  bimanual: true
   cameras: [top, side, left_gripper, right_gripper]
   configurations: [default]
   time_limit_s: 90.0
