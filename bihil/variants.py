@@ -47,6 +47,12 @@ class System:
     high: str | None = None  # a HIGH_VARIANTS name, ORACLE_HIGH, or None: no high level
     low: str | None = None  # a LOW_VARIANTS name
 
+    @property
+    def privileged(self) -> bool:
+        """Reads the simulator (subtask checks passed, the trial's seed): an oracle, or a trained low level under
+        the oracle high level. The others see what a real robot has (bihil.eval.policies.RobotObservation)."""
+        return self.kind == "oracle" or self.high == ORACLE_HIGH
+
 
 SYSTEMS: dict[str, System] = {
     v.name: v

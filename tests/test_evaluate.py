@@ -79,7 +79,8 @@ class RampPolicy(EvalPolicy):
         self.calls: list[tuple[str, int]] = []
         self.q0 = None
 
-    def reset(self, configuration, seed):
+    def reset(self, setup):
+        assert setup is None  # not privileged: reset blind
         self.calls.clear()
         self.q0 = None
 
@@ -278,13 +279,13 @@ def test_replay_check_compares_the_policy_with_the_demonstration_it_is_shown(mak
     n = check.n_low_ticks
     assert n == 150 and check.command_accuracy is None  # Bi-ACT has no high level
 
-    from bihil.eval.policies import make_policy
+    from bihil.eval.policies import TrialSetup, make_policy
     from bihil.seeds import eval_seed
 
     oracle = make_policy(cfg, "oracle")
     seed = eval_seed(cfg, cfg["task"]["configurations"].index("right"), 0)
     assert check.seed == seed
-    oracle.reset("right", seed)
+    oracle.reset(TrialSetup("right", seed))
     traj = oracle._traj
     idx = np.minimum(np.arange(n) + int(cfg["eval"]["oracle_offset"]), len(traj["position"]) - 1)
     home = SimWorld(cfg, "right", seed, render=False).q_home
@@ -388,7 +389,7 @@ def test_evaluate_flow_with_hold_and_oracle(prefect_harness, make_cfg):
 
 
 def test_oracle_high_level_follows_the_simulators_checks_with_the_demos_lag(make_cfg):
-    from bihil.eval.policies import Observation, OracleHighLevel
+    from bihil.eval.policies import OracleHighLevel, PrivilegedObservation, RobotObservation
     from bihil.sim.operator import SubtaskSpan
 
     cfg = make_cfg()
@@ -401,7 +402,7 @@ def test_oracle_high_level_follows_the_simulators_checks_with_the_demos_lag(make
     assert oracle.duration[:2].tolist() == [5.0, 4.0] and oracle.duration[2] == 4.5  # unreached: the median
 
     def tick(t, n_completed):
-        return oracle.tick(Observation(t, 0, 0, 0, {}, None, n_completed))
+        return oracle.tick(PrivilegedObservation(RobotObservation(t, 0, 0, 0, {}, None), n_completed))
 
     assert (tick(0.0, 0).subtask_index, tick(0.0, 0).spr) == (0, 0.0)
     assert tick(2.5, 0).spr == 0.5

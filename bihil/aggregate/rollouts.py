@@ -22,7 +22,16 @@ from typing import Any
 
 import numpy as np
 
-from bihil.eval.policies import EvalPolicy, LeaderCommand, Observation, OracleHighLevel, TrainedHighLevel
+from bihil.eval.policies import (
+    EvalPolicy,
+    LeaderCommand,
+    OracleHighLevel,
+    PrivilegedObservation,
+    RobotObservation,
+    TrainedHighLevel,
+    TrialSetup,
+    the_setup,
+)
 from bihil.seeds import check_unused, rollout_seed, training_seeds
 from bihil.train.high_level_dataset import EpisodeSeries
 
@@ -66,13 +75,15 @@ class FrameRecorder(EvalPolicy):
     """A trained hierarchical policy, unchanged, that also keeps what its high level would see at every
     `stride`-th camera frame: (t, subtasks completed, the frames' embeddings by the high level's encoder).
     Rendering here changes nothing in the rollout: the frames are rendered once per step and the policy's
-    own query at that step reuses them."""
+    own query at that step reuses them. The recorder is the referee's, so it reads the simulator's view; the
+    policy it wraps is handed the robot's observation only."""
 
     needs_images = True
+    privileged = True
 
     def __init__(self, policy: EvalPolicy, stride: int):
         high = getattr(policy, "high", None)
-        if not isinstance(high, TrainedHighLevel):
+        if not isinstance(high, TrainedHighLevel) or policy.privileged:
             raise ValueError(f"aggregate: system {getattr(policy, 'name', policy)} has no trained high level")
         if stride < 1:
             raise ValueError(f"aggregate: frame stride {stride} must be >= 1")
@@ -80,17 +91,19 @@ class FrameRecorder(EvalPolicy):
         self.force = policy.force
         self.seen: list[tuple[float, int, np.ndarray]] = []
 
-    def reset(self, configuration: str, seed: int) -> None:
+    def reset(self, setup: TrialSetup | None) -> None:
+        the_setup(setup, "aggregate frame recorder")
         self.seen = []
-        self.policy.reset(configuration, seed)
+        self.policy.reset(None)
 
-    def high_tick(self, obs: Observation):
-        return self.policy.high_tick(obs)
+    def high_tick(self, obs: PrivilegedObservation):
+        return self.policy.high_tick(obs.robot)
 
-    def low_tick(self, obs: Observation) -> LeaderCommand:
-        if obs.frame_index % self.stride == 0:
-            self.seen.append((obs.t, obs.n_completed, self.encoder.embed_jpegs(obs.frames.jpegs())))
-        return self.policy.low_tick(obs)
+    def low_tick(self, obs: PrivilegedObservation) -> LeaderCommand:
+        robot = obs.robot
+        if robot.frame_index % self.stride == 0:
+            self.seen.append((robot.t, obs.n_completed, self.encoder.embed_jpegs(robot.frames.jpegs())))
+        return self.policy.low_tick(robot)
 
     def close(self) -> None:
         self.policy.close()
@@ -104,7 +117,7 @@ def oracle_labels(
     subtask, spr, t_in = [], [], []
     start, current = 0.0, 0
     for t, done in zip(times, n_completed, strict=True):
-        state = oracle.tick(Observation(float(t), 0, 0, 0, {}, None, int(done)))
+        state = oracle.tick(PrivilegedObservation(RobotObservation(float(t), 0, 0, 0, {}, None), int(done)))
         if state.subtask_index != current:
             start, current = float(t), state.subtask_index
         subtask.append(state.subtask_index)
@@ -124,7 +137,7 @@ def collect_rollout(cfg: Mapping[str, Any], job: RolloutJob, path: str | Path) -
     if len(recorder.seen) == 0:
         raise RuntimeError(f"aggregate: rollout {job.configuration}/{job.index} kept no frames")
     oracle = OracleHighLevel(cfg)
-    oracle.reset(job.configuration, job.seed)  # the scripted demonstration of this seed, for its timing
+    oracle.reset(TrialSetup(job.configuration, job.seed))  # the scripted demonstration of this seed, for its timing
     times = np.array([t for t, _, _ in recorder.seen], np.float64)
     done = np.array([n for _, n, _ in recorder.seen], np.int64)
     subtask, spr, t_in = oracle_labels(oracle, times, done)

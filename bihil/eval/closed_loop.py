@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from bihil.eval.policies import EvalPolicy, LiveFrames, Observation
+from bihil.eval.policies import EvalPolicy, LiveFrames, PrivilegedObservation, RobotObservation, TrialSetup
 from bihil.eval.schedule import CommandInterpolator, HierarchySchedule
 from bihil.seeds import aggregate_seeds, check_unused, eval_seed, training_seeds
 
@@ -151,11 +151,12 @@ def run_rollout(
         video_every = max(1, int(round(1.0 / (float(ev["video"]["fps"]) * world.dt)))) if film else 0
         n_video = 0
         r0 = time.perf_counter()
-        policy.reset(trial.configuration, trial.seed)
+        # Only an oracle learns which trial this is; a trained system is reset blind, as on a real robot.
+        policy.reset(TrialSetup(trial.configuration, trial.seed) if policy.privileged else None)
         reset_s = time.perf_counter() - r0
         qpos, qfrc_bias, ctrl_arr = data.qpos, data.qfrc_bias, data.ctrl
         obs = ctrl.obs
-        end, failure = END_TIME_LIMIT, None
+        end, failure, wrong = END_TIME_LIMIT, None, None
         policy_s, n_high, n_low = 0.0, 0, 0
         trace: list[dict[str, Any]] = []
         force = bool(policy.force)
@@ -168,12 +169,15 @@ def run_rollout(
                 if failure:
                     end = END_FAILURE
                     break
-                if tracker.all_done:
+                # Success is the state now (every ball in place, every drawer shut ...), not the latched checks.
+                wrong = world.final_state(data) if tracker.all_done else None
+                if tracker.all_done and wrong is None:
                     end = END_SUCCESS
                     break
                 since = t - (tracker.completed_at[-1] if tracker.completed_at else 0.0)
                 if stall_s > 0 and since > stall_s:
-                    end, failure = END_FAILURE, f"stalled: no subtask completed in {stall_s:g} s"
+                    why = f"final state: {wrong}" if wrong else f"no subtask completed in {stall_s:g} s"
+                    end, failure = END_FAILURE, f"stalled: {why}"
                     break
                 if film and k % video_every == 0:
                     on_frame(world.cameras.render(data))
@@ -182,11 +186,12 @@ def run_rollout(
                 t = k * world.dt
                 # The follower as the recording logged it: the observer's state after the last update
                 # (velocity and RFOB torque lag the encoder by one 1 ms step, as they do in a real loop).
-                o = Observation(
+                robot = RobotObservation(
                     t, k, sched.low_tick_index(k), sched.frame_index(k),
                     {"position": qpos[fi.qpos].copy(), "velocity": obs.w.copy(), "effort": obs.tau_reac.copy()},
-                    frames.at(k), len(tracker.completed),
+                    frames.at(k),
                 )  # fmt: skip
+                o = PrivilegedObservation(robot, len(tracker.completed)) if policy.privileged else robot
                 r0 = frames.render_s
                 p0 = time.perf_counter()
                 if sched.is_high(k):
@@ -196,7 +201,7 @@ def run_rollout(
                         trace.append(
                             {
                                 "t": t,
-                                "frame_index": o.frame_index,
+                                "frame_index": robot.frame_index,
                                 "subtask_index": hs.subtask_index,
                                 "spr": hs.spr,
                                 "keyframe_probs": hs.keyframe_probs,
@@ -217,6 +222,8 @@ def run_rollout(
             # The leader arm is in the model (hidden, no contacts) but unused: hold it against gravity.
             ctrl_arr[li.act] = qfrc_bias[li.dof]
             mujoco.mj_step(model, data)
+        if end == END_TIME_LIMIT and wrong:
+            failure = f"final state: {wrong}"
         extra: dict[str, Any] = {"renders": frames.renders}
         demo = getattr(policy, "demo", None)
         if demo is not None:  # the oracle: did the demonstration it replays succeed?

@@ -1,8 +1,15 @@
 """What the closed-loop evaluator drives the follower with: one interface, one adapter per kind of policy.
 
-    EvalPolicy.reset(configuration, seed)     a new trial
+    EvalPolicy.reset(setup)                   a new trial (setup: the trial's TrialSetup, privileged policies only)
     EvalPolicy.high_tick(obs) -> HighState    at the high-level rate (None: no high level)
     EvalPolicy.low_tick(obs) -> LeaderCommand at the low-level rate: the predicted leader state
+
+What a policy sees is one of two types, and the evaluator picks by `EvalPolicy.privileged`:
+- `RobotObservation`: what a real robot has (the clock, the follower's angle / velocity / RFOB torque, the
+  camera frames). A trained system gets only this, and `reset(None)`: no seed, no configuration.
+- `PrivilegedObservation`: that, plus what only the simulator knows (the subtask checks passed so far), with
+  the `TrialSetup` (configuration, seed) at reset. Oracles only (the scripted operator, the oracle high level).
+Trained components refuse the privileged type (`robot_only`), so it cannot reach them by accident.
 
 Kinds (`VARIANTS`):
 - `trained`: the paper's models as training left them: the high level from its run directory's checkpoint
@@ -57,10 +64,13 @@ class HighState:
 class LiveFrames:
     """The current camera frames, rendered only when someone asks (most low-level ticks reuse a chunk and
     need no image). Frames go through JPEG like the recorded ones, so the policies see what they were
-    trained on (same encoder, same quality)."""
+    trained on (same encoder, same quality). It keeps the world's cameras behind a closure, not the world:
+    a policy holding the frames has no attribute that leads to the simulator's state."""
 
     def __init__(self, world, cameras: list[str]):
-        self.world, self.cameras = world, list(cameras)
+        cams, data = world.cameras, world.data
+        self._capture = None if cams is None else (lambda: cams.capture(data))
+        self.cameras = list(cameras)
         self._k = -1
         self._jpegs: list[bytes] | None = None
         self._rgb: dict[str, np.ndarray] = {}
@@ -77,10 +87,10 @@ class LiveFrames:
         if self._jpegs is None:
             import time
 
-            if self.world.cameras is None:
+            if self._capture is None:
                 raise RuntimeError("eval: the policy needs camera frames but the world renders none")
             t0 = time.perf_counter()
-            self._jpegs = self.world.cameras.capture(self.world.data)
+            self._jpegs = self._capture()
             self.render_s += time.perf_counter() - t0
             self.renders += 1
         return self._jpegs
@@ -113,33 +123,78 @@ class LiveFrames:
 Mapping.register(LiveFrames)
 
 
-@dataclass
-class Observation:
+@dataclass(frozen=True)
+class RobotObservation:
+    """What a real robot has at a tick, and all a trained system is handed."""
+
     t: float  # seconds since the start of the trial
     step: int  # control step
     low_tick: int  # low-level tick index
     frame_index: int  # camera frame index (camera-rate timeline, as in the recordings)
     follower: dict[str, np.ndarray]  # position / velocity / effort (RFOB), as recorded
-    frames: LiveFrames
-    # The simulator's count of subtasks completed so far. Privileged: only the oracle high level reads it.
-    n_completed: int = 0
+    frames: LiveFrames | None
+
+
+@dataclass(frozen=True)
+class TrialSetup:
+    """Privileged: which trial this is (an oracle re-runs the scripted demonstration of this seed)."""
+
+    configuration: str
+    seed: int
+
+
+@dataclass(frozen=True)
+class PrivilegedObservation:
+    """The simulator's view, for oracles only: the robot's observation and the subtask checks passed so far."""
+
+    robot: RobotObservation
+    n_completed: int
+
+
+def robot_only(obs: Any, who: str) -> RobotObservation:
+    """`obs` if it is a `RobotObservation`; a trained system handed anything else (privileged state) is a bug."""
+    if not isinstance(obs, RobotObservation):
+        raise TypeError(f"{who}: a trained system is handed a {type(obs).__name__}; it may see a RobotObservation only")
+    return obs
+
+
+def privileged_only(obs: Any, who: str) -> PrivilegedObservation:
+    if not isinstance(obs, PrivilegedObservation):
+        raise TypeError(f"{who}: an oracle needs a PrivilegedObservation, got a {type(obs).__name__}")
+    return obs
+
+
+def no_setup(setup: TrialSetup | None, who: str) -> None:
+    """A trained system is reset without the trial's seed and configuration."""
+    if setup is not None:
+        raise TypeError(f"{who}: a trained system is handed the trial's setup {setup}; it may see none")
+
+
+def the_setup(setup: TrialSetup | None, who: str) -> TrialSetup:
+    if not isinstance(setup, TrialSetup):
+        raise TypeError(f"{who}: an oracle needs the trial's TrialSetup at reset, got {setup!r}")
+    return setup
 
 
 class EvalPolicy:
     """Base: subclasses fill in the ticks. `force`: the effort channel is commanded; `needs_images`: the
-    world must render (the evaluator renders anyway for a filmed trial)."""
+    world must render (the evaluator renders anyway for a filmed trial); `privileged`: the evaluator hands
+    it `PrivilegedObservation`s and the `TrialSetup` (oracles), otherwise `RobotObservation`s and None."""
 
     name = "policy"
     force = True
     needs_images = False
+    privileged = False
 
-    def reset(self, configuration: str, seed: int) -> None:  # noqa: B027 (optional hook)
-        pass
+    def reset(self, setup: TrialSetup | None) -> None:
+        no_setup(setup, self.name)
 
-    def high_tick(self, obs: Observation) -> HighState | None:
+    def high_tick(self, obs: RobotObservation | PrivilegedObservation) -> HighState | None:
+        if not self.privileged:
+            robot_only(obs, self.name)
         return None
 
-    def low_tick(self, obs: Observation) -> LeaderCommand:
+    def low_tick(self, obs: RobotObservation | PrivilegedObservation) -> LeaderCommand:
         raise NotImplementedError
 
     def close(self) -> None:  # noqa: B027 (optional hook)
@@ -151,12 +206,13 @@ class HoldPolicy(EvalPolicy):
 
     name = "hold"
 
-    def reset(self, configuration: str, seed: int) -> None:
+    def reset(self, setup: TrialSetup | None) -> None:
+        no_setup(setup, self.name)
         self.q: np.ndarray | None = None
 
-    def low_tick(self, obs: Observation) -> LeaderCommand:
+    def low_tick(self, obs: RobotObservation) -> LeaderCommand:
         if self.q is None:
-            self.q = np.array(obs.follower["position"], dtype=np.float64)
+            self.q = np.array(robot_only(obs, self.name).follower["position"], dtype=np.float64)
         z = np.zeros_like(self.q)
         return LeaderCommand(self.q, z, z)
 
@@ -168,16 +224,18 @@ class OraclePolicy(EvalPolicy):
     recorded leader at tick i + `offset` (clamped to the last sample: the leader rests at the end)."""
 
     name = "oracle"
+    privileged = True
 
     def __init__(self, cfg: Mapping[str, Any], low_every: int, offset: int):
         self.cfg, self.low_every, self.offset = cfg, int(low_every), int(offset)
         self.demo = None
         self._traj: dict[str, np.ndarray] = {}
 
-    def reset(self, configuration: str, seed: int) -> None:
+    def reset(self, setup: TrialSetup | None) -> None:
         from bihil.sim.episode import run_episode
 
-        self.demo = run_episode(dict(self.cfg), f"oracle_{configuration}_{seed}", configuration, seed, render=False)
+        conf, seed = the_setup(setup, self.name).configuration, setup.seed
+        self.demo = run_episode(dict(self.cfg), f"oracle_{conf}_{seed}", conf, seed, render=False)
         lead = self.demo.joints["leader"]
         self._traj = {q: np.asarray(lead[q])[:: self.low_every] for q in QUANTITIES}
         names = [s["name"] for s in self.cfg["task"]["subtasks"]]
@@ -189,20 +247,21 @@ class OraclePolicy(EvalPolicy):
     def demo_success(self) -> bool:
         return bool(self.demo is not None and self.demo.success)
 
-    def high_tick(self, obs: Observation) -> HighState | None:
+    def high_tick(self, obs: PrivilegedObservation) -> HighState | None:
         """The demonstration's own subtask and SPR at this time (ground truth, for the plot)."""
         if not len(self._span_start):
             return None
-        i = int(np.clip(np.searchsorted(self._span_start, obs.t, side="right") - 1, 0, len(self._span_start) - 1))
+        t = privileged_only(obs, self.name).robot.t
+        i = int(np.clip(np.searchsorted(self._span_start, t, side="right") - 1, 0, len(self._span_start) - 1))
         length = max(self._span_end[i] - self._span_start[i], 1e-9)
-        spr = float(np.clip((obs.t - self._span_start[i]) / length, 0.0, 1.0))
+        spr = float(np.clip((t - self._span_start[i]) / length, 0.0, 1.0))
         return HighState(int(self._span_index[i]), spr)
 
-    def low_tick(self, obs: Observation) -> LeaderCommand:
+    def low_tick(self, obs: PrivilegedObservation) -> LeaderCommand:
         if self.demo is None:
             raise RuntimeError("oracle: low_tick before reset()")
         n = len(self._traj["position"])
-        i = min(obs.low_tick + self.offset, n - 1)
+        i = min(privileged_only(obs, self.name).robot.low_tick + self.offset, n - 1)
         return LeaderCommand(*(self._traj[q][i] for q in QUANTITIES))
 
 
@@ -283,10 +342,11 @@ class OracleHighLevel:
         self._switch_at: float | None = None  # when the command moves on (a check passed)
         self.use_spr = True
 
-    def reset(self, configuration: str, seed: int) -> None:
+    def reset(self, setup: TrialSetup | None) -> None:
         from bihil.sim.episode import run_episode
 
-        demo = run_episode(dict(self.cfg), f"oracle_high_{configuration}_{seed}", configuration, seed, render=False)
+        conf, seed = the_setup(setup, "oracle high level").configuration, setup.seed
+        demo = run_episode(dict(self.cfg), f"oracle_high_{conf}_{seed}", conf, seed, render=False)
         self.set_timing(demo.spans, dict(zip(demo.completed, demo.completed_at, strict=True)))
         self._done, self._start, self._switch_at = 0, 0.0, None
 
@@ -301,15 +361,16 @@ class OracleHighLevel:
             self.duration[k] = max(s.end_s - s.start_s, 1e-3) if s is not None else fallback
             self.lag[k] = max(s.end_s - done_at[n], 0.0) if s is not None and n in done_at else 0.0
 
-    def tick(self, obs: Observation) -> HighState:
+    def tick(self, obs: PrivilegedObservation) -> HighState:
+        t, n_completed = privileged_only(obs, "oracle high level").robot.t, obs.n_completed
         k = min(self._done, len(self.names) - 1)
-        if obs.n_completed > self._done and self._done < len(self.names):
+        if n_completed > self._done and self._done < len(self.names):
             if self._switch_at is None:  # check k just passed: move on after the demo's lag
-                self._switch_at = obs.t + self.lag[k]
-            if obs.t >= self._switch_at:
-                self._done, self._start, self._switch_at = self._done + 1, obs.t, None
+                self._switch_at = t + self.lag[k]
+            if t >= self._switch_at:
+                self._done, self._start, self._switch_at = self._done + 1, t, None
                 k = min(self._done, len(self.names) - 1)
-        spr = float(np.clip((obs.t - self._start) / self.duration[k], 0.0, 1.0))
+        spr = float(np.clip((t - self._start) / self.duration[k], 0.0, 1.0))
         return HighState(k, spr)
 
 
@@ -321,10 +382,11 @@ class TrainedHighLevel:
         self.stepper, self.encoder = stepper, image_encoder
         self.use_spr = bool(stepper.model.use_spr)
 
-    def reset(self, configuration: str, seed: int) -> None:
+    def reset(self) -> None:
         self.stepper.reset()
 
-    def tick(self, obs: Observation) -> HighState:
+    def tick(self, obs: RobotObservation) -> HighState:
+        obs = robot_only(obs, "trained high level")
         emb = self.encoder.embed_jpegs(obs.frames.jpegs())  # (cameras, D), cameras in task order
         out = self.stepper.step(obs.frame_index, emb)
         return HighState(out.subtask_index, out.spr, out.keyframe_probs, list(out.window_frames), list(out.memory_out))
@@ -335,7 +397,8 @@ class HierarchicalPolicy(EvalPolicy):
 
     High tick: the high level's command (as the instruction's embedding) and SPR, kept until the next tick.
     Low tick: the `LowLevelRunner` (chunking) on the live images, the follower state and the held command /
-    SPR. `stepper`: a `HighLevelStepper` (embedded with `image_encoder`) or an `OracleHighLevel`."""
+    SPR. `stepper`: a `HighLevelStepper` (embedded with `image_encoder`) or an `OracleHighLevel`; with the
+    oracle the system is privileged, but its low level is still handed the robot's observation only."""
 
     needs_images = True
 
@@ -354,6 +417,7 @@ class HierarchicalPolicy(EvalPolicy):
         self.high = None
         if stepper is not None:
             self.high = stepper if isinstance(stepper, OracleHighLevel) else TrainedHighLevel(stepper, image_encoder)
+        self.privileged = isinstance(self.high, OracleHighLevel)
         v = low_runner.policy.variant
         self.force = bool(v.force)
         self.cameras = list(cameras or low_runner.spec.cameras)
@@ -369,19 +433,29 @@ class HierarchicalPolicy(EvalPolicy):
             self._instr = [np.asarray(instruction_embeddings[s], np.float32) for s in instructions]
         self._state: HighState | None = None
 
-    def reset(self, configuration: str, seed: int) -> None:
+    def reset(self, setup: TrialSetup | None) -> None:
         self.low.reset()
-        if self.high is not None:
-            self.high.reset(configuration, seed)
+        if self.privileged:
+            self.high.reset(setup)
+        else:
+            no_setup(setup, self.name)
+            if self.high is not None:
+                self.high.reset()
         self._state = None
 
-    def high_tick(self, obs: Observation) -> HighState | None:
+    def high_tick(self, obs: RobotObservation | PrivilegedObservation) -> HighState | None:
+        robot = self._robot(obs)
         if self.high is None:
             return None
-        self._state = self.high.tick(obs)
+        self._state = self.high.tick(obs if self.privileged else robot)
         return self._state
 
-    def low_tick(self, obs: Observation) -> LeaderCommand:
+    def _robot(self, obs: RobotObservation | PrivilegedObservation) -> RobotObservation:
+        """What the trained parts see: the robot's observation (unwrapped from the oracle high level's view)."""
+        return privileged_only(obs, self.name).robot if self.privileged else robot_only(obs, self.name)
+
+    def low_tick(self, obs: RobotObservation | PrivilegedObservation) -> LeaderCommand:
+        robot = self._robot(obs)
         v = self.low.policy.variant
         instr = spr = None
         if self.high is not None:
@@ -389,7 +463,7 @@ class HierarchicalPolicy(EvalPolicy):
                 raise RuntimeError(f"eval {self.name}: low tick before the first high tick")
             instr = self._instr[self._state.subtask_index] if v.instruction else None
             spr = self._state.spr if v.spr else None
-        act = self.low.step(obs.frames, obs.follower, instr, spr)
+        act = self.low.step(robot.frames, robot.follower, instr, spr)
         return LeaderCommand(act["position"], act["velocity"], act.get("effort") if self.force else None)
 
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from bihil.eval.policies import QUANTITIES, EvalPolicy, HighState, LeaderCommand, Observation
+from bihil.eval.policies import QUANTITIES, EvalPolicy, HighState, LeaderCommand, PrivilegedObservation, TrialSetup
 
 
 @dataclass
@@ -42,6 +42,7 @@ class _Shadow(EvalPolicy):
     """The oracle acts; the trained policy sees the same observations and its answers are kept."""
 
     needs_images = True
+    privileged = True  # the oracle's view; the trained system is handed what it may see (`_view`)
 
     def __init__(self, oracle, trained):
         self.oracle, self.trained = oracle, trained
@@ -50,21 +51,24 @@ class _Shadow(EvalPolicy):
         self.pred_actions: list[np.ndarray] = []
         self.commands: list[tuple[int, int]] = []
 
-    def reset(self, configuration: str, seed: int) -> None:
-        self.oracle.reset(configuration, seed)
-        self.trained.reset(configuration, seed)
+    def reset(self, setup: TrialSetup | None) -> None:
+        self.oracle.reset(setup)
+        self.trained.reset(setup if self.trained.privileged else None)
 
-    def high_tick(self, obs: Observation) -> HighState | None:
+    def _view(self, obs: PrivilegedObservation):
+        return obs if self.trained.privileged else obs.robot
+
+    def high_tick(self, obs: PrivilegedObservation) -> HighState | None:
         truth = self.oracle.high_tick(obs)
-        mine = self.trained.high_tick(obs)
+        mine = self.trained.high_tick(self._view(obs))
         if truth is not None and mine is not None:
             self.commands.append((truth.subtask_index, mine.subtask_index))
         return truth
 
-    def low_tick(self, obs: Observation) -> LeaderCommand:
+    def low_tick(self, obs: PrivilegedObservation) -> LeaderCommand:
         cmd = self.oracle.low_tick(obs)
         self.trained.low.reset()  # a fresh query: the chunk's first action for exactly this observation
-        mine = self.trained.low_tick(obs)
+        mine = self.trained.low_tick(self._view(obs))
         quantities = QUANTITIES if mine.effort is not None else QUANTITIES[:2]
         self.demo_actions.append(np.concatenate([np.asarray(getattr(cmd, q)) for q in quantities]))
         self.pred_actions.append(np.concatenate([np.asarray(getattr(mine, q)) for q in quantities]))

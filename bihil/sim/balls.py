@@ -57,12 +57,15 @@ class BallsScene:
     tray_wall: float = 0.026  # height of the drawer tray's walls
     drawer_travel: float = 0.065  # slide range: the open end stop
     drawer_damping: float = 0.6  # [N s/m]
-    drawer_friction: float = 0.05  # [N]
+    drawer_friction: float = 0.05  # [N] slide friction (a real drawer: 0.5-2 N; docs/simulation.md measures it)
     drawer_mass: float = 0.15
     knob_out: float = 0.035  # knob axis ahead of the drawer front
     knob_radius: float = 0.007
     ball_radius: float = 0.014
     ball_mass: float = 0.02
+    # MuJoCo's (sliding, torsional [m], rolling [m]) friction of a ball; a real ball rolls with ~1e-4 m
+    # (docs/simulation.md measures the demonstrations with it), the default is what the table was measured on.
+    ball_friction: tuple[float, float, float] = (1.0, 0.01, 0.001)
     side_ball_x: float = 0.14  # the two swappable balls at (x, +-y)
     side_ball_y: float = 0.15
     red_ball_xy: tuple[float, float] = (0.0, 0.2)
@@ -86,8 +89,7 @@ class BallsScene:
     # Predicates.
     open_fraction: float = 0.8  # a drawer counts as open beyond this fraction of its travel
     closed_tol: float = 0.008  # ... and as closed within this distance of fully in
-    held_dist: float = 0.03  # ball centre to TCP for "in the gripper"
-    lifted_z: float = 0.035  # ball centre above the table for "lifted"
+    lifted_z: float = 0.035  # ball centre above the table for "picked up" (held, and off the table)
     fall_z: float = -0.02  # a ball below this height has fallen off the table
 
     @classmethod
@@ -126,7 +128,6 @@ STEM_HALF = (0.003, 0.004)  # knob stem half-sizes across and up [m]
 STEM_MASS = KNOB_MASS = 0.005  # [kg]
 KNOB_HALF_LENGTH = 0.012  # [m]
 KNOB_FRICTION = (1.5, 0.01, 0.001)
-BALL_FRICTION = (1.0, 0.01, 0.001)
 SITE_SIZE = 0.002
 
 
@@ -215,7 +216,7 @@ def _add_ball(world, s: BallsScene, color: str, xy: np.ndarray) -> None:
         mass=s.ball_mass,
         rgba=_rgba(BALL_RGBA[color]),
         condim=6,
-        friction=list(BALL_FRICTION),
+        friction=list(s.ball_friction),
         contype=BIT_BALL,
         conaffinity=BIT_BALL | BIT_CABINET | BIT_DRAWER | BIT_ARM,
     )
@@ -342,6 +343,9 @@ def make_plan(
     return plan
 
 
+PADS = ("follower/pad_l", "follower/pad_r")  # the follower's finger pads (bihil/sim/assets/omx.xml)
+
+
 class _Handles:
     """Indices into MjData for the objects the predicates look at."""
 
@@ -351,7 +355,8 @@ class _Handles:
         self.drawer_q = {d: int(model.jnt_qposadr[jid(f"drawer_{d}")]) for d in DRAWERS}
         self.drawer_body = {d: model.body(f"drawer_{d}").id for d in DRAWERS}
         self.ball_body = {c: model.body(f"ball_{c}").id for c in BALL_RGBA}
-        self.tcp = model.site("follower/tcp").id
+        self.ball_geom = {c: model.geom(f"ball_{c}").id for c in BALL_RGBA}
+        self.pads = tuple(model.geom(n).id for n in PADS)
 
     def drawer_open(self, d, data) -> bool:
         return data.qpos[self.drawer_q[d]] >= self.s.open_fraction * self.s.drawer_travel
@@ -360,8 +365,18 @@ class _Handles:
         return data.qpos[self.drawer_q[d]] <= self.s.closed_tol
 
     def ball_held(self, c, data) -> bool:
-        p = data.xpos[self.ball_body[c]]
-        return p[2] >= self.s.lifted_z and np.linalg.norm(p - data.site_xpos[self.tcp]) <= self.s.held_dist
+        """Both finger pads touch the ball (a contact in this step's contact list), wherever it is: a ball
+        pinched in the bottom drawer is still held although it sits below `lifted_z`."""
+        if data.ncon == 0:
+            return False
+        pairs = data.contact.geom[: data.ncon]
+        ball = self.ball_geom[c]
+        on_ball = pairs[(pairs == ball).any(axis=1)]
+        return all((on_ball == pad).any() for pad in self.pads)
+
+    def ball_picked(self, c, data) -> bool:
+        """Held and off the table."""
+        return data.xpos[self.ball_body[c]][2] >= self.s.lifted_z and self.ball_held(c, data)
 
     def ball_in_drawer(self, c, d, data) -> bool:
         rel = data.xpos[self.ball_body[c]] - data.xpos[self.drawer_body[d]]
@@ -378,10 +393,30 @@ def subtask_checks(model: mujoco.MjModel, scene: Scene) -> dict[str, Any]:
     for d in DRAWERS:
         c = BALL_FOR_DRAWER[d]
         checks[f"open_{d}_drawer"] = lambda data, d=d: h.drawer_open(d, data)
-        checks[f"pick_{c}_ball"] = lambda data, c=c: h.ball_held(c, data)
+        checks[f"pick_{c}_ball"] = lambda data, c=c: h.ball_picked(c, data)
         checks[f"place_{c}_ball"] = lambda data, c=c, d=d: h.ball_in_drawer(c, d, data) and not h.ball_held(c, data)
         checks[f"close_{d}_drawer"] = lambda data, c=c, d=d: h.drawer_closed(d, data) and h.ball_in_drawer(c, d, data)
     return checks
+
+
+def final_state_check(model: mujoco.MjModel, scene: Scene):
+    """What success means, on the state now, whatever the subtask checks latched before: every ball in its
+    drawer, out of the gripper, and every drawer shut. Returns what is wrong, or None."""
+    h = _Handles(model, scene)
+
+    def wrong(data) -> str | None:
+        out = []
+        for d in DRAWERS:
+            c = BALL_FOR_DRAWER[d]
+            if not h.ball_in_drawer(c, d, data):
+                out.append(f"{c} ball not in the {d} drawer")
+            elif h.ball_held(c, data):
+                out.append(f"{c} ball still in the gripper")
+            if not h.drawer_closed(d, data):
+                out.append(f"{d} drawer not shut")
+        return "; ".join(out) or None
+
+    return wrong
 
 
 def failure_check(model: mujoco.MjModel, scene: Scene):

@@ -228,6 +228,11 @@ class Cameras:
         self._gl.free()
 
 
+def _nothing_wrong(data) -> None:
+    """The final-state check of a task module that has none: the latched subtasks decide."""
+    return None
+
+
 class SimWorld:
     """One episode's world: the task scene in MuJoCo, its arm pairs (`pairs`, by name), the identified model
     the observers use, the subtask tracker, the failure check and the cameras. Shared by teleoperated
@@ -281,6 +286,10 @@ class SimWorld:
         names = [s["name"] for s in task["subtasks"]]
         self.tracker = SubtaskTracker(names, self.module.subtask_checks(model, self.scene))
         self.failed = self.module.failure_check(model, self.scene)
+        # Optional in a task module: what success means on the state itself (data -> what is wrong, or None),
+        # re-checked once every subtask latched instead of trusting the latched completions.
+        final = getattr(self.module, "final_state_check", None)
+        self.final_state = final(model, self.scene) if final is not None else _nothing_wrong
         self.cameras = Cameras(model, self.scene, list(task["cameras"]), sim["camera"]) if render else None
         self.camera_every = max(1, int(round(1.0 / (float(sim["camera"]["rate_hz"]) * self.dt))))
         self.max_steps = int(float(task["time_limit_s"]) / self.dt)
@@ -441,6 +450,9 @@ def run_episode(
                 diag_contact[p][k] = contact_joint_torque(model, data, dofs) @ fold
                 diag_hand[p][k] = hands[p]
     n = k + 1
+    if failure is None and tracker.all_done:  # success is the state at the end, not only the latched checks
+        wrong = world.final_state(data)
+        failure = f"final state: {wrong}" if wrong else None
     if shown_q:
         for c, jpgs in zip(task["cameras"], render_frames(world, shown_q), strict=True):
             frames[c].extend(jpgs)
