@@ -7,6 +7,14 @@ profile. The recording key in the metadata hashes the simulator's source files a
 to them; it is blanked before hashing, everything else is the file's bytes. Three digests, so that a failure
 says what moved: the whole file, the joint states (physics and control) and the camera frames (these also
 depend on the renderer: on a GPU's EGL they may differ while the joints agree).
+
+The strict subtask checks (2026-12-16: "held" = both finger pads touching the ball, success re-checks the
+final state) changed only the file's metadata, so only the file digest was retaken: `subtask_completed_at_s`
+of place_green_ball 11.28 -> 11.27 s and of place_white_ball 43.42 -> 43.41 s (the ball leaves the pads one
+camera frame before the old test let go of it: 30 mm from the TCP or below 35 mm), and `scene` lost
+`held_dist` and gained `ball_friction` (its value unchanged). The joints, frames and annotations are the
+same bytes (the checks do not steer the scripted hand while `sim.operator.retries` is 0), the episode still
+12/12 with its final state right.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ from bihil.record.recorder import ANNOTATION_SUFFIX, record_episode
 
 # profile=test, episode 0 (balls_000, configuration left, 49.6 s, 12/12 subtasks, 18,236,279 bytes)
 BALLS_TEST_EPISODE = {
-    "file": "83fe0c72f0a634cebbc5240664943886527e653dc800a1852ac5f25cbf2a94b6",
+    "file": "f852f6ab56ab65c55fdbeb86a08f2dd62af860eca893107c273eff495d6ab7b5",
     "joints": "9424f090cc0671356b863f4e9e0b483a8125867f4b12d27e28660033ae8bd1b5",
     "frames": "db121014b148eeec8a7d36c38a44cf4c6b736ca1ba938d26fcc36cacff03a29a",
     "annotations": "2f989bc259ced10645762a25df5d2c67bda809d12ff694719a79e458a978582e",
