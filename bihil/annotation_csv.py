@@ -10,6 +10,7 @@ from pathlib import Path
 
 from bihil.atomic import atomic_path
 
+ANNOTATION_SUFFIX = ".annotations.csv"  # <episode_id>.annotations.csv beside each recording
 HEADER = ("episode", "start_s", "end_s", "instruction")
 
 

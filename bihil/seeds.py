@@ -13,6 +13,11 @@ from typing import Any
 import numpy as np
 
 
+def episode_id(task: str, index: int) -> str:
+    """The name of a task's recording number `index` (its MCAP, annotation file and dataset rows)."""
+    return f"{task}_{index:03d}"
+
+
 def episode_seed(base_seed: int, index: int) -> int:
     """Distinct, reproducible seed per recorded episode index."""
     return int(np.random.SeedSequence([base_seed, index]).generate_state(1)[0])

@@ -19,8 +19,9 @@ def _ids(ids: list[str]) -> str:
 
 
 def record_progress(cfg: Mapping[str, Any]) -> str:
+    from bihil.annotation_csv import ANNOTATION_SUFFIX
     from bihil.data.layout import DatasetLayout
-    from bihil.record.recorder import ANNOTATION_SUFFIX, episode_id
+    from bihil.seeds import episode_id
 
     layout = DatasetLayout.from_config(cfg)
     ids = [episode_id(cfg["task"]["name"], i) for i in range(int(cfg["n_episodes"]))]

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from bihil.config.source import source_config
-from bihil.data.convert import convert_dataset
+from bihil.data.convert import FAILURES_NAME, convert_dataset, read_failures
 from bihil.data.episodes import read_episodes
 from bihil.data.layout import DatasetLayout, joint_column
 from bihil.data.resample import NS_PER_S, grid, nearest
@@ -182,7 +182,10 @@ def test_same_parquet_as_the_foxglove_recording_of_the_same_motion(make_cfg, tmp
     a, b = DatasetLayout.from_config(ros), DatasetLayout.from_config(sim)
 
     ja, jb = pq.read_table(a.joints_path("balls_000")), pq.read_table(b.joints_path("balls_000"))
-    assert ja.schema.equals(jb.schema, check_metadata=True)
+    # The schema and its metadata match, except the footer's copy of the episode row: its source file, hash
+    # and recording metadata are the provenance of each file (bihil.data.convert._ROW_KEY).
+    meta_a, meta_b = ({k: v for k, v in t.schema.metadata.items() if k != b"bihil.episode_row"} for t in (ja, jb))
+    assert ja.schema.equals(jb.schema) and meta_a == meta_b
     assert ja["t_ns"].equals(jb["t_ns"]) and ja["t"].equals(jb["t"])
     motion = _motion(ros)
     for arm in _src(ros).arms:
@@ -320,7 +323,10 @@ def test_bad_bag_is_refused_by_name_and_nothing_is_written(uni, case):
     assert report.converted == [] and words in report.failed["balls_000.mcap"]
     assert not layout.joints_path("balls_000").exists() and not layout.frames_path("balls_000").exists()
     assert pq.read_table(layout.episodes_path).num_rows == 0
-    assert not [p for p in layout.processed_dir.rglob("*") if p.is_file() and p.name != "episodes.parquet"]
+    # Nothing but the (empty) table and the record of why the episode is missing, for the later stages.
+    written = {p.name for p in layout.processed_dir.rglob("*") if p.is_file()}
+    assert written == {"episodes.parquet", FAILURES_NAME}
+    assert words in read_failures(layout)["balls_000.mcap"]
 
 
 def test_our_own_recording_read_as_a_ros2_bag_is_the_wrong_type(uni):

@@ -182,7 +182,7 @@ def test_every_task_module_satisfies_the_task_protocol(make_cfg, task_file):
         rng = np.random.default_rng(0)
         scene = mod.build_scene(task["scene"], conf, rng, sim["camera"], sim["position_jitter_m"])
         assert isinstance(scene, Scene) and scene.pairs
-        assert (list(scene.pairs) == [""]) != bool(task["bimanual"])
+        assert set(scene.pairs) in ({""}, {"left", "right"})  # one unimanual pair, or a bimanual left/right
         model = scene.spec.compile()
         data = mujoco.MjData(model)
         for name, pair in scene.pairs.items():
@@ -532,7 +532,6 @@ def _two_pair_cfg(make_cfg) -> dict:
         cfg["task"],
         name="two_pairs",
         sim_module="two_pair_task",
-        bimanual=True,
         cameras=[],
         configurations=["one"],
         scene={},

@@ -15,13 +15,13 @@ from typing import Any
 import numpy as np
 
 import bihil.sim as bihil_sim
-from bihil.annotation_csv import write_csv
+from bihil.annotation_csv import ANNOTATION_SUFFIX, write_csv  # noqa: F401 (ANNOTATION_SUFFIX: read here by tests and flows)
 from bihil.paths import resolve
 from bihil.record.reader import RecordingError, read_metadata
 from bihil.record.writer import EpisodeRecording, write_episode_mcap
+from bihil.seeds import episode_id  # noqa: F401 (read here by flows and tests)
 from bihil.sim.episode import EpisodeResult, episode_seed, run_episode
 
-ANNOTATION_SUFFIX = ".annotations.csv"
 NS = 1_000_000_000
 
 
@@ -40,10 +40,6 @@ class EpisodeSummary:
     wall_s: float
     skipped: bool = False  # an identical recording was already there
     retried: int = 0  # subtasks the operator tried again (sim.operator.retries)
-
-
-def episode_id(task: str, index: int) -> str:
-    return f"{task}_{index:03d}"
 
 
 def episode_plan(cfg: dict[str, Any], index: int) -> tuple[str, str, int]:
