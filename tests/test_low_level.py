@@ -286,6 +286,57 @@ def test_dataset_follows_the_dabi_contract(make_cfg, synthetic):
         load_split(layout, "train", low, {"other": np.zeros(12, np.float32)}, 1)
 
 
+BIMANUAL_ARMS = ("left/leader", "left/follower", "right/leader", "right/follower")
+
+
+def test_two_pairs_are_one_state_and_one_action_quantity_by_quantity(make_cfg, tmp_path):
+    """A bimanual dataset (two pairs, the DABI metadata's `arms`): the state is both followers' angles, then
+    velocities, then torques, left pair first; the action the leaders' in the same layout; four cameras."""
+    import pyarrow.parquet as pq
+
+    from bihil.data.dabi import dabi_path
+    from bihil.data.layout import joint_column
+
+    cams = ("top", "side", "left_gripper", "right_gripper")
+    layout = write_synthetic(tmp_path / "p", n_episodes=2, duration_s=0.3, cameras=cams, n_joints=7, arms=BIMANUAL_ARMS)
+    low = dict(make_cfg()["low"], variant="bi_act", chunk_size=5, action_offset=1)
+    train = load_split(layout, "train", low, None, 1)
+    assert (train.followers, train.leaders) == (["left/follower", "right/follower"], ["left/leader", "right/leader"])
+    item = train[0]
+    assert item["images"].shape[:2] == (4, 3) and item["state"].shape == (42,) and item["actions"].shape == (5, 42)
+    assert train.n_joints == 14 and train.info().cameras == list(cams)
+    table = pq.read_table(dabi_path(layout, "syn_000"))
+
+    def col(arm: str, q: str) -> np.ndarray:
+        return np.asarray(table[joint_column(arm, q)][0].as_py(), np.float32)
+
+    expected = np.concatenate([col(a, q) for q in QUANTITIES_FORCE for a in ("left/follower", "right/follower")])
+    assert np.array_equal(train.state[0], expected)
+    lead = np.concatenate([col(a, q) for q in QUANTITIES_FORCE for a in ("left/leader", "right/leader")])
+    assert np.array_equal(train.leader[0], lead)
+    assert not np.array_equal(col("left/follower", "position"), col("right/follower", "position"))
+
+
+def test_a_pair_without_its_leader_is_refused_by_name(tmp_path, make_cfg):
+    from bihil.data.dabi import META_NAME
+    from bihil.data.layout import follower_leader_arms
+
+    assert follower_leader_arms(["leader", "follower"]) == (["follower"], ["leader"])
+    with pytest.raises(ValueError, match="right"):
+        follower_leader_arms(["left/leader", "left/follower", "right/follower"])
+    with pytest.raises(ValueError, match="camera"):
+        follower_leader_arms(["left/leader", "left/camera"])
+    layout = write_synthetic(tmp_path / "p", n_episodes=2, duration_s=0.2, arms=("left/leader", "left/follower"))
+    meta_path = layout.dabi_dir / META_NAME
+    import json
+
+    meta = json.loads(meta_path.read_text())
+    meta["arms"] = ["left/leader", "left/follower", "right/follower"]
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(LowLevelDataError, match="right"):
+        load_split(layout, "train", dict(make_cfg()["low"], variant="bi_act"), None, 1)
+
+
 def test_relative_angles_round_trip_and_stats_are_offsets(make_cfg, synthetic):
     """With low.relative_position the model's targets are the chunk's leader angles minus the follower's
     current angle (velocity and torque stay absolute); denormalising adds the angle back exactly."""

@@ -122,3 +122,33 @@ class DatasetLayout:
 
 def _get(obj: Any, key: str) -> Any:
     return obj[key] if isinstance(obj, dict) else getattr(obj, key)
+
+
+FOLLOWER, LEADER = "follower", "leader"
+
+
+def follower_leader_arms(arms: list[str] | tuple[str, ...], where: str = "dataset") -> tuple[list[str], list[str]]:
+    """The recording's followers and their leaders, pair by pair in the order of `arms` (a recording's
+    metadata `arms`): `(["follower"], ["leader"])` for a unimanual task, `(["left/follower",
+    "right/follower"], ["left/leader", "right/leader"])` for a bimanual one. The low level's state is the
+    followers' joints in this order and its action the leaders'; every pair needs both arms."""
+    pairs: list[str] = []
+    roles: dict[str, set[str]] = {}
+    for arm in arms:
+        pair, _, role = str(arm).rpartition("/")
+        if role not in (FOLLOWER, LEADER):
+            raise ValueError(f"{where}: arm {arm!r} is neither a leader nor a follower (arms: {list(arms)})")
+        if pair not in roles:
+            pairs.append(pair)
+            roles[pair] = set()
+        roles[pair].add(role)
+    incomplete = [p or "(unimanual)" for p in pairs if roles[p] != {FOLLOWER, LEADER}]
+    if not pairs or incomplete:
+        raise ValueError(
+            f"{where}: pair(s) {incomplete or ['(none)']} lack a leader or a follower (arms: {list(arms)})"
+        )
+
+    def name(pair: str, role: str) -> str:
+        return f"{pair}/{role}" if pair else role
+
+    return [name(p, FOLLOWER) for p in pairs], [name(p, LEADER) for p in pairs]

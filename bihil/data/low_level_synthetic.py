@@ -45,8 +45,13 @@ def write_synthetic(
     camera_rate_hz: float = 100.0,
     n_spr_bins: int = 10,
     seed: int = 0,
+    arms: tuple[str, ...] = ("leader", "follower"),
 ) -> DatasetLayout:
-    """Episodes `syn_000...`; the last one is the validation split."""
+    """Episodes `syn_000...`; the last one is the validation split. `arms` as a recording's metadata names
+    them (e.g. `("left/leader", "left/follower", "right/leader", "right/follower")`): each pair moves on its
+    own sines, its leader `LEAD_S` ahead of its follower."""
+    pair_of = {a: a.rpartition("/")[0] for a in arms}
+    pairs = list(dict.fromkeys(pair_of.values()))
     layout = DatasetLayout("syn", Path(processed_dir) / "raw", Path(processed_dir))
     rng = np.random.default_rng(seed)
     entries = {}
@@ -55,16 +60,17 @@ def write_synthetic(
         n_j = int(round(duration_s * joint_rate_hz))
         t_ns = (np.arange(n_j) * (1e9 / joint_rate_hz)).astype(np.int64)
         t = t_ns / 1e9
-        phase, freq = rng.uniform(0, 2 * np.pi, n_joints), rng.uniform(0.5, 1.5, n_joints)
+        waves = {p: (rng.uniform(0, 2 * np.pi, n_joints), rng.uniform(0.5, 1.5, n_joints)) for p in pairs}
 
-        def q(tt: np.ndarray, freq: np.ndarray = freq, phase: np.ndarray = phase) -> np.ndarray:
+        def q(tt: np.ndarray, pair: str = pairs[0], waves=waves) -> np.ndarray:
+            phase, freq = waves[pair]
             return np.sin(2 * np.pi * freq * tt[:, None] + phase).astype(np.float32)
 
         cols: dict[str, pa.Array] = {"t_ns": pa.array(t_ns), "t": pa.array(t)}
-        for arm, tt in (("leader", t + LEAD_S), ("follower", t)):
-            pos = q(tt)
+        for arm in arms:
+            pos = q(t + LEAD_S if arm.endswith("leader") else t, pair_of[arm])
             vel = np.gradient(pos, axis=0) * joint_rate_hz
-            eff = 0.1 * np.cos(pos) + (0.05 if arm == "leader" else -0.05)
+            eff = 0.1 * np.cos(pos) + (0.05 if arm.endswith("leader") else -0.05)
             for name, m in (("position", pos), ("velocity", vel), ("effort", eff)):
                 cols[joint_column(arm, name)] = pa.FixedSizeListArray.from_arrays(
                     pa.array(m.astype(np.float32).reshape(-1)), n_joints
@@ -104,7 +110,7 @@ def write_synthetic(
             "joint_rate_hz": joint_rate_hz,
             "camera_rate_hz": camera_rate_hz,
             "configuration": "left" if e % 2 == 0 else "right",
-            "arms": ["leader", "follower"],
+            "arms": list(arms),
         }
         table = augment_episode(info, joints, np.arange(n_f), f_t_ns, f_t_ns / 1e9, labels, n_copies)
         layout.dabi_dir.mkdir(parents=True, exist_ok=True)
@@ -120,7 +126,7 @@ def write_synthetic(
         "joint_rate_hz": joint_rate_hz,
         "camera_rate_hz": camera_rate_hz,
         "cameras": list(cameras),
-        "arms": ["leader", "follower"],
+        "arms": list(arms),
         "episodes": entries,
     }
     (layout.dabi_dir / META_NAME).write_text(json.dumps(meta))

@@ -1,4 +1,4 @@
-"""Closed-loop rollouts: a policy drives the follower in the simulator the demos were recorded in.
+"""Closed-loop rollouts: a policy drives the followers (every arm pair's) in the simulator the demos were recorded in.
 
     trial_plan(cfg, variant) -> [TrialSpec]      which configurations and seeds (never a training seed)
     run_rollout(cfg, policy, trial) -> Rollout   one trial, policy in the loop
@@ -136,14 +136,19 @@ def run_rollout(
         sched = HierarchySchedule.from_config(cfg)
         if sched.dt != world.dt:
             raise ValueError(f"eval: schedule period {sched.dt} s differs from the world's {world.dt} s")
-        pair = world.single_pair()
-        model, data, fi, li = world.model, world.data, pair.follower, pair.leader
-        n_j = len(fi.dof)
-        ctrl = AutonomousController(pair.q_home, pair.j_n, world.gains, world.dt, pair.tau_limit)
-        model_torque = pair.follower_model_torque  # the recording's identified model (bihil.sim.episode)
-        interp = CommandInterpolator(
-            ev["interpolation"], sched.low_every, np.concatenate([pair.q_home, np.zeros(2 * n_j)])
-        )
+        pairs = list(world.pairs.values())  # the recording's order: the low level's state / action layout
+        model, data = world.model, world.data
+        followers = [p.follower for p in pairs]
+        # Each follower runs its own half of the 4-channel law on its slice of the command, which lays out
+        # quantity by quantity the joints of every pair in order (bihil/train/low_level_dataset.py).
+        ctrls = [AutonomousController(p.q_home, p.j_n, world.gains, world.dt, p.tau_limit) for p in pairs]
+        model_torques = [p.follower_model_torque for p in pairs]  # the recording's identified model
+        sizes = [len(f.dof) for f in followers]
+        n_j = sum(sizes)
+        cuts = np.cumsum([0, *sizes])
+        slices = [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+        q_home = np.concatenate([p.q_home for p in pairs])
+        interp = CommandInterpolator(ev["interpolation"], sched.low_every, np.concatenate([q_home, np.zeros(2 * n_j)]))
         frames = LiveFrames(world, list(task["cameras"]))
         tracker, failed = world.tracker, world.failed
         n_max = int(round(float(ev["time_limit_s"]) / world.dt))
@@ -154,7 +159,9 @@ def run_rollout(
         policy.reset(trial.configuration, trial.seed)
         reset_s = time.perf_counter() - r0
         qpos, qfrc_bias, ctrl_arr = data.qpos, data.qfrc_bias, data.ctrl
-        obs = ctrl.obs
+        f_qpos = np.concatenate([f.qpos for f in followers])
+        leader_act = np.concatenate([p.leader.act for p in pairs])
+        leader_dof = np.concatenate([p.leader.dof for p in pairs])
         end, failure = END_TIME_LIMIT, None
         policy_s, n_high, n_low = 0.0, 0, 0
         trace: list[dict[str, Any]] = []
@@ -184,7 +191,11 @@ def run_rollout(
                 # (velocity and RFOB torque lag the encoder by one 1 ms step, as they do in a real loop).
                 o = Observation(
                     t, k, sched.low_tick_index(k), sched.frame_index(k),
-                    {"position": qpos[fi.qpos].copy(), "velocity": obs.w.copy(), "effort": obs.tau_reac.copy()},
+                    {
+                        "position": qpos[f_qpos],
+                        "velocity": np.concatenate([c.obs.w for c in ctrls]),
+                        "effort": np.concatenate([c.obs.tau_reac for c in ctrls]),
+                    },
                     frames.at(k), len(tracker.completed),
                 )  # fmt: skip
                 r0 = frames.render_s
@@ -211,11 +222,12 @@ def run_rollout(
                 interp.set(np.concatenate([cmd.position, cmd.velocity, effort]))
                 policy_s += time.perf_counter() - p0 - (frames.render_s - r0)
             c = interp.value()
-            theta_f = qpos[fi.qpos]
-            tau_model = model_torque(qfrc_bias, obs.w)
-            ctrl_arr[fi.act] = ctrl.step(theta_f, tau_model, c[:n_j], c[n_j : 2 * n_j], c[2 * n_j :] if force else None)
-            # The leader arm is in the model (hidden, no contacts) but unused: hold it against gravity.
-            ctrl_arr[li.act] = qfrc_bias[li.dof]
+            pos, vel, eff = c[:n_j], c[n_j : 2 * n_j], c[2 * n_j :]
+            for fi, ctrl, mt, sl in zip(followers, ctrls, model_torques, slices, strict=True):
+                tau_model = mt(qfrc_bias, ctrl.obs.w)
+                ctrl_arr[fi.act] = ctrl.step(qpos[fi.qpos], tau_model, pos[sl], vel[sl], eff[sl] if force else None)
+            # The leader arms are in the model (hidden, no contacts) but unused: hold them against gravity.
+            ctrl_arr[leader_act] = qfrc_bias[leader_dof]
             mujoco.mj_step(model, data)
         extra: dict[str, Any] = {"renders": frames.renders}
         demo = getattr(policy, "demo", None)

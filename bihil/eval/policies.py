@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from bihil.data.layout import follower_leader_arms
 from bihil.runs_layout import HIGH, LOW, RunsLayout
 from bihil.variants import ORACLE_HIGH, SYSTEMS, System, get_system
 
@@ -162,7 +163,8 @@ class HoldPolicy(EvalPolicy):
 
 
 class OraclePolicy(EvalPolicy):
-    """The scripted operator's demonstration in the trial's world, replayed at the low-level rate.
+    """The scripted operator's demonstration in the trial's world, replayed at the low-level rate (every
+    pair's leader: both hands of a bimanual task).
 
     `reset` records the teleoperated demo for (configuration, seed) without cameras; low tick i returns the
     recorded leader at tick i + `offset` (clamped to the last sample: the leader rests at the end)."""
@@ -178,12 +180,21 @@ class OraclePolicy(EvalPolicy):
         from bihil.sim.episode import run_episode
 
         self.demo = run_episode(dict(self.cfg), f"oracle_{configuration}_{seed}", configuration, seed, render=False)
-        lead = self.demo.joints["leader"]
-        self._traj = {q: np.asarray(lead[q])[:: self.low_every] for q in QUANTITIES}
+        # Every pair's leader, in the recording's order: the layout the closed loop splits over the followers.
+        _, leaders = follower_leader_arms(list(self.demo.joints), f"oracle demo {self.demo.episode_id}")
+        self._traj = {
+            q: np.concatenate([np.asarray(self.demo.joints[a][q]) for a in leaders], axis=1)[:: self.low_every]
+            for q in QUANTITIES
+        }
         names = [s["name"] for s in self.cfg["task"]["subtasks"]]
         self._span_start = np.array([s.start_s for s in self.demo.spans])
         self._span_end = np.array([s.end_s for s in self.demo.spans])
         self._span_index = np.array([names.index(s.name) for s in self.demo.spans])
+
+    @property
+    def n_joints(self) -> int:
+        """Joints of every pair's leader together (the width of one quantity of a command)."""
+        return int(self._traj["position"].shape[1])
 
     @property
     def demo_success(self) -> bool:

@@ -87,7 +87,7 @@ def replay_check(cfg: Mapping[str, Any], variant: str, configuration: str, trial
     shadow = _Shadow(make_policy(cfg, "oracle"), make_policy(cfg, variant))
     run_rollout(cfg, shadow, TrialSpec(variant, configuration, trial, seed))
     demo, pred = np.stack(shadow.demo_actions), np.stack(shadow.pred_actions)
-    n_j = len(shadow.oracle.demo.joints["leader"]["position"][0])
+    n_j = shadow.oracle.n_joints  # every pair's leader joints
     err = np.abs(pred - demo).mean(0)
     quantities = QUANTITIES[: demo.shape[1] // n_j]
     mae = {q: err[k * n_j : (k + 1) * n_j].round(6).tolist() for k, q in enumerate(quantities)}

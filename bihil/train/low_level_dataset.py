@@ -1,10 +1,15 @@
 """Training samples of the low-level policy from the DABI table (`bihil/data/dabi.py`, docs/contracts.md).
 
 One sample per (copy, step), every `sample_stride`-th step: the images of every camera at the step's
-frame (`frames/<parent_episode>.parquet`, JPEG, shared by the ten copies), the follower's aligned state
-(angle, velocity[, torque]) as input, the leader's states at steps t + action_offset ... of the same copy
+frame (`frames/<parent_episode>.parquet`, JPEG, shared by the ten copies), the followers' aligned state
+(angle, velocity[, torque]) as input, the leaders' states at steps t + action_offset ... of the same copy
 as the target chunk (past the copy's end: the last state repeated, marked `is_pad`), the SigLIP embedding
-of the step's instruction and its SPR level (`spr_bin`)."""
+of the step's instruction and its SPR level (`spr_bin`).
+
+Every arm pair of the recording (the DABI metadata's `arms`, `bihil.data.layout.follower_leader_arms`) is in
+the state and the action, quantity by quantity: [angles of every follower, velocities of every follower,
+torques of every follower], pairs in the recording's order; one pair for balls, two (2 x 7 joints) for the
+bimanual tasks. The action is laid out the same over the leaders."""
 
 from __future__ import annotations
 
@@ -20,10 +25,10 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset
 
-from bihil.data.layout import CAMERA, FRAME_INDEX, JPEG, DatasetLayout, joint_column
+from bihil.data.layout import CAMERA, FRAME_INDEX, JPEG, DatasetLayout, follower_leader_arms, joint_column
 from bihil.policy.low_level import QUANTITIES_FORCE, QUANTITIES_NO_FORCE, NormStats, get_variant
 
-FOLLOWER, LEADER = "follower", "leader"
+UNIMANUAL_ARMS = ("leader", "follower")  # a table without `arms` metadata (a unimanual recording)
 ROW_COLUMNS = ("copy_id", "parent_episode", "step", "frame_index", "instruction", "spr_bin")
 
 
@@ -77,9 +82,10 @@ class FrameStore:
         return {**self.__dict__, "_episodes": {}}
 
 
-def _matrix(table: pa.Table, arm: str, quantities: Sequence[str], where: str) -> np.ndarray:
+def _matrix(table: pa.Table, arms: Sequence[str], quantities: Sequence[str], where: str) -> np.ndarray:
+    """(rows, joints x quantities): quantity by quantity, each the joints of `arms` in order."""
     cols = []
-    for q in quantities:
+    for q, arm in ((q, a) for q in quantities for a in arms):
         name = joint_column(arm, q)
         if name not in table.column_names:
             raise LowLevelDataError(f"{where}: DABI table has no column {name!r}")
@@ -91,7 +97,7 @@ def _matrix(table: pa.Table, arm: str, quantities: Sequence[str], where: str) ->
     m = np.concatenate(cols, axis=1)
     if not np.all(np.isfinite(m)):
         bad = np.argwhere(~np.isfinite(m))[0]
-        raise LowLevelDataError(f"{where}: non-finite {arm} state at row {int(bad[0])}")
+        raise LowLevelDataError(f"{where}: non-finite {'/'.join(arms)} state at row {int(bad[0])}")
     return m
 
 
@@ -120,6 +126,7 @@ class LowLevelDataset(Dataset):
         instruction_embeddings: Mapping[str, np.ndarray] | None = None,
         sample_stride: int = 1,
         where: str = "DABI table",
+        arms: Sequence[str] = UNIMANUAL_ARMS,
     ):
         missing = [c for c in ROW_COLUMNS if c not in table.column_names]
         if missing:
@@ -133,9 +140,18 @@ class LowLevelDataset(Dataset):
         self.quantities = list(QUANTITIES_FORCE if v.force else QUANTITIES_NO_FORCE)
         self.frames = frames
         self.chunk_size, self.action_offset = chunk_size, action_offset
-        self.state = _matrix(table, FOLLOWER, self.quantities, where)
-        self.leader = _matrix(table, LEADER, self.quantities, where)
+        try:
+            self.followers, self.leaders = follower_leader_arms(arms, where)
+        except ValueError as err:
+            raise LowLevelDataError(str(err)) from err
+        self.state = _matrix(table, self.followers, self.quantities, where)
+        self.leader = _matrix(table, self.leaders, self.quantities, where)
         self.n_joints = self.state.shape[1] // len(self.quantities)
+        if self.leader.shape[1] != self.state.shape[1]:
+            raise LowLevelDataError(
+                f"{where}: the leaders {self.leaders} have {self.leader.shape[1]} values, the followers "
+                f"{self.followers} {self.state.shape[1]}"
+            )
 
         copies = table["copy_id"].combine_chunks().cast(pa.string()).to_numpy(zero_copy_only=False)
         step = table["step"].to_numpy()
@@ -256,4 +272,5 @@ def load_split(
         instruction_embeddings,
         sample_stride,
         where=f"{layout.dabi_dir} ({split} split)",
+        arms=meta.get("arms") or UNIMANUAL_ARMS,
     )
