@@ -9,7 +9,7 @@ white into the bottom, in that order. Configuration `left`: green on the left (+
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import mujoco
@@ -26,6 +26,7 @@ from bihil.sim.task import (
     Waypoint,
     jitter,
     pair_prefixes,
+    scene_kwargs,
     world_to_base,
 )
 
@@ -94,13 +95,7 @@ class BallsScene:
 
     @classmethod
     def from_cfg(cls, scene_cfg: dict[str, Any]) -> BallsScene:
-        known = {f.name for f in fields(cls)}
-        unknown = set(scene_cfg) - known
-        if unknown:
-            raise ValueError(
-                f"task.scene has unknown keys {sorted(unknown)} for the balls scene; known: {sorted(known)}"
-            )
-        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in scene_cfg.items()}
+        kw = scene_kwargs(cls, scene_cfg, "balls")
         return cls(**kw)
 
     def drawer_z0(self, drawer: str) -> float:

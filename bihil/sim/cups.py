@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import mujoco
@@ -33,6 +33,7 @@ from bihil.sim.task import (
     SubtaskPlan,
     Waypoint,
     jitter,
+    scene_kwargs,
     world_to_base,
 )
 
@@ -152,13 +153,7 @@ class CupsScene:
 
     @classmethod
     def from_cfg(cls, scene_cfg: dict[str, Any]) -> CupsScene:
-        known = {f.name for f in fields(cls)}
-        unknown = set(scene_cfg) - known
-        if unknown:
-            raise ValueError(
-                f"task.scene has unknown keys {sorted(unknown)} for the cups scene; known: {sorted(known)}"
-            )
-        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in scene_cfg.items()}
+        kw = scene_kwargs(cls, scene_cfg, "cups")
         s = cls(**kw)
         s.validate()
         return s

@@ -22,7 +22,7 @@ MuJoCo takes the larger of each pair):
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import mujoco
@@ -36,6 +36,7 @@ from bihil.sim.peg_shapes import (
     peg_parts,
     prism_vertices,
 )
+from bihil.sim.task import scene_kwargs
 
 
 @dataclass(frozen=True)
@@ -87,20 +88,9 @@ class PegsScene:
     @classmethod
     def from_cfg(cls, scene_cfg: dict[str, Any], known_extra: frozenset[str] = frozenset()) -> PegsScene:
         """From `task.scene`; keys in `known_extra` belong to the caller (the task layout) and are skipped."""
-        known = {f.name for f in fields(cls)}
-        unknown = set(scene_cfg) - known - known_extra
-        if unknown:
-            raise ValueError(
-                f"task.scene has unknown keys {sorted(unknown)} for the pegs scene; known: {sorted(known)}"
-            )
-        kw: dict[str, Any] = {}
-        for k, v in scene_cfg.items():
-            if k not in known:
-                continue
-            if k == "pegs":
-                kw[k] = tuple(_peg_spec(p) for p in v)
-            else:
-                kw[k] = tuple(v) if isinstance(v, list | tuple) else v
+        kw = scene_kwargs(cls, scene_cfg, "pegs", known_extra)
+        if "pegs" in kw:
+            kw["pegs"] = tuple(_peg_spec(p) for p in scene_cfg["pegs"])
         s = cls(**kw)
         names = [p.name for p in s.pegs]
         if len(set(names)) != len(names):

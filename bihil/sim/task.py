@@ -8,6 +8,7 @@ scripted hand and recorded topics; the plan of each subtask says which pair's ha
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -126,6 +127,16 @@ class Task(Protocol):
 
 
 TASK_FUNCTIONS = ("build_scene", "make_plan", "subtask_checks", "failure_check")
+
+
+def scene_kwargs(cls: type, scene_cfg: dict[str, Any], task: str, known_extra: frozenset[str] = frozenset()) -> dict:
+    """`task.scene` as keyword arguments of a scene dataclass (lists as tuples); an unknown key is refused by
+    name. Keys in `known_extra` belong to the caller and are left out."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(scene_cfg) - known - known_extra
+    if unknown:
+        raise ValueError(f"task.scene has unknown keys {sorted(unknown)} for the {task} scene; known: {sorted(known)}")
+    return {k: tuple(v) if isinstance(v, list | tuple) else v for k, v in scene_cfg.items() if k in known}
 
 
 def load_task_module(module_name: str) -> ModuleType:
