@@ -6,6 +6,9 @@ defaults:
   - encoder: offline  # frozen encoders (conf/encoder/): offline | clip
   - profile: quick
   - source: sim  # where convert reads recordings from (conf/source/): sim | ros2 | ros2_bimanual
+  # What one task needs from one profile (conf/task_profile/<task>_<profile>.yaml, where there is one):
+  # composed after both, so it wins over the profile's values for every task.
+  - optional task_profile: ${task}_${profile}
   - _self_
   # Hydra's application (only `-m` / `--cfg` ... use it, bihil/cli.py): leave logging to Prefect, keep
   # its run and sweep folders under runs/.

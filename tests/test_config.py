@@ -66,3 +66,30 @@ def test_every_integer_key_has_a_range():
     assert {"n_episodes", "aggregate.rounds", "high.schedule.steps", "runner.max_workers"} <= keys
     assert set(MINIMUMS) <= keys and SIGNED <= keys  # no entry names a key that does not exist
     assert minimum("aggregate.rounds") == 0 and minimum("n_episodes") == 1 and minimum("seed") is None
+
+
+@pytest.mark.parametrize("task", ["balls", "cups", "pegs"])
+@pytest.mark.parametrize("profile", ["test", "quick", "paper"])
+def test_every_task_composes_with_every_profile(task, profile):
+    cfg = to_dict(compose_config([f"task={task}", f"profile={profile}"]))
+    assert cfg["task"]["name"] == task and cfg["profile"] == profile
+    assert len(cfg["task"]["subtasks"]) == (12 if task == "balls" else 8)
+
+
+def test_a_task_profile_file_wins_over_the_profile_and_the_command_line_over_both():
+    """conf/task_profile/pegs_quick.yaml: a one-configuration task gets 20 trials and no aggregation rounds under
+    the quick profile; balls keeps the profile's values; an override on the command line still wins."""
+    from pathlib import Path
+
+    import bihil
+
+    conf = Path(bihil.__file__).resolve().parents[1] / "conf" / "task_profile"
+    for path in conf.glob("*.yaml"):  # every file names a task and a profile that exist
+        task, profile = path.stem.rsplit("_", 1)
+        assert (conf.parent / "task" / f"{task}.yaml").exists(), path
+        assert (conf.parent / "profile" / f"{profile}.yaml").exists(), path
+    pegs = to_dict(compose_config(["task=pegs"]))
+    balls = to_dict(compose_config(["task=balls"]))
+    assert (pegs["eval"]["trials_per_configuration"], pegs["aggregate"]["rounds"]) == (20, 0)
+    assert (balls["eval"]["trials_per_configuration"], balls["aggregate"]["rounds"]) == (10, 2)
+    assert to_dict(compose_config(["task=pegs", "aggregate.rounds=1"]))["aggregate"]["rounds"] == 1

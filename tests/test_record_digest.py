@@ -15,6 +15,10 @@ camera frame before the old test let go of it: 30 mm from the TCP or below 35 mm
 `held_dist` and gained `ball_friction` (its value unchanged). The joints, frames and annotations are the
 same bytes (the checks do not steer the scripted hand while `sim.operator.retries` is 0), the episode still
 12/12 with its final state right.
+
+On 2026-12-18 the balls scene took a real drawer's slide friction (1 N) and a real ball's rolling friction
+(1e-4 m) as its defaults. The digests keep pinning the refactor: the test records with the frictions they were
+taken with (`OLD_FRICTION`).
 """
 
 from __future__ import annotations
@@ -27,6 +31,9 @@ import pytest
 
 from bihil.record.reader import read_episode_mcap, read_metadata
 from bihil.record.recorder import ANNOTATION_SUFFIX, record_episode
+
+# the frictions the digests were taken with (the defaults until 2026-12-18)
+OLD_FRICTION = ["+task.scene.drawer_friction=0.05", "+task.scene.ball_friction=[1.0,0.01,0.001]"]
 
 # profile=test, episode 0 (balls_000, configuration left, 49.6 s, 12/12 subtasks, 18,236,279 bytes)
 BALLS_TEST_EPISODE = {
@@ -68,7 +75,7 @@ def recording_digests(path: Path) -> dict[str, str]:
 def test_balls_records_the_same_bytes_as_before_the_arm_pair_refactor(tmp_path):
     from bihil.config import compose_config, to_dict
 
-    cfg = to_dict(compose_config(["profile=test", f"paths.raw_dir={tmp_path}"]))
+    cfg = to_dict(compose_config(["profile=test", f"paths.raw_dir={tmp_path}", *OLD_FRICTION]))
     summary = record_episode(cfg, 0)
     assert summary.success and summary.subtasks_completed == 12
     assert recording_digests(Path(summary.path)) == BALLS_TEST_EPISODE

@@ -58,15 +58,17 @@ class BallsScene:
     tray_wall: float = 0.026  # height of the drawer tray's walls
     drawer_travel: float = 0.065  # slide range: the open end stop
     drawer_damping: float = 0.6  # [N s/m]
-    drawer_friction: float = 0.05  # [N] slide friction (a real drawer: 0.5-2 N; docs/simulation.md measures it)
+    # [N] slide friction, a real drawer's 0.5-2 N. At 0.05 N a shut drawer crept open again in 3 of 18 scripted
+    # demonstrations (strict final-state check); at 1 N 18 / 18 (docs/simulation.md).
+    drawer_friction: float = 1.0
     drawer_mass: float = 0.15
     knob_out: float = 0.035  # knob axis ahead of the drawer front
     knob_radius: float = 0.007
     ball_radius: float = 0.014
     ball_mass: float = 0.02
-    # MuJoCo's (sliding, torsional [m], rolling [m]) friction of a ball; a real ball rolls with ~1e-4 m
-    # (docs/simulation.md measures the demonstrations with it), the default is what the table was measured on.
-    ball_friction: tuple[float, float, float] = (1.0, 0.01, 0.001)
+    # MuJoCo's (sliding, torsional [m], rolling [m]) friction of a ball; a real ball rolls with ~1e-4 m (1e-3
+    # stopped a bumped ball within 4 cm).
+    ball_friction: tuple[float, float, float] = (1.0, 0.01, 1e-4)
     side_ball_x: float = 0.14  # the two swappable balls at (x, +-y)
     side_ball_y: float = 0.15
     red_ball_xy: tuple[float, float] = (0.0, 0.2)

@@ -22,6 +22,8 @@ task:
   scene: {}
 sim:
   operator:
+    # 1.6 (not the default 1.2): demonstrations of 49.0-51.6 s over 18 seeds, the paper's 50-55 s (docs/pegs.md).
+    speed: 1.6
     stiffness: {alpha: [12.0, 16.0, 12.0, 6.0, 6.0, 4.0, 40.0]}
     damping: {alpha: [0.7, 0.9, 0.7, 0.25, 0.25, 0.15, 2.0]}
     # A person lines a peg up over its hole more carefully than a ball over a drawer: the hand moves on once the
