@@ -58,7 +58,7 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   # SPR: in one trial the arm stopped short of a knob, the high level's estimate stayed at the demos' "grip
   # the knob, hold still" level, and the arm waited there for 20 s. Under the pipeline's Bi-HIL high level,
   # 10 trials: 5 successes (furthest subtask mean 7.5) against 1 (2.5) without; 4 (8.4) at 4 levels. All 20
-  # trials: 11 / 20 (docs/results.md, 2026-12-15, third session).
+  # trials: 11 / 20 (docs/results.md, `low.spr_jitter_levels`, 2026-12-15).
   spr_jitter_levels: 2
   # 100x the paper's lr, warmed up and decayed (cosine), no dropout: two thousand steps, not the paper's
   # many epochs. Measured on balls against a constant 2e-4 with dropout 0.1: held-out prior L1 0.151
@@ -72,7 +72,7 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
 # demos + rollouts. The 20 demonstrations never show the arm hovering at a knob it failed to grip or closing
 # beside a ball; in closed loop the high level met those states and skipped or stalled. Bi-HIL, the 20 eval
 # trials: 11 / 20 without, 16 / 20 with the two rounds; ~23 min of the pipeline a variant on 2 cores
-# (docs/results.md, 2026-12-15, fifth session). 0 switches it off.
+# (docs/results.md, `aggregate.rounds`, 2026-12-15). 0 switches it off.
 aggregate:
   rounds: 2
 eval:  # closed loop: 10 trials per configuration (20 for balls: the issue's 80% target is out of 20)
