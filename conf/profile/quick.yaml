@@ -5,7 +5,7 @@ profile: quick
 # profile) has 6 demonstrations; here the ball positions vary by up to 1 cm and the two configurations swap
 # the balls, and with 3 demonstrations per configuration the low level did not learn where the ball is: it
 # went to the demonstrations' average spot. Command-only low level, oracle high level, 10 trials: 5 whole
-# task successes with 20, none with 6 (docs/results.md, 2026-12-15).
+# task successes with 20 demonstrations, none with 6 (both at the folded 96x128 frames; docs/results.md, 2026-12-15).
 n_episodes: 22
 data:
   split: {val_fraction: 0.1}
@@ -75,7 +75,7 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
 # (docs/results.md, `aggregate.rounds`, 2026-12-15). 0 switches it off.
 aggregate:
   rounds: 2
-eval:  # closed loop: 10 trials per configuration (20 for balls: the issue's 80% target is out of 20)
+eval:  # closed loop: 10 trials per configuration (20 for balls' two; conf/task_profile/ gives one-configuration tasks 20)
   trials_per_configuration: 10
 pipeline:
   # Two training stages at a time, one torch thread each: on 2 cores two small trainings side by side made
