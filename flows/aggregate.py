@@ -6,7 +6,8 @@ simulator as the annotator), `aggregate.rounds` times, one flow run per trained 
     .venv/bin/python flows/aggregate.py aggregate.rounds=2 'eval.variants=[bihil]'
 
 The rollouts of a round map over the config's task runner (`runner.kind`, default processes on this
-machine's cores); each is one call into `bihil.aggregate.rollouts.collect_rollout`. Round r's rollouts run
+machine's cores); each task is one call into `bihil.aggregate.rollouts.collect_rollouts`: `eval.lockstep`
+rollouts stepped together in that worker, one batched model forward a tick. Round r's rollouts run
 round r - 1's high level (round 0: train_high's); the evaluation then reads round R's
 (<runs_dir>/<task>/aggregate/<variant>/round_<R>/high). A retried run keeps the rollouts and the rounds
 that finished. The work is in `bihil.aggregate`."""
@@ -19,12 +20,12 @@ from typing import Any
 from prefect import flow, task, unmapped
 
 
-@task(name="aggregate-rollout")
-def rollout_task(cfg: dict[str, Any], job) -> dict[str, Any]:
-    from bihil.aggregate.rollouts import collect_rollout
+@task(name="aggregate-rollouts")
+def rollouts_task(cfg: dict[str, Any], jobs) -> list[dict[str, Any]]:
+    from bihil.aggregate.rollouts import collect_rollouts
     from bihil.aggregate.rounds import job_path
 
-    return collect_rollout(cfg, job, job_path(cfg, job))
+    return collect_rollouts(cfg, jobs, [job_path(cfg, j) for j in jobs])
 
 
 @task(name="aggregate-train-round")
@@ -49,6 +50,7 @@ def aggregate_flow(cfg: dict[str, Any], variant: str) -> dict[str, Any]:
     import mlflow
     from prefect import get_run_logger
 
+    from bihil.aggregate.rollouts import rollout_batches
     from bihil.aggregate.rounds import STAGE, aggregation_systems, check_config, pending_jobs, trained_report
     from bihil.runs_layout import RunsLayout
     from bihil.tracking import start_run
@@ -67,16 +69,16 @@ def aggregate_flow(cfg: dict[str, Any], variant: str) -> dict[str, Any]:
                 log.info("aggregate %s round %d: trained earlier (%s)", variant, r, done["run_dir"])
                 rounds.append({**done, "rollouts": []})
                 continue
-            jobs = pending_jobs(cfg, variant, system, r)
+            batches = rollout_batches(cfg, pending_jobs(cfg, variant, system, r))
             results = []
-            for fut in rollout_task.map(cfg=unmapped(cfg), job=jobs):
-                s = fut.result()
-                results.append(s)
-                log.info(
-                    "aggregate %s round %d: %s rollout %d (seed %d): %d/%d subtasks, %s after %.1f s (%.1f s wall)",
-                    variant, r, s["configuration"], s["index"], s["seed"], s["n_completed_end"], s["n_subtasks"],
-                    s["end"], s["sim_s"], s["wall_s"],
-                )  # fmt: skip
+            for fut in rollouts_task.map(cfg=unmapped(cfg), jobs=batches):
+                for s in fut.result():
+                    results.append(s)
+                    log.info(
+                        "aggregate %s round %d: %s rollout %d (seed %d): %d/%d subtasks, %s after %.1f s (%.1f s "
+                        "wall)", variant, r, s["configuration"], s["index"], s["seed"], s["n_completed_end"],
+                        s["n_subtasks"], s["end"], s["sim_s"], s["wall_s"],
+                    )  # fmt: skip
             trained = train_round_task(cfg, variant, system, r)
             log.info(
                 "aggregate %s round %d: trained on %d demonstrations + %d rollouts (%d frames; %d too short) in "

@@ -6,7 +6,8 @@
     .venv/bin/python flows/evaluate.py replay 'eval.variants=[bihil]'      open loop along the demonstrations
 
 Trials of all variants map over the task runner the config names (`runner.kind`, default: processes
-on this machine's cores); each task is one call into `bihil.eval.stage.run_trial`. Each variant's report
+on this machine's cores); each task is one call into `bihil.eval.stage.run_trials`: `eval.lockstep` trials
+of one variant stepped together in that worker, one batched model forward a tick. Each variant's report
 goes to its own MLflow run; the comparison table is then read back from MLflow (the latest run of each
 variant, so variants evaluated at different times compare too)."""
 
@@ -18,11 +19,11 @@ from typing import Any
 from prefect import flow, task, unmapped
 
 
-@task(name="eval-trial")
-def eval_trial_task(cfg: dict[str, Any], trial) -> dict[str, Any]:
-    from bihil.eval.stage import run_trial
+@task(name="eval-trials")
+def eval_trials_task(cfg: dict[str, Any], trials) -> list[dict[str, Any]]:
+    from bihil.eval.stage import run_trials
 
-    return run_trial(cfg, trial)
+    return run_trials(cfg, trials)
 
 
 @task(name="eval-report")
@@ -48,25 +49,25 @@ def eval_report_task(cfg: dict[str, Any], variant: str, results: list[dict[str, 
 def evaluate_flow(cfg: dict[str, Any]) -> dict[str, Any]:
     from prefect import get_run_logger
 
-    from bihil.eval.stage import all_trials, comparison_from_mlflow, missing_models, write_comparison
+    from bihil.eval.stage import all_trials, comparison_from_mlflow, missing_models, trial_batches, write_comparison
 
     log = get_run_logger()
     variants = list(cfg["eval"]["variants"])
     missing = missing_models(cfg, variants)
     if missing:  # fail before hours of trials, naming every model that is not trained yet
         raise FileNotFoundError("eval: trained models missing (run the train stages first):\n  " + "\n  ".join(missing))
-    trials = all_trials(cfg, variants)
-    futures = eval_trial_task.map(cfg=unmapped(cfg), trial=trials)
+    batches = trial_batches(cfg, all_trials(cfg, variants))
+    futures = eval_trials_task.map(cfg=unmapped(cfg), trials=batches)
     results = []
-    for fut in futures:  # in order, so progress shows as trials finish
-        res = fut.result()
-        results.append(res)
-        s = res["summary"]
-        log.info(
-            "%s %s trial %d (seed %d): %d/%d subtasks, %s after %.1f s (%.1f s wall)",
-            s["variant"], s["configuration"], s["trial"], s["seed"], s["n_completed"], s["n_subtasks"],
-            s["end"], s["sim_s"], s["wall_s"],
-        )  # fmt: skip
+    for fut in futures:  # in order, so progress shows as batches finish
+        for res in fut.result():
+            results.append(res)
+            s = res["summary"]
+            log.info(
+                "%s %s trial %d (seed %d): %d/%d subtasks, %s after %.1f s (%.1f s wall)",
+                s["variant"], s["configuration"], s["trial"], s["seed"], s["n_completed"], s["n_subtasks"],
+                s["end"], s["sim_s"], s["wall_s"],
+            )  # fmt: skip
     reports = []
     for v in variants:
         rep = eval_report_task(cfg, v, [r for r in results if r["summary"]["variant"] == v])

@@ -2,7 +2,9 @@
 high level saw (embedded by its own frozen encoder) and their labels from the simulator's subtask checks.
 
     round_jobs(cfg, variant, system, r) -> [RolloutJob]   round r's rollouts (seeds checked)
-    collect_rollout(cfg, job, path) -> dict               run one (worker side), write its .npz, summarise
+    rollout_batches(cfg, jobs) -> [[RolloutJob]]          what one worker runs in lockstep (`eval.lockstep`)
+    collect_rollouts(cfg, jobs, paths) -> [dict]          run them together (worker side), write each .npz
+    collect_rollout(cfg, job, path) -> dict               run one, write its .npz, summarise
     load_rollout(path) -> dict                            read one back (a bad file: an error naming it)
     to_series(rollout, ...) -> EpisodeSeries | None       what the high level trains on
 
@@ -30,6 +32,7 @@ from bihil.eval.policies import (
     RobotObservation,
     TrainedHighLevel,
     TrialSetup,
+    embed_frames,
     the_setup,
 )
 from bihil.seeds import check_unused, rollout_seed, training_seeds
@@ -100,13 +103,31 @@ class FrameRecorder(EvalPolicy):
         return self.policy.high_tick(obs.robot)
 
     def low_tick(self, obs: PrivilegedObservation) -> LeaderCommand:
-        robot = obs.robot
-        if robot.frame_index % self.stride == 0:
-            self.seen.append((robot.t, obs.n_completed, self.encoder.embed_jpegs(robot.frames.jpegs())))
-        return self.policy.low_tick(robot)
+        return FrameRecorder.low_ticks([self], [obs])[0]
 
     def close(self) -> None:
         self.policy.close()
+
+    # Several rollouts in lockstep (bihil/eval/lockstep.py): the kept frames of every rollout embedded in
+    # one encoder call, the wrapped policies ticked together.
+
+    def fork(self) -> FrameRecorder:
+        return FrameRecorder(self.policy.fork(), self.stride)
+
+    @classmethod
+    def high_ticks(cls, recorders, obs):
+        inner = [r.policy for r in recorders]
+        return type(inner[0]).high_ticks(inner, [o.robot for o in obs])
+
+    @classmethod
+    def low_ticks(cls, recorders, obs) -> list[LeaderCommand]:
+        keep = [i for i, (r, o) in enumerate(zip(recorders, obs, strict=True)) if o.robot.frame_index % r.stride == 0]
+        if keep:
+            embs = embed_frames(recorders[0].encoder, [obs[i].robot.frames for i in keep])
+            for i, emb in zip(keep, embs, strict=True):
+                recorders[i].seen.append((obs[i].robot.t, obs[i].n_completed, emb))
+        inner = [r.policy for r in recorders]
+        return type(inner[0]).low_ticks(inner, [o.robot for o in obs])
 
 
 def oracle_labels(
@@ -126,14 +147,39 @@ def oracle_labels(
     return np.array(subtask, np.int64), np.array(spr, np.float32), np.array(t_in, np.float32)
 
 
+def rollout_batches(cfg: Mapping[str, Any], jobs: Sequence[RolloutJob]) -> list[list[RolloutJob]]:
+    """The jobs cut into what one worker runs in lockstep: `eval.lockstep` rollouts of one system and round."""
+    from bihil.eval.lockstep import lockstep_batches, lockstep_size
+
+    return lockstep_batches(jobs, lockstep_size(cfg), key=lambda j: (j.variant, j.system, j.round_index))
+
+
 def collect_rollout(cfg: Mapping[str, Any], job: RolloutJob, path: str | Path) -> dict[str, Any]:
     """Run the job's rollout, label its frames, write them to `path` (.npz, atomically); its summary."""
-    from bihil.eval.closed_loop import TrialSpec, run_rollout
-    from bihil.eval.stage import policy_for
+    return collect_rollouts(cfg, [job], [path])[0]
 
-    prev = with_rounds(cfg, job.round_index - 1)
-    recorder = FrameRecorder(policy_for(prev, job.system), int(cfg["embed"]["frame_stride"]))
-    r = run_rollout(prev, recorder, TrialSpec(job.system, job.configuration, job.index, job.seed))
+
+def collect_rollouts(
+    cfg: Mapping[str, Any], jobs: Sequence[RolloutJob], paths: Sequence[str | Path]
+) -> list[dict[str, Any]]:
+    """Rollouts of one system and round in lockstep (one batched forward a tick), each labelled and written
+    as `collect_rollout` writes it."""
+    from bihil.eval.closed_loop import TrialSpec
+    from bihil.eval.lockstep import run_lockstep
+    from bihil.eval.stage import policies_for
+
+    if len({(j.system, j.round_index) for j in jobs}) != 1 or len(paths) != len(jobs):
+        raise ValueError(f"aggregate: rollouts in lockstep share one system and round, one path each: {list(jobs)}")
+    job0 = jobs[0]
+    prev = with_rounds(cfg, job0.round_index - 1)
+    stride = int(cfg["embed"]["frame_stride"])
+    recorders = [FrameRecorder(p, stride) for p in policies_for(prev, job0.system, len(jobs))]
+    trials = [TrialSpec(j.system, j.configuration, j.index, j.seed) for j in jobs]
+    rollouts = run_lockstep(prev, recorders, trials)
+    return [_write_collected(cfg, j, r, rec, p) for j, r, rec, p in zip(jobs, rollouts, recorders, paths, strict=True)]
+
+
+def _write_collected(cfg: Mapping[str, Any], job: RolloutJob, r, recorder: FrameRecorder, path) -> dict[str, Any]:
     if len(recorder.seen) == 0:
         raise RuntimeError(f"aggregate: rollout {job.configuration}/{job.index} kept no frames")
     oracle = OracleHighLevel(cfg)

@@ -21,6 +21,7 @@ MINIMUMS: dict[str, int] = {
     "runner.max_workers": 1,
     "pipeline.train_workers": 1,
     "eval.trials_per_configuration": 1,
+    "eval.lockstep": 1,  # trials run together in one process
     "eval.video.trial": -1,  # -1: no trial filmed
     "aggregate.rollouts_per_configuration": 1,
     "data.dabi.n_copies": 1,

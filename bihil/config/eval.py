@@ -58,6 +58,14 @@ class EvalConfig:
     temporal_ensemble: Optional[bool] = None  # noqa: UP045
     ensemble_k: Optional[float] = None  # noqa: UP045
     torch_threads: int = 1  # per rollout worker (workers x threads <= cores)
+    # Trials a worker runs together in lockstep (bihil/eval/lockstep.py): one batched forward of each model a
+    # tick for all of them; 1: one trial at a time. The aggregate stage's rollouts too.
+    lockstep: int = 4
     device: str = "cpu"
     high_checkpoint: str = "best.pt"  # in <high run dir>/checkpoints/; falls back to last.pt
     video: VideoConfig = field(default_factory=VideoConfig)
+
+    def __post_init__(self) -> None:
+        # A structured config built directly (tests, tools); a composed one is checked by bihil/config/counts.py.
+        if isinstance(self.lockstep, int) and self.lockstep < 1:
+            raise ValueError(f"eval.lockstep={self.lockstep}: trials run together, at least 1 (1: one at a time)")

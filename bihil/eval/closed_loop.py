@@ -1,25 +1,40 @@
 """Closed-loop rollouts: a policy drives the followers (every arm pair's) in the simulator the demos were recorded in.
 
-    trial_plan(cfg, variant) -> [TrialSpec]      which configurations and seeds (never a training seed)
-    run_rollout(cfg, policy, trial) -> Rollout   one trial, policy in the loop
+    trial_plan(cfg, variant) -> [TrialSpec]                which configurations and seeds (never a training seed)
+    run_rollout(cfg, policy, trial) -> Rollout             one trial, policy in the loop
+    run_rollouts(cfg, policies, trials) -> [Rollout]       several trials in lockstep (bihil/eval/lockstep.py)
 
 Per control step (1 kHz, `sim.timestep`), as `run_episode` records: at a camera step the task's subtask
 checks and the failure check run on the state the cameras see; at a high-level tick (`eval.high_rate_hz`)
 the high level updates its command / SPR / keyframe memory; at a low-level tick (`eval.low_rate_hz`) the
 low level gives the next leader state; every step the follower's half of the 4-channel law
 (`AutonomousController`) tracks the command (`CommandInterpolator`), by position only when the policy
-has no force channel. A trial ends on success (every subtask done), on a failure, or at the time limit."""
+has no force channel. A trial ends on success (every subtask done), on a failure, or at the time limit.
+
+Several trials can run in lockstep in one process: each has its own world (`TrialLoop`), and at every step
+all live trials do the same thing, so the policies' ticks are asked of all of them at once (one batched
+model forward: `EvalPolicy.high_ticks` / `low_ticks`). A trial that ends leaves the batch; the others go on.
+Each trial's world, seed and order of operations are those it has alone (one trial is a batch of one)."""
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from bihil.eval.policies import EvalPolicy, LiveFrames, PrivilegedObservation, RobotObservation, TrialSetup
+from bihil.eval.policies import (
+    EvalPolicy,
+    HighState,
+    LeaderCommand,
+    LiveFrames,
+    PrivilegedObservation,
+    RobotObservation,
+    TrialSetup,
+    make_current,
+)
 from bihil.eval.schedule import CommandInterpolator, HierarchySchedule
 from bihil.seeds import aggregate_seeds, check_unused, eval_seed, training_seeds
 
@@ -111,136 +126,172 @@ def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
     return plan
 
 
-# --- one rollout ---
+# --- rollouts ---
+
+FrameSink = Callable[[np.ndarray], None]
 
 
-def run_rollout(
-    cfg: Mapping[str, Any],
-    policy: EvalPolicy,
-    trial: TrialSpec,
-    on_frame: Callable[[np.ndarray], None] | None = None,
-) -> Rollout:
-    """Run one trial with `policy` in the loop. `cfg` is the full plain config. A filmed trial hands every
-    camera view (all cameras side by side, RGB) at `eval.video.fps` to `on_frame` (e.g. a video writer)."""
-    from bihil.sim.controller import AutonomousController
-    from bihil.sim.episode import SimWorld
+class TrialLoop:
+    """One trial's world and the state of its loop, advanced step by step by `run_rollouts`: at a camera step
+    `check` (the referee), at a low-level tick `observation` -> the policy -> (`record_high`) `command`, then
+    `physics` every step. `policy` is this trial's own (a fork when trials run in lockstep)."""
 
-    wall0 = time.perf_counter()
-    ev, task = cfg["eval"], cfg["task"]
-    film = trial.film and on_frame is not None
-    render = bool(policy.needs_images or film)
-    world = SimWorld(dict(cfg), trial.configuration, trial.seed, render=render)  # picks the GL backend first
-    import mujoco
+    def __init__(
+        self,
+        cfg: Mapping[str, Any],
+        sched: HierarchySchedule,
+        policy: EvalPolicy,
+        trial: TrialSpec,
+        on_frame: FrameSink | None = None,
+    ):
+        from bihil.sim.episode import SimWorld
 
-    try:
-        sched = HierarchySchedule.from_config(cfg)
+        wall0 = time.perf_counter()
+        self.trial, self.policy, self.sched = trial, policy, sched
+        self.film = trial.film and on_frame is not None
+        self.on_frame = on_frame
+        render = bool(policy.needs_images or self.film)
+        self.world = SimWorld(dict(cfg), trial.configuration, trial.seed, render=render)  # GL backend first
+        try:
+            self._setup(cfg, sched, policy, wall0)
+        except BaseException:
+            self.close()
+            raise
+
+    def _setup(self, cfg: Mapping[str, Any], sched: HierarchySchedule, policy: EvalPolicy, wall0: float) -> None:
+        from bihil.sim.controller import AutonomousController
+
+        ev, task, world, trial = cfg["eval"], cfg["task"], self.world, self.trial
         if sched.dt != world.dt:
             raise ValueError(f"eval: schedule period {sched.dt} s differs from the world's {world.dt} s")
         pairs = list(world.pairs.values())  # the recording's order: the low level's state / action layout
-        model, data = world.model, world.data
-        followers = [p.follower for p in pairs]
+        self.followers = [p.follower for p in pairs]
         # Each follower runs its own half of the 4-channel law on its slice of the command, which lays out
         # quantity by quantity the joints of every pair in order (bihil/train/low_level_dataset.py).
-        ctrls = [AutonomousController(p.q_home, p.j_n, world.gains, world.dt, p.tau_limit) for p in pairs]
-        model_torques = [p.follower_model_torque for p in pairs]  # the recording's identified model
-        sizes = [len(f.dof) for f in followers]
-        n_j = sum(sizes)
+        self.ctrls = [AutonomousController(p.q_home, p.j_n, world.gains, world.dt, p.tau_limit) for p in pairs]
+        self.model_torques = [p.follower_model_torque for p in pairs]  # the recording's identified model
+        sizes = [len(f.dof) for f in self.followers]
+        self.n_j = n_j = sum(sizes)
         cuts = np.cumsum([0, *sizes])
-        slices = [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+        self.slices = [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
         q_home = np.concatenate([p.q_home for p in pairs])
-        interp = CommandInterpolator(ev["interpolation"], sched.low_every, np.concatenate([q_home, np.zeros(2 * n_j)]))
-        frames = LiveFrames(world, list(task["cameras"]))
-        tracker, failed = world.tracker, world.failed
-        n_max = int(round(float(ev["time_limit_s"]) / world.dt))
-        stall_s = float(ev["stall_s"])
-        video_every = max(1, int(round(1.0 / (float(ev["video"]["fps"]) * world.dt)))) if film else 0
-        n_video = 0
+        self.interp = CommandInterpolator(
+            ev["interpolation"], sched.low_every, np.concatenate([q_home, np.zeros(2 * n_j)])
+        )
+        self.frames = LiveFrames(world, list(task["cameras"]))
+        self.n_max = int(round(float(ev["time_limit_s"]) / world.dt))
+        self.stall_s = float(ev["stall_s"])
+        self.video_every = max(1, int(round(1.0 / (float(ev["video"]["fps"]) * world.dt)))) if self.film else 0
+        self.n_video = 0
+        self.f_qpos = np.concatenate([f.qpos for f in self.followers])
+        self.leader_act = np.concatenate([p.leader.act for p in pairs])
+        self.leader_dof = np.concatenate([p.leader.dof for p in pairs])
+        self.end, self.failure, self.wrong = END_TIME_LIMIT, None, None
+        self.k_end = self.n_max  # the trial's length in steps (a check stops before its step runs)
+        self.policy_s, self.n_high, self.n_low = 0.0, 0, 0
+        self.trace: list[dict[str, Any]] = []
+        self.force = bool(policy.force)
+        self.wall_s = time.perf_counter() - wall0
         r0 = time.perf_counter()
         # Only an oracle learns which trial this is; a trained system is reset blind, as on a real robot.
         policy.reset(TrialSetup(trial.configuration, trial.seed) if policy.privileged else None)
-        reset_s = time.perf_counter() - r0
+        self.reset_s = time.perf_counter() - r0
+        self.wall_s += self.reset_s
+
+    def check(self, k: int) -> bool:
+        """The referee at camera step k, on the state the cameras see; True when the trial ends here."""
+        world, data, tracker = self.world, self.world.data, self.world.tracker
+        t = k * world.dt
+        tracker.update(t, data)
+        failure = world.failed(data)
+        if failure:
+            return self._stop(k, END_FAILURE, failure)
+        # Success is the state now (every ball in place, every drawer shut ...), not the latched checks.
+        self.wrong = world.final_state(data) if tracker.all_done else None
+        if tracker.all_done and self.wrong is None:
+            return self._stop(k, END_SUCCESS, None)
+        since = t - (tracker.completed_at[-1] if tracker.completed_at else 0.0)
+        if self.stall_s > 0 and since > self.stall_s:
+            why = f"final state: {self.wrong}" if self.wrong else f"no subtask completed in {self.stall_s:g} s"
+            return self._stop(k, END_FAILURE, f"stalled: {why}")
+        if self.film and k % self.video_every == 0:
+            make_current(world.cameras)
+            self.on_frame(world.cameras.render(data))
+            self.n_video += 1
+        return False
+
+    def _stop(self, k: int, end: str, failure: str | None) -> bool:
+        self.end, self.failure, self.k_end = end, failure, k
+        return True
+
+    def observation(self, k: int) -> RobotObservation | PrivilegedObservation:
+        """What the policy is handed at low-level tick k: the robot's view, or (oracles) the simulator's."""
+        sched, data = self.sched, self.world.data
+        # The follower as the recording logged it: the observer's state after the last update
+        # (velocity and RFOB torque lag the encoder by one 1 ms step, as they do in a real loop).
+        robot = RobotObservation(
+            k * self.world.dt, k, sched.low_tick_index(k), sched.frame_index(k),
+            {
+                "position": data.qpos[self.f_qpos],
+                "velocity": np.concatenate([c.obs.w for c in self.ctrls]),
+                "effort": np.concatenate([c.obs.tau_reac for c in self.ctrls]),
+            },
+            self.frames.at(k),
+        )  # fmt: skip
+        return PrivilegedObservation(robot, len(self.world.tracker.completed)) if self.policy.privileged else robot
+
+    def record_high(self, obs: RobotObservation | PrivilegedObservation, hs: HighState | None) -> None:
+        self.n_high += 1
+        if hs is None:
+            return
+        robot = obs.robot if isinstance(obs, PrivilegedObservation) else obs
+        self.trace.append(
+            {
+                "t": robot.t,
+                "frame_index": robot.frame_index,
+                "subtask_index": hs.subtask_index,
+                "spr": hs.spr,
+                "keyframe_probs": hs.keyframe_probs,
+                "window_frames": hs.window_frames,
+                "memory": hs.memory,
+                "n_completed": len(self.world.tracker.completed),
+            }
+        )
+
+    def command(self, cmd: LeaderCommand) -> None:
+        self.n_low += 1
+        effort = cmd.effort if (self.force and cmd.effort is not None) else np.zeros(self.n_j)
+        self.interp.set(np.concatenate([cmd.position, cmd.velocity, effort]))
+
+    def physics(self) -> None:
+        """One control step: every follower tracks the interpolated command, then the world steps."""
+        import mujoco
+
+        model, data, n_j, force = self.world.model, self.world.data, self.n_j, self.force
         qpos, qfrc_bias, ctrl_arr = data.qpos, data.qfrc_bias, data.ctrl
-        f_qpos = np.concatenate([f.qpos for f in followers])
-        leader_act = np.concatenate([p.leader.act for p in pairs])
-        leader_dof = np.concatenate([p.leader.dof for p in pairs])
-        end, failure, wrong = END_TIME_LIMIT, None, None
-        policy_s, n_high, n_low = 0.0, 0, 0
-        trace: list[dict[str, Any]] = []
-        force = bool(policy.force)
-        k = 0
-        for k in range(n_max):  # noqa: B007 (k is the trial's length afterwards)
-            if sched.is_camera(k):
-                t = k * world.dt
-                tracker.update(t, data)
-                failure = failed(data)
-                if failure:
-                    end = END_FAILURE
-                    break
-                # Success is the state now (every ball in place, every drawer shut ...), not the latched checks.
-                wrong = world.final_state(data) if tracker.all_done else None
-                if tracker.all_done and wrong is None:
-                    end = END_SUCCESS
-                    break
-                since = t - (tracker.completed_at[-1] if tracker.completed_at else 0.0)
-                if stall_s > 0 and since > stall_s:
-                    why = f"final state: {wrong}" if wrong else f"no subtask completed in {stall_s:g} s"
-                    end, failure = END_FAILURE, f"stalled: {why}"
-                    break
-                if film and k % video_every == 0:
-                    on_frame(world.cameras.render(data))
-                    n_video += 1
-            if sched.is_low(k):
-                t = k * world.dt
-                # The follower as the recording logged it: the observer's state after the last update
-                # (velocity and RFOB torque lag the encoder by one 1 ms step, as they do in a real loop).
-                robot = RobotObservation(
-                    t, k, sched.low_tick_index(k), sched.frame_index(k),
-                    {
-                        "position": qpos[f_qpos],
-                        "velocity": np.concatenate([c.obs.w for c in ctrls]),
-                        "effort": np.concatenate([c.obs.tau_reac for c in ctrls]),
-                    },
-                    frames.at(k),
-                )  # fmt: skip
-                o = PrivilegedObservation(robot, len(tracker.completed)) if policy.privileged else robot
-                r0 = frames.render_s
-                p0 = time.perf_counter()
-                if sched.is_high(k):
-                    hs = policy.high_tick(o)
-                    n_high += 1
-                    if hs is not None:
-                        trace.append(
-                            {
-                                "t": t,
-                                "frame_index": robot.frame_index,
-                                "subtask_index": hs.subtask_index,
-                                "spr": hs.spr,
-                                "keyframe_probs": hs.keyframe_probs,
-                                "window_frames": hs.window_frames,
-                                "memory": hs.memory,
-                                "n_completed": len(tracker.completed),
-                            }
-                        )
-                cmd = policy.low_tick(o)
-                n_low += 1
-                effort = cmd.effort if (force and cmd.effort is not None) else np.zeros(n_j)
-                interp.set(np.concatenate([cmd.position, cmd.velocity, effort]))
-                policy_s += time.perf_counter() - p0 - (frames.render_s - r0)
-            c = interp.value()
-            pos, vel, eff = c[:n_j], c[n_j : 2 * n_j], c[2 * n_j :]
-            for fi, ctrl, mt, sl in zip(followers, ctrls, model_torques, slices, strict=True):
-                tau_model = mt(qfrc_bias, ctrl.obs.w)
-                ctrl_arr[fi.act] = ctrl.step(qpos[fi.qpos], tau_model, pos[sl], vel[sl], eff[sl] if force else None)
-            # The leader arms are in the model (hidden, no contacts) but unused: hold them against gravity.
-            ctrl_arr[leader_act] = qfrc_bias[leader_dof]
-            mujoco.mj_step(model, data)
-        if end == END_TIME_LIMIT and wrong:
-            failure = f"final state: {wrong}"
-        extra: dict[str, Any] = {"renders": frames.renders}
-        demo = getattr(policy, "demo", None)
+        c = self.interp.value()
+        pos, vel, eff = c[:n_j], c[n_j : 2 * n_j], c[2 * n_j :]
+        for fi, ctrl, mt, sl in zip(self.followers, self.ctrls, self.model_torques, self.slices, strict=True):
+            tau_model = mt(qfrc_bias, ctrl.obs.w)
+            ctrl_arr[fi.act] = ctrl.step(qpos[fi.qpos], tau_model, pos[sl], vel[sl], eff[sl] if force else None)
+        # The leader arms are in the model (hidden, no contacts) but unused: hold them against gravity.
+        ctrl_arr[self.leader_act] = qfrc_bias[self.leader_dof]
+        mujoco.mj_step(model, data)
+
+    def rollout(self, lockstep: int) -> Rollout:
+        """The trial's outcome; `lockstep`: how many trials it started beside (its wall and policy times are
+        its share of the steps they ran together)."""
+        if self.end == END_TIME_LIMIT and self.wrong:
+            self.failure = f"final state: {self.wrong}"
+        tracker = self.world.tracker
+        extra: dict[str, Any] = {"renders": self.frames.renders}
+        if lockstep > 1:
+            extra["lockstep"] = lockstep
+        demo = getattr(self.policy, "demo", None)
         if demo is not None:  # the oracle: did the demonstration it replays succeed?
             extra["demo_success"] = bool(demo.success)
             extra["demo_n_completed"] = len(demo.completed)
+        trial = self.trial
         return Rollout(
             variant=trial.variant,
             configuration=trial.configuration,
@@ -249,18 +300,97 @@ def run_rollout(
             n_subtasks=len(tracker.names),
             completed=list(tracker.completed),
             completed_at=list(tracker.completed_at),
-            end=end,
-            failure=failure,
-            sim_s=(k + 1 if end == END_TIME_LIMIT else k) * world.dt,  # a check stops before step k runs
-            wall_s=time.perf_counter() - wall0,
-            policy_s=policy_s,
-            render_s=frames.render_s,
-            reset_s=reset_s,
-            n_high_ticks=n_high,
-            n_low_ticks=n_low,
-            trace=trace,
-            n_video_frames=n_video,
+            end=self.end,
+            failure=self.failure,
+            sim_s=self.k_end * self.world.dt,
+            wall_s=self.wall_s,
+            policy_s=self.policy_s,
+            render_s=self.frames.render_s,
+            reset_s=self.reset_s,
+            n_high_ticks=self.n_high,
+            n_low_ticks=self.n_low,
+            trace=self.trace,
+            n_video_frames=self.n_video,
             extra=extra,
         )
+
+    def close(self) -> None:
+        if self.world.cameras is not None:
+            make_current(self.world.cameras)  # its GL objects are freed in its own context
+        self.world.close()
+
+
+def run_rollout(
+    cfg: Mapping[str, Any],
+    policy: EvalPolicy,
+    trial: TrialSpec,
+    on_frame: FrameSink | None = None,
+) -> Rollout:
+    """Run one trial with `policy` in the loop. `cfg` is the full plain config. A filmed trial hands every
+    camera view (all cameras side by side, RGB) at `eval.video.fps` to `on_frame` (e.g. a video writer)."""
+    return run_rollouts(cfg, [policy], [trial], [on_frame])[0]
+
+
+def run_rollouts(
+    cfg: Mapping[str, Any],
+    policies: Sequence[EvalPolicy],
+    trials: Sequence[TrialSpec],
+    on_frames: Sequence[FrameSink | None] | None = None,
+) -> list[Rollout]:
+    """Trials in lockstep, `policies[i]` (forks of one policy: `EvalPolicy.fork`) driving `trials[i]`. At a
+    tick the policies of every live trial are asked together (`high_ticks`, `low_ticks` of their class), so a
+    policy with models runs one batched forward; a trial that ends leaves the batch. Outcomes in `trials`'
+    order. A trial's wall and policy times are its share of what the trials did together (they sum to the
+    batch's), so rollouts per wall second read the same as for trials run one at a time."""
+    n = len(trials)
+    if n == 0 or len(policies) != n:
+        raise ValueError(f"eval: {len(policies)} policies for {n} trials in lockstep (one each, at least one)")
+    kind = type(policies[0])
+    if any(type(p) is not kind for p in policies) or len({id(p) for p in policies}) != n:
+        raise ValueError("eval: trials in lockstep need their own policy each, forks of one (EvalPolicy.fork)")
+    sinks = list(on_frames) if on_frames is not None else [None] * n
+    sched = HierarchySchedule.from_config(cfg)
+    loops: list[TrialLoop] = []
+    out: dict[int, Rollout] = {}
+    try:
+        for p, t, sink in zip(policies, trials, sinks, strict=True):
+            loops.append(TrialLoop(cfg, sched, p, t, sink))
+        live = list(range(n))
+        for k in range(max(loop.n_max for loop in loops)):
+            t0 = time.perf_counter()
+            if sched.is_camera(k):
+                ended = [i for i in live if loops[i].check(k)]
+                for i in ended:
+                    out[i] = loops[i].rollout(n)
+                live = [i for i in live if i not in ended]
+                if not live:
+                    break
+            if sched.is_low(k):
+                _policy_ticks(sched, k, [loops[i] for i in live], kind)
+            for i in live:
+                loops[i].physics()
+            share = (time.perf_counter() - t0) / len(live)
+            for i in live:
+                loops[i].wall_s += share
+        for i in live:
+            out[i] = loops[i].rollout(n)
+        return [out[i] for i in range(n)]
     finally:
-        world.close()
+        for loop in loops:
+            loop.close()
+
+
+def _policy_ticks(sched: HierarchySchedule, k: int, loops: Sequence[TrialLoop], kind: type[EvalPolicy]) -> None:
+    """The high level (at its ticks) and the low level of every live trial, asked once for all of them."""
+    obs = [loop.observation(k) for loop in loops]
+    policies = [loop.policy for loop in loops]
+    r0 = sum(loop.frames.render_s for loop in loops)
+    p0 = time.perf_counter()
+    if sched.is_high(k):
+        for loop, o, hs in zip(loops, obs, kind.high_ticks(policies, obs), strict=True):
+            loop.record_high(o, hs)
+    for loop, cmd in zip(loops, kind.low_ticks(policies, obs), strict=True):
+        loop.command(cmd)
+    spent = time.perf_counter() - p0 - (sum(loop.frames.render_s for loop in loops) - r0)
+    for loop in loops:
+        loop.policy_s += spent / len(loops)

@@ -22,7 +22,7 @@ Kinds (`VARIANTS`):
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,7 +70,7 @@ class LiveFrames:
 
     def __init__(self, world, cameras: list[str]):
         cams, data = world.cameras, world.data
-        self._capture = None if cams is None else (lambda: cams.capture(data))
+        self._capture = None if cams is None else (lambda: capture_here(cams, data))
         self.cameras = list(cameras)
         self._k = -1
         self._jpegs: list[bytes] | None = None
@@ -122,6 +122,21 @@ class LiveFrames:
 
 
 Mapping.register(LiveFrames)
+
+
+def make_current(cameras) -> None:
+    """Make the world's own GL context current. Several worlds in one process (a lockstep batch,
+    bihil/eval/lockstep.py) each have a context, and `Cameras` renders with whichever is current: without
+    this every world would draw with the last-built world's GL objects (the same meshes and textures for
+    worlds of one task, so the frames come out right by accident; freeing them would break the others)."""
+    gl = getattr(cameras, "_gl", None)  # bihil/sim/episode.py's Cameras keeps it private
+    if gl is not None:
+        gl.make_current()
+
+
+def capture_here(cameras, data) -> list[bytes]:
+    make_current(cameras)
+    return cameras.capture(data)
 
 
 @dataclass(frozen=True)
@@ -201,6 +216,29 @@ class EvalPolicy:
     def close(self) -> None:  # noqa: B027 (optional hook)
         pass
 
+    # --- several trials in lockstep (bihil/eval/lockstep.py) ---
+
+    def fork(self) -> EvalPolicy:
+        """A policy for another trial run alongside this one, in the same state as a fresh one. The default
+        is a deep copy (a policy without models); a policy with models shares them (`HierarchicalPolicy`)."""
+        import copy
+
+        return copy.deepcopy(self)
+
+    @classmethod
+    def high_ticks(
+        cls, policies: Sequence[EvalPolicy], obs: Sequence[RobotObservation | PrivilegedObservation]
+    ) -> list[HighState | None]:
+        """`high_tick` of several trials' policies (forks of one) at once; a policy with models batches them."""
+        return [p.high_tick(o) for p, o in zip(policies, obs, strict=True)]
+
+    @classmethod
+    def low_ticks(
+        cls, policies: Sequence[EvalPolicy], obs: Sequence[RobotObservation | PrivilegedObservation]
+    ) -> list[LeaderCommand]:
+        """`low_tick` of several trials' policies (forks of one) at once; a policy with models batches them."""
+        return [p.low_tick(o) for p, o in zip(policies, obs, strict=True)]
+
 
 class HoldPolicy(EvalPolicy):
     """Commands the follower's pose at the trial's first tick, at rest: it stays home; nothing completes."""
@@ -232,6 +270,9 @@ class OraclePolicy(EvalPolicy):
         self.cfg, self.low_every, self.offset = cfg, int(low_every), int(offset)
         self.demo = None
         self._traj: dict[str, np.ndarray] = {}
+
+    def fork(self) -> OraclePolicy:
+        return OraclePolicy(self.cfg, self.low_every, self.offset)
 
     def reset(self, setup: TrialSetup | None) -> None:
         from bihil.sim.episode import run_episode
@@ -353,6 +394,9 @@ class OracleHighLevel:
         self._switch_at: float | None = None  # when the command moves on (a check passed)
         self.use_spr = True
 
+    def fork(self) -> OracleHighLevel:
+        return OracleHighLevel(self.cfg)
+
     def reset(self, setup: TrialSetup | None) -> None:
         from bihil.sim.episode import run_episode
 
@@ -399,8 +443,33 @@ class TrainedHighLevel:
     def tick(self, obs: RobotObservation) -> HighState:
         obs = robot_only(obs, "trained high level")
         emb = self.encoder.embed_jpegs(obs.frames.jpegs())  # (cameras, D), cameras in task order
-        out = self.stepper.step(obs.frame_index, emb)
+        return self._state(self.stepper.step(obs.frame_index, emb))
+
+    @staticmethod
+    def _state(out) -> HighState:
         return HighState(out.subtask_index, out.spr, out.keyframe_probs, list(out.window_frames), list(out.memory_out))
+
+    def fork(self) -> TrainedHighLevel:
+        return TrainedHighLevel(self.stepper.fork(), self.encoder)
+
+    @staticmethod
+    def ticks(highs: Sequence[TrainedHighLevel], obs: Sequence[RobotObservation]) -> list[HighState]:
+        """One tick of several trials' high levels (forks of one): every trial's frames embedded in one
+        encoder call, the steppers in one forward pass."""
+        from bihil.policy.high_level import HighLevelStepper
+
+        obs = [robot_only(o, "trained high level") for o in obs]
+        emb = embed_frames(highs[0].encoder, [o.frames for o in obs])
+        outs = HighLevelStepper.step_batch([h.stepper for h in highs], [o.frame_index for o in obs], emb)
+        return [TrainedHighLevel._state(out) for out in outs]
+
+
+def embed_frames(encoder, frames: Sequence[LiveFrames]) -> list[np.ndarray]:
+    """Several trials' current frames through the image encoder at once: (cameras, D) per trial."""
+    jpegs = [f.jpegs() for f in frames]
+    flat = encoder.embed_jpegs([j for js in jpegs for j in js])
+    cuts = np.cumsum([0, *(len(js) for js in jpegs)])
+    return [flat[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
 
 
 class HierarchicalPolicy(EvalPolicy):
@@ -443,6 +512,15 @@ class HierarchicalPolicy(EvalPolicy):
                 raise ValueError(f"eval {name}: no instruction embeddings for {missing or 'the task'}")
             self._instr = [np.asarray(instruction_embeddings[s], np.float32) for s in instructions]
         self._state: HighState | None = None
+        self._args = (name, stepper, image_encoder, instructions, instruction_embeddings, cameras)
+
+    def fork(self) -> HierarchicalPolicy:
+        """The same models (one low-level network, one high level, one encoder) with the per-trial state of
+        a fresh policy: the action chunks, the high level's window and keyframe memory, the held command."""
+        name, stepper, encoder, instructions, embeddings, cameras = self._args
+        if stepper is not None:
+            stepper = stepper.fork()
+        return HierarchicalPolicy(name, self.low.fork(), stepper, encoder, instructions, embeddings, cameras)
 
     def reset(self, setup: TrialSetup | None) -> None:
         self.low.reset()
@@ -466,6 +544,10 @@ class HierarchicalPolicy(EvalPolicy):
         return privileged_only(obs, self.name).robot if self.privileged else robot_only(obs, self.name)
 
     def low_tick(self, obs: RobotObservation | PrivilegedObservation) -> LeaderCommand:
+        return self._command(self.low.step(*self._low_request(obs)))
+
+    def _low_request(self, obs: RobotObservation | PrivilegedObservation) -> tuple:
+        """What the low level is given: (the robot's frames, its follower state, the held command, SPR)."""
         robot = self._robot(obs)
         v = self.low.policy.variant
         instr = spr = None
@@ -474,8 +556,35 @@ class HierarchicalPolicy(EvalPolicy):
                 raise RuntimeError(f"eval {self.name}: low tick before the first high tick")
             instr = self._instr[self._state.subtask_index] if v.instruction else None
             spr = self._state.spr if v.spr else None
-        act = self.low.step(robot.frames, robot.follower, instr, spr)
+        return robot.frames, robot.follower, instr, spr
+
+    def _command(self, act: Mapping[str, np.ndarray]) -> LeaderCommand:
         return LeaderCommand(act["position"], act["velocity"], act.get("effort") if self.force else None)
+
+    # Several trials (forks of one policy) in lockstep: one encoder call, one high-level forward and one
+    # low-level forward for all of them. One trial alone takes the single-trial path.
+
+    @classmethod
+    def high_ticks(cls, policies, obs) -> list[HighState | None]:
+        first = policies[0]
+        if len(policies) == 1 or first.high is None or first.privileged:
+            return super().high_ticks(policies, obs)
+        states = TrainedHighLevel.ticks(
+            [p.high for p in policies], [p._robot(o) for p, o in zip(policies, obs, strict=True)]
+        )
+        for p, st in zip(policies, states, strict=True):
+            p._state = st
+        return states
+
+    @classmethod
+    def low_ticks(cls, policies, obs) -> list[LeaderCommand]:
+        from bihil.policy.low_level import LowLevelRunner
+
+        if len(policies) == 1:
+            return super().low_ticks(policies, obs)
+        requests = [p._low_request(o) for p, o in zip(policies, obs, strict=True)]
+        acts = LowLevelRunner.step_batch([p.low for p in policies], requests)
+        return [p._command(a) for p, a in zip(policies, acts, strict=True)]
 
 
 def load_trained(cfg: Mapping[str, Any], variant: str) -> HierarchicalPolicy:

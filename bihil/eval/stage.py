@@ -2,7 +2,9 @@
 comparison table read back from MLflow. What `flows/evaluate.py` calls; every function takes the full
 plain config.
 
-    run_trial(cfg, trial) -> dict                 one trial (worker side; films and plots it if asked)
+    trial_batches(cfg, trials) -> [[TrialSpec]]   what one worker runs in lockstep (`eval.lockstep`)
+    run_trials(cfg, trials) -> [dict]             trials of one variant in lockstep (worker side; films, plots)
+    run_trial(cfg, trial) -> dict                 one trial
     write_variant_report(cfg, variant, results)   report.md / report.csv / outcomes.csv / traces.json
     log_variant_report(cfg, variant, report)      one MLflow run per variant: metrics + artifacts
     comparison_from_mlflow(cfg, variants)         the latest eval run of each variant -> one ResultTable
@@ -20,7 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from bihil.atomic import atomic_write_text
-from bihil.eval.closed_loop import TrialSpec, run_rollout, trial_plan
+from bihil.eval.closed_loop import Rollout, TrialSpec, trial_plan
+from bihil.eval.lockstep import lockstep_batches, lockstep_size, policy_forks, run_lockstep
 from bihil.eval.policies import EvalPolicy, make_policy
 from bihil.eval.report import ALL, ResultTable, outcomes_csv, read_outcomes_csv, result_table
 from bihil.runs_layout import RunsLayout
@@ -30,8 +33,10 @@ STAGE = "eval"
 OUTCOMES_FILE = "outcomes.csv"
 
 # Policies loaded in this process, by (variant, config hash, thread): a worker runs many trials of one
-# variant; a policy holds per-trial state, so threads of a thread runner each get their own.
+# variant; a policy holds per-trial state, so threads of a thread runner each get their own. With its
+# forks for trials in lockstep (`policies_for`), which share its models.
 _POLICIES: dict[tuple[str, str, int], EvalPolicy] = {}
+_FORKS: dict[tuple[str, str, int], list[EvalPolicy]] = {}
 
 
 def eval_dir(cfg: Mapping[str, Any], variant: str | None = None) -> Path:
@@ -47,6 +52,16 @@ def policy_for(cfg: Mapping[str, Any], variant: str) -> EvalPolicy:
     if key not in _POLICIES:
         _POLICIES[key] = make_policy(cfg, variant)
     return _POLICIES[key]
+
+
+def policies_for(cfg: Mapping[str, Any], variant: str, n: int) -> list[EvalPolicy]:
+    """`n` policies of the variant for trials in lockstep: the process's one (`policy_for`) and forks of it."""
+    key = (variant, _cfg_key(cfg), threading.get_ident())
+    have = _FORKS.get(key) or [policy_for(cfg, variant)]
+    if len(have) < n:
+        have = have + policy_forks(have[0], n - len(have) + 1)[1:]
+    _FORKS[key] = have
+    return have[:n]
 
 
 def missing_models(cfg: Mapping[str, Any], variants: Sequence[str]) -> list[str]:
@@ -77,30 +92,54 @@ def all_trials(cfg: Mapping[str, Any], variants: Sequence[str] | None = None) ->
     return out
 
 
+def trial_batches(cfg: Mapping[str, Any], trials: Sequence[TrialSpec]) -> list[list[TrialSpec]]:
+    """The trials cut into what one worker runs in lockstep: `eval.lockstep` trials of one variant at most."""
+    return lockstep_batches(trials, lockstep_size(cfg), key=lambda t: t.variant)
+
+
 def run_trial(cfg: Mapping[str, Any], trial: TrialSpec) -> dict[str, Any]:
     """One trial in this process: its outcome, its high-level trace and, when filmed, the video and plot."""
-    from bihil.eval.media import VideoWriter, plot_trace
+    return run_trials(cfg, [trial])[0]
 
-    policy = policy_for(cfg, trial.variant)
+
+def run_trials(cfg: Mapping[str, Any], trials: Sequence[TrialSpec]) -> list[dict[str, Any]]:
+    """Trials of one variant in lockstep in this process (`trial_batches` makes them), each as `run_trial`."""
+    from bihil.eval.media import VideoWriter
+
+    variants = {t.variant for t in trials}
+    if len(variants) != 1:
+        raise ValueError(f"eval: trials in lockstep share one variant's policy, got {sorted(variants)}")
+    policies = policies_for(cfg, trials[0].variant, len(trials))
     ev = cfg["eval"]
-    out = eval_dir(cfg, trial.variant)
-    stem = f"{trial.configuration}_{trial.trial:03d}"
-    writer = None
-    if trial.film:
-        writer = VideoWriter(out / "videos" / f"{stem}.mp4", float(ev["video"]["fps"]), int(ev["video"]["quality"]))
+    writers: list[VideoWriter | None] = []
+    for t in trials:
+        path = eval_dir(cfg, t.variant) / "videos" / f"{_stem(t)}.mp4"
+        writers.append(VideoWriter(path, float(ev["video"]["fps"]), int(ev["video"]["quality"])) if t.film else None)
     try:
-        r = run_rollout(cfg, policy, trial, on_frame=writer)
+        rollouts = run_lockstep(cfg, policies, trials, writers)
     except BaseException:
-        if writer is not None:
-            writer.abort()
+        for w in writers:
+            if w is not None:
+                w.abort()
         raise
+    return [_trial_result(cfg, t, r, w) for t, r, w in zip(trials, rollouts, writers, strict=True)]
+
+
+def _stem(trial: TrialSpec) -> str:
+    return f"{trial.configuration}_{trial.trial:03d}"
+
+
+def _trial_result(cfg: Mapping[str, Any], trial: TrialSpec, r: Rollout, writer) -> dict[str, Any]:
+    from bihil.eval.media import plot_trace
+
+    out = eval_dir(cfg, trial.variant)
     video = writer.close() if writer is not None else None
     plot = None
     if trial.film and r.trace:
         names = [s["name"] for s in cfg["task"]["subtasks"]]
         plot = plot_trace(
             r.trace, names, r.completed_at, float(cfg["sim"]["camera"]["rate_hz"]),
-            out / "plots" / f"{stem}.png",
+            out / "plots" / f"{_stem(trial)}.png",
             f"{get_system(trial.variant).label}: {trial.configuration} trial {trial.trial} (seed {trial.seed}), "
             f"{r.n_completed}/{r.n_subtasks} subtasks, {r.end}",
         )  # fmt: skip

@@ -10,6 +10,7 @@ Tensor conventions (shared with `bihil.train.high_level_dataset`):
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -259,8 +260,37 @@ class HighLevelStepper:
         if self.memory is not None:
             self.memory.reset()
 
+    def fork(self) -> HighLevelStepper:
+        """A stepper for another episode run alongside this one: the same model, its own window and memory
+        (what `step_batch` steps together)."""
+        other = copy.copy(self)
+        other.memory = copy.deepcopy(self.memory)
+        other.reset()
+        return other
+
     @torch.no_grad()
     def step(self, frame_index: int, embedding: np.ndarray) -> TickOutput:
+        return HighLevelStepper.step_batch([self], [frame_index], [embedding])[0]
+
+    @staticmethod
+    @torch.no_grad()
+    def step_batch(
+        steppers: Sequence[HighLevelStepper], frame_indices: Sequence[int], embeddings: Sequence[np.ndarray]
+    ) -> list[TickOutput]:
+        """One tick of several episodes' steppers (one model, `fork`s of one stepper) in one forward pass."""
+        model = steppers[0].model
+        if any(s.model is not model for s in steppers):
+            raise ValueError("high_level: step_batch steps the forks of one stepper (one model), not several models")
+        ticks = [s._tick_inputs(f, e) for s, f, e in zip(steppers, frame_indices, embeddings, strict=True)]
+        win = torch.cat([t.window for t in ticks])
+        mem = mask = None
+        if steppers[0].memory is not None:
+            mem, mask = torch.cat([t.memory for t in ticks]), torch.cat([t.mask for t in ticks])
+        out = model(win, mem, mask)
+        return [s._tick_output(out, i, t) for i, (s, t) in enumerate(zip(steppers, ticks, strict=True))]
+
+    def _tick_inputs(self, frame_index: int, embedding: np.ndarray) -> _TickInputs:
+        """This tick's window and memory (batch of one); the frame joins the episode's history."""
         emb = np.asarray(embedding, dtype=np.float32)
         if emb.shape != (self.model.n_cameras, self.model.emb_dim):
             raise ValueError(
@@ -282,27 +312,40 @@ class HighLevelStepper:
             memory_in = self.memory.keyframes()
             m, k = memory_tensor(self._seen, memory_in, self.k_max, emb.shape)
             mem, mask = torch.from_numpy(m)[None].to(self.device), torch.from_numpy(k)[None].to(self.device)
-        out = self.model(win, mem, mask)
-        probs = torch.softmax(out["cmd_logits"][0], -1).cpu().numpy()
-        spr = float(out["spr"][0]) if "spr" in out else None
-        kf = torch.sigmoid(out["kf_logits"][0]).cpu().tolist() if "kf_logits" in out else None
-        memory_out = memory_in
+        return _TickInputs(int(frame_index), frames, memory_in, win, mem, mask)
+
+    def _tick_output(self, out: Mapping[str, torch.Tensor], row: int, tick: _TickInputs) -> TickOutput:
+        """Row `row` of a (batched) forward's output: the command, SPR and keyframe scores; memory updated."""
+        probs = torch.softmax(out["cmd_logits"][row], -1).cpu().numpy()
+        spr = float(out["spr"][row]) if "spr" in out else None
+        kf = torch.sigmoid(out["kf_logits"][row]).cpu().tolist() if "kf_logits" in out else None
+        memory_out = tick.memory_in
         if self.memory is not None and kf is not None:
-            memory_out = self.memory.update(self.tick, frames, kf)
+            memory_out = self.memory.update(self.tick, tick.window_frames, kf)
         self._command = decode_command(probs, self._command if self.tick else None, self.decoding)
         res = TickOutput(
             tick=self.tick,
-            frame_index=int(frame_index),
+            frame_index=tick.frame_index,
             subtask_index=self._command,
             subtask_probs=probs,
             spr=spr,
-            window_frames=frames,
+            window_frames=tick.window_frames,
             keyframe_probs=kf,
-            memory_in=memory_in,
+            memory_in=tick.memory_in,
             memory_out=memory_out,
         )
         self.tick += 1
         return res
+
+
+@dataclass
+class _TickInputs:
+    frame_index: int
+    window_frames: list[int]
+    memory_in: list[int]
+    window: torch.Tensor  # (1, N, C, D)
+    memory: torch.Tensor | None  # (1, K_max, C, D)
+    mask: torch.Tensor | None  # (1, K_max)
 
 
 class HighLevelExport(nn.Module):

@@ -13,7 +13,8 @@ the first layer's output of seven, so six were dead weight)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import copy
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -388,8 +389,6 @@ class LowLevelRunner:
         device: str | torch.device = "cpu",
         fold_bn: bool = True,
     ):
-        import copy
-
         from bihil.policy.chunking import ActionChunker
         from bihil.policy.efficientnet import fold_batchnorm
 
@@ -448,13 +447,41 @@ class LowLevelRunner:
         instruction: Any = None,
         spr: float | None = None,
     ) -> dict[str, np.ndarray]:
-        def query() -> np.ndarray:
-            img, state, instr, level = self._inputs(images, follower, instruction, spr)
-            v = self.policy.variant
-            with torch.inference_mode():
-                out = self.policy(img, state, instr if v.instruction else None, level if v.spr else None)
-                return self.policy.denormalize_actions(out.actions, state)[0].cpu().numpy()
+        return LowLevelRunner.step_batch([self], [(images, follower, instruction, spr)])[0]
 
-        action = self.chunker.step(query)
-        j = self.spec.n_joints
-        return {q: action[k * j : (k + 1) * j] for k, q in enumerate(self.spec.quantities)}
+    def fork(self) -> LowLevelRunner:
+        """A runner for another episode run alongside this one: the same model (not a copy), its own chunker."""
+        other = copy.copy(self)
+        other.chunker = copy.deepcopy(self.chunker)
+        other.chunker.reset()
+        return other
+
+    def query(self, inputs: Sequence[tuple[torch.Tensor, ...]]) -> np.ndarray:
+        """One forward over several episodes' `_inputs` (batch of one each): (B, chunk, A) leader targets."""
+        img, state, instr, level = (torch.cat(x) for x in zip(*inputs, strict=True))
+        v = self.policy.variant
+        with torch.inference_mode():
+            out = self.policy(img, state, instr if v.instruction else None, level if v.spr else None)
+            return self.policy.denormalize_actions(out.actions, state).cpu().numpy()
+
+    @staticmethod
+    def step_batch(
+        runners: Sequence[LowLevelRunner], requests: Sequence[tuple[Any, Mapping[str, Any], Any, float | None]]
+    ) -> list[dict[str, np.ndarray]]:
+        """One tick of several episodes' runners (`fork`s of one: one model), (images, follower, instruction,
+        SPR) each: the runners whose chunker needs a new chunk share one forward pass; the others read their
+        chunks, and build no inputs (their images are never asked for)."""
+        model = runners[0].policy
+        if any(r.policy is not model for r in runners):
+            raise ValueError("low-level runner: step_batch steps the forks of one runner (one model), not several")
+        asking = [i for i, r in enumerate(runners) if r.chunker.needs_query()]
+        chunks: dict[int, np.ndarray] = {}
+        if asking:
+            rows = runners[0].query([runners[i]._inputs(*requests[i]) for i in asking])
+            chunks = dict(zip(asking, rows, strict=True))
+        out = []
+        for i, r in enumerate(runners):
+            action = r.chunker.step(lambda i=i: chunks[i])
+            j = r.spec.n_joints
+            out.append({q: action[k * j : (k + 1) * j] for k, q in enumerate(r.spec.quantities)})
+        return out
