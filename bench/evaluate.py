@@ -1,14 +1,18 @@
 """Closed-loop evaluation benchmark: a rollout's speed with a policy in the loop, rollouts per minute with
-1 vs 2 worker processes, the policy's share of the time, and whether batching the low level's inference
-across simultaneous environments would pay.
+1 vs 2 worker processes and with trials in lockstep (bihil/eval/lockstep.py: N worlds stepped together in one
+process, one batched forward a tick), the policy's share of the time, and the bare low-level forward at
+batch 1 / 2 / 4 / 8.
 
-    .venv/bin/python bench/evaluate.py [--sim-s 10] [--trials 4] [--policy auto|standin|oracle|hold] [overrides]
+    .venv/bin/python bench/evaluate.py [--sim-s 10] [--trials 8] [--workers 1,2] [--lockstep 1,2,4,8]
+        [--policy auto|standin|oracle|hold] [overrides, e.g. task=pegs]
 
 Policies: `auto` = the trained `bihil` hierarchy when its run dirs exist, else `standin`: an untrained
 Bi-HIL hierarchy of the config's sizes (high level + seeded image encoder + low level, same inference path;
 its actions are pinned to the start pose so the trial stays sane). `oracle` is the replayed scripted
 operator (its demo recording in `reset` is left out of the speed figure), `hold` has no model at all (the
-bare loop). Everything is measured in this one run (the machine is noisy); figures are ratios."""
+bare loop). Every (workers, lockstep) pair runs the same `--trials` trials; everything is measured in this
+one run (the machine is noisy): figures are ratios, and CPU seconds per trial (all the pool's processes)
+are printed beside them, since on a shared machine the wall clock also counts other people's work."""
 
 from __future__ import annotations
 
@@ -27,7 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 _POLICY = None
-WARMUP_S = 0.5  # simulated seconds of the untimed warm-up trial in each worker
+_FORKS: list = []
+WARMUP_S = 0.5  # simulated seconds of the untimed warm-up batch in each worker
 
 
 def standin_policy(cfg):
@@ -45,11 +50,15 @@ def standin_policy(cfg):
     task, cam = cfg["task"], cfg["sim"]["camera"]
     instr = {s["instruction"]: np.random.default_rng(i).normal(size=64).astype(np.float32)
              for i, s in enumerate(task["subtasks"])}  # fmt: skip
-    spec = PolicySpec(list(task["cameras"]), 5, 64, int(cam["height"]), int(cam["width"]), list(QUANTITIES_FORCE))
+    # Every arm pair's joints, in the world's pair order (pegs: two pairs, 14 joints, 42 state values).
+    world = SimWorld(cfg, task["configurations"][0], 0, render=False)
+    home = np.concatenate([p.q_home for p in world.pairs.values()])
+    spec = PolicySpec(
+        list(task["cameras"]), len(home), 64, int(cam["height"]), int(cam["width"]), list(QUANTITIES_FORCE)
+    )
     low = LowLevelPolicy(dict(cfg["low"], variant="bihil"), spec)
-    home = SimWorld(cfg, task["configurations"][0], 0, render=False).q_home
     n = spec.state_dim
-    a_mean = torch.tensor(np.concatenate([home, np.zeros(10)]), dtype=torch.float32)
+    a_mean = torch.tensor(np.concatenate([home, np.zeros(2 * len(home))]), dtype=torch.float32)
     low.set_normalization(NormStats(torch.zeros(n), torch.ones(n), a_mean, torch.full((n,), 1e-4)))
     enc = image_encoder(cfg)
     high = HighLevelPolicy.from_config(
@@ -69,47 +78,64 @@ def get_policy(cfg, kind: str):
     return _POLICY
 
 
-def one_trial(cfg, kind: str, index: int) -> dict:
-    from bihil.eval.closed_loop import TrialSpec, run_rollout
+def policies(cfg, kind: str, n: int) -> list:
+    """The worker's policy and forks of it for `n` trials in lockstep (shared models)."""
+    from bihil.eval.lockstep import policy_forks
+
+    global _FORKS
+    if len(_FORKS) < n:
+        _FORKS = policy_forks(get_policy(cfg, kind), n)
+    return _FORKS[:n]
+
+
+def batch_of_trials(cfg, kind: str, first: int, n: int) -> dict:
+    """Trials first .. first+n-1 in lockstep in this worker: their outcomes, the wall span and the CPU time."""
+    from bihil.eval.closed_loop import TrialSpec
+    from bihil.eval.lockstep import run_lockstep
     from bihil.seeds import eval_seed
 
-    policy = get_policy(cfg, kind)
-    conf = cfg["task"]["configurations"][index % len(cfg["task"]["configurations"])]
+    confs = cfg["task"]["configurations"]
+    trials = [TrialSpec(kind, confs[i % len(confs)], i, eval_seed(cfg, 0, i)) for i in range(first, first + n)]
     start, cpu0 = time.time(), time.process_time()  # wall clock comparable across processes
-    r = run_rollout(cfg, policy, TrialSpec(kind, conf, index, eval_seed(cfg, 0, index)))
-    return dict(r.summary(), start=start, stop=time.time(), cpu_s=time.process_time() - cpu0)
+    rs = run_lockstep(cfg, policies(cfg, kind, n), trials)
+    return {"rows": [r.summary() for r in rs], "start": start, "stop": time.time(), "cpu_s": time.process_time() - cpu0}
 
 
-def _warm(cfg, kind: str, barrier) -> None:
-    """Worker initializer: load the policy and run a short trial (first forwards, GL context, kernels
-    warm up), then wait for every worker, so no timed trial shares the CPU with another's start-up."""
-    from bihil.eval.closed_loop import TrialSpec, run_rollout
+def _warm(cfg, kind: str, n: int, barrier) -> None:
+    """Worker initializer: load the policy and run a short batch (first forwards at this batch size, GL
+    contexts, kernels warm up), then wait for every worker, so no timed trial shares the CPU with another's
+    start-up."""
+    from bihil.eval.closed_loop import TrialSpec
+    from bihil.eval.lockstep import run_lockstep
 
     short = dict(cfg, eval=dict(cfg["eval"], time_limit_s=WARMUP_S))
-    run_rollout(short, get_policy(cfg, kind), TrialSpec(kind, cfg["task"]["configurations"][0], 0, 0))
+    conf = cfg["task"]["configurations"][0]
+    run_lockstep(short, policies(cfg, kind, n), [TrialSpec(kind, conf, i, i) for i in range(n)])
     barrier.wait()
 
 
-def rollouts_per_minute(cfg, kind: str, workers: int, trials: int) -> tuple[float, list[dict]]:
-    """Trials per minute from the first trial's start to the last one's end (model loads excluded: each
-    worker loads its policy once, in its initializer)."""
+def rollouts_per_minute(cfg, kind: str, workers: int, lockstep: int, trials: int) -> tuple[float, list[dict]]:
+    """Trials per minute from the first batch's start to the last one's end (model loads excluded: each
+    worker loads its policy once, in its initializer), `lockstep` trials a batch, `workers` processes."""
     ctx = get_context("spawn")
     barrier = ctx.Barrier(workers)
-    init = (cfg, kind, barrier)
+    init = (cfg, kind, lockstep, barrier)
+    firsts = list(range(0, trials, lockstep))
+    sizes = [min(lockstep, trials - f) for f in firsts]
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_warm, initargs=init) as pool:
-        rows = list(pool.map(one_trial, [cfg] * trials, [kind] * trials, range(trials)))
-    span = max(r["stop"] for r in rows) - min(r["start"] for r in rows)
-    return 60.0 * trials / span, rows
+        batches = list(pool.map(batch_of_trials, [cfg] * len(firsts), [kind] * len(firsts), firsts, sizes))
+    span = max(b["stop"] for b in batches) - min(b["start"] for b in batches)
+    return 60.0 * trials / span, batches
 
 
-def batched_inference(cfg, kind: str, repeats: int) -> dict[int, float]:
-    """Low-level forward (one thread) at batch 1 and 2: the saving a lockstep, batched runner could get."""
+def batched_inference(cfg, kind: str, repeats: int, sizes=(1, 2, 4, 8)) -> dict[int, float]:
+    """Low-level forward (one thread) at each batch size: what lockstep batching can save at most."""
     import torch
 
     pol = get_policy(cfg, kind).low.policy
     s = pol.spec
     out = {}
-    for b in (1, 2):
+    for b in sizes:
         img = torch.zeros(b, len(s.cameras), 3, s.camera_height, s.camera_width, dtype=torch.uint8)
         instr = torch.zeros(b, max(s.instruction_dim, 1))
         args = (img, torch.zeros(b, s.state_dim), instr, torch.zeros(b, dtype=torch.long))
@@ -123,15 +149,27 @@ def batched_inference(cfg, kind: str, repeats: int) -> dict[int, float]:
     return out
 
 
+def _sizes(text: str, what: str) -> list[int]:
+    try:
+        sizes = [int(x) for x in text.split(",")]
+    except ValueError:
+        sizes = []
+    if not sizes or min(sizes) < 1:
+        raise SystemExit(f"--{what} {text!r}: comma-separated whole numbers >= 1, e.g. 1,2,4,8")
+    return sizes
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sim-s", type=float, default=10.0, help="simulated seconds per trial")
-    ap.add_argument("--trials", type=int, default=4, help="trials per worker-count measurement")
+    ap.add_argument("--trials", type=int, default=8, help="trials per (workers, lockstep) measurement")
+    ap.add_argument("--workers", default="1,2", help="worker process counts to measure (at lockstep 1)")
+    ap.add_argument("--lockstep", default="1,2,4,8", help="lockstep batch sizes to measure (in 1 worker)")
+    ap.add_argument("--grid", default="", help="WxN,...: (workers, lockstep) pairs to measure instead, e.g. 1x1,2x4")
     ap.add_argument("--policy", default="auto", choices=["auto", "standin", "oracle", "hold", "bihil"])
     ap.add_argument("--repeats", type=int, default=20, help="forward passes per batch size")
     args, overrides = ap.parse_known_args()
-    if args.trials < 2:
-        ap.error("--trials must be >= 2 (the 2-worker pool starts both workers before timing)")
+    workers, locksteps = _sizes(args.workers, "workers"), _sizes(args.lockstep, "lockstep")
 
     from bihil.config import compose_config, to_dict
     from bihil.eval.policies import high_run_dir, low_policy_path
@@ -148,36 +186,52 @@ def main() -> None:
             cfg = to_dict(compose_config(overrides + base[:2]))
     if kind == "standin":  # the seeded encoder is built into a scratch dir, not the project's data tree
         cfg = to_dict(compose_config(overrides + base + [f"paths.processed_dir={tmp}/processed"]))
-    print(f"policy: {kind}; profile {cfg['profile']}; {args.sim_s:g} s simulated per trial; "
-          f"camera {cfg['sim']['camera']['width']}x{cfg['sim']['camera']['height']}; "
-          f"low chunk {cfg['low']['chunk_size']}, execute_horizon {cfg['low']['execute_horizon']}")  # fmt: skip
+    print(f"policy: {kind}; task {cfg['task']['name']}; profile {cfg['profile']}; {args.sim_s:g} s simulated per "
+          f"trial, {args.trials} trials per measurement; camera {cfg['sim']['camera']['width']}x"
+          f"{cfg['sim']['camera']['height']} x {len(cfg['task']['cameras'])}; low chunk {cfg['low']['chunk_size']}, "
+          f"execute_horizon {cfg['low']['execute_horizon']}")  # fmt: skip
 
-    per_worker: dict[int, tuple[float, list[dict]]] = {}
-    for w in (1, 2):
-        per_worker[w] = rollouts_per_minute(cfg, kind, w, args.trials)
-    rows = per_worker[1][1]
+    grid = [(w, 1) for w in workers] + [(1, n) for n in locksteps if n > 1 or 1 not in workers]
+    if args.grid:
+        try:
+            grid = [(int(w), int(n)) for w, n in (p.split("x") for p in args.grid.split(","))]
+        except ValueError:
+            ap.error(f"--grid {args.grid!r}: pairs WORKERSxLOCKSTEP separated by commas, e.g. 1x1,1x4,2x4")
+    if min(w * n for w, n in grid) < 1 or args.trials < max(w * n for w, n in grid):
+        ap.error(f"--trials must be >= workers x lockstep of every measurement ({grid}): each slot gets a trial")
+    measured: dict[tuple[int, int], tuple[float, list[dict]]] = {}
+    for w, n in grid:
+        measured[(w, n)] = rollouts_per_minute(cfg, kind, w, n, args.trials)
+        print(f"  measured {w} worker(s) x lockstep {n}: {measured[(w, n)][0]:.2f} rollouts/min", flush=True)
+
+    ref = (1, 1) if (1, 1) in measured else grid[0]
+    rows = [r for b in measured[ref][1] for r in b["rows"]]
     sim = sum(r["sim_s"] for r in rows)
     loop = sum(r["wall_s"] - r["reset_s"] for r in rows)
     pol = sum(r["policy_s"] for r in rows)
     ren = sum(r["render_s"] for r in rows)
-    print(f"rollout (1 worker): {sim / loop:.2f} simulated s per wall s "
+    print(f"rollout ({ref[0]} worker, lockstep {ref[1]}): {sim / loop:.2f} simulated s per wall s "
           f"(x real time; reset excluded: {sum(r['reset_s'] for r in rows) / len(rows):.2f} s per trial)")  # fmt: skip
     print(f"time share in the loop: policy {100 * pol / loop:.0f}%, rendering for the policy {100 * ren / loop:.0f}%, "
           f"simulation + controller {100 * (loop - pol - ren) / loop:.0f}%")  # fmt: skip
-    r1, r2 = per_worker[1][0], per_worker[2][0]
-    print(f"rollouts per minute ({args.trials} trials of {args.sim_s:g} s): 1 worker {r1:.2f}, 2 workers {r2:.2f} "
-          f"(x{r2 / r1:.2f})")  # fmt: skip
-    for w, (_, rs) in per_worker.items():  # CPU time / wall per trial: below 1 = the process waited for a core
-        wall, cpu = sum(r["wall_s"] for r in rs), sum(r["cpu_s"] for r in rs)
-        n = len(rs)
-        print(f"  {w} worker(s): {wall / n:.1f} s wall, {cpu / n:.1f} s CPU per trial (CPU/wall {cpu / wall:.2f})")
+    r0 = measured[ref][0]
+    print(
+        f"rollouts per minute ({args.trials} trials of {args.sim_s:g} s), against {ref[0]} worker x lockstep {ref[1]}:"
+    )
+    for (w, n), (rpm, batches) in measured.items():
+        cpu = sum(b["cpu_s"] for b in batches) / args.trials
+        wall = sum(b["stop"] - b["start"] for b in batches) / args.trials
+        ends = sorted({r["end"] for b in batches for r in b["rows"]})
+        print(f"  {w} worker(s) x lockstep {n}: {rpm:6.2f} per min (x{rpm / r0:.2f}); {cpu:6.2f} s CPU per trial "
+              f"(x{cpu / (sum(b['cpu_s'] for b in measured[ref][1]) / args.trials):.2f}), batch wall / trial "
+              f"{wall:.2f} s; ends {ends}")  # fmt: skip
     print(f"  load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     if kind in ("standin", "bihil"):
         t = batched_inference(cfg, kind, args.repeats)
-        saving = 1 - t[2] / (2 * t[1])
-        print(f"low-level forward, 1 thread: batch 1 {1e3 * t[1]:.1f} ms, batch 2 {1e3 * t[2]:.1f} ms "
-              f"({1e3 * t[2] / 2:.1f} ms per env): batching two environments saves {100 * saving:.0f}% of the "
-              f"inference, i.e. ~{100 * saving * pol / loop:.0f}% of a rollout's time")  # fmt: skip
+        per = ", ".join(
+            f"batch {b} {1e3 * v:.1f} ms ({1e3 * v / b:.1f} per env, x{v / (b * t[1]):.2f})" for b, v in t.items()
+        )
+        print(f"low-level forward, 1 thread: {per}")
 
 
 if __name__ == "__main__":

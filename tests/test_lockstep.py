@@ -220,3 +220,62 @@ def test_a_bimanual_task_runs_in_lockstep(make_cfg, monkeypatch):
     for t in trials:
         assert batch_cmds[t.seed].shape == (50, 42)
         np.testing.assert_allclose(batch_cmds[t.seed], alone_cmds[t.seed], rtol=0, atol=ACTION_ATOL)
+
+
+# --- the stages: evaluate's trials and aggregate's rollouts, in batches of eval.lockstep ---
+
+
+def test_the_evaluate_stage_runs_batches_of_one_variant_and_films_in_lockstep(make_cfg):
+    import imageio_ffmpeg
+
+    from bihil.eval.stage import all_trials, eval_dir, run_trial, run_trials, trial_batches
+
+    cfg = make_cfg(
+        "task.time_limit_s=1", "eval.trials_per_configuration=3", "eval.variants=[hold,oracle]", "eval.lockstep=4"
+    )  # fmt: skip
+    batches = trial_batches(cfg, all_trials(cfg))
+    assert [[(t.variant, t.configuration, t.trial) for t in b] for b in batches] == [
+        [("hold", "left", 0), ("hold", "left", 1), ("hold", "left", 2), ("hold", "right", 0)],
+        [("hold", "right", 1), ("hold", "right", 2)],
+        [("oracle", "left", 0), ("oracle", "left", 1), ("oracle", "left", 2), ("oracle", "right", 0)],
+        [("oracle", "right", 1), ("oracle", "right", 2)],
+    ]
+    with pytest.raises(ValueError, match="share one variant"):
+        run_trials(cfg, [batches[1][0], batches[3][0]])
+    # Two hold trials together, the first filmed (trial 0 of each configuration): its video, the other none.
+    pair = [batches[0][0], batches[0][1]]
+    assert [t.film for t in pair] == [True, False]
+    together = run_trials(cfg, pair)
+    video = eval_dir(cfg, "hold") / "videos" / "left_000.mp4"
+    n_frames, _ = imageio_ffmpeg.count_frames_and_secs(str(video))
+    assert together[0]["video"] == str(video) and together[1]["video"] is None
+    assert n_frames == pytest.approx(cfg["eval"]["video"]["fps"], abs=1)  # 1 s filmed
+    alone = [run_trial(cfg, t) for t in pair]
+    untimed = {"wall_s": 0, "policy_s": 0, "render_s": 0, "reset_s": 0, "lockstep": 0}
+    for a, b in zip(alone, together, strict=True):
+        assert {**a["summary"], **untimed} == {**b["summary"], **untimed}
+    assert together[0]["summary"]["lockstep"] == 2
+
+
+def test_aggregate_rollouts_in_lockstep_keep_the_frames_and_labels_of_one_at_a_time(make_cfg, monkeypatch, tmp_path):
+    from bihil.aggregate.rollouts import collect_rollout, collect_rollouts, load_rollout, rollout_batches, round_jobs
+    from bihil.eval import stage
+
+    cfg = make_cfg("task.time_limit_s=1.1", "embed.frame_stride=10", "aggregate.rollouts_per_configuration=2",
+                   "eval.lockstep=3")  # fmt: skip
+    hierarchy = _hierarchy(cfg)
+    monkeypatch.setattr(stage, "policy_for", lambda c, v: hierarchy)  # the tiny models, not trained run dirs
+    jobs = round_jobs(cfg, "bihil", "bihil", 1)
+    assert [len(b) for b in rollout_batches(cfg, jobs)] == [3, 1]
+    batch = jobs[:3]
+    together = collect_rollouts(cfg, batch, [tmp_path / "lock" / f"{i}.npz" for i in range(3)])
+    alone = [collect_rollout(cfg, j, tmp_path / "alone" / f"{i}.npz") for i, j in enumerate(batch)]
+    for i in range(3):
+        a, b = load_rollout(alone[i]["path"]), load_rollout(together[i]["path"])
+        assert b["meta"]["seed"] == batch[i].seed and len(b["t"]) == 11  # frames 0, 10, ..., 100
+        for k in ("t", "n_completed", "subtask", "spr", "t_in"):
+            np.testing.assert_array_equal(b[k], a[k])
+        # The frames are the same; their embeddings come from one encoder call for the batch (float rounding).
+        np.testing.assert_allclose(b["embeddings"], a["embeddings"], rtol=0, atol=1e-5)
+    first = load_rollout(together[0]["path"])["embeddings"]
+    assert np.abs(first - load_rollout(together[1]["path"])["embeddings"]).max() > 1e-3  # two worlds, two views

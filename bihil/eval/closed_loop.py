@@ -184,6 +184,16 @@ class TrialLoop:
         self.video_every = max(1, int(round(1.0 / (float(ev["video"]["fps"]) * world.dt)))) if self.film else 0
         self.n_video = 0
         self.f_qpos = np.concatenate([f.qpos for f in self.followers])
+        # Hoisted out of the 1 kHz step: MjData hands out a new view at every attribute read (~1 us each).
+        import mujoco
+
+        data = world.data
+        self._mj_step, self._model, self._data = mujoco.mj_step, world.model, data
+        self._qpos, self._qfrc_bias, self._ctrl = data.qpos, data.qfrc_bias, data.ctrl
+        self._arms = [
+            (f.act, f.qpos, c, mt, sl)
+            for f, c, mt, sl in zip(self.followers, self.ctrls, self.model_torques, self.slices, strict=True)
+        ]
         self.leader_act = np.concatenate([p.leader.act for p in pairs])
         self.leader_dof = np.concatenate([p.leader.dof for p in pairs])
         self.end, self.failure, self.wrong = END_TIME_LIMIT, None, None
@@ -226,13 +236,13 @@ class TrialLoop:
 
     def observation(self, k: int) -> RobotObservation | PrivilegedObservation:
         """What the policy is handed at low-level tick k: the robot's view, or (oracles) the simulator's."""
-        sched, data = self.sched, self.world.data
+        sched = self.sched
         # The follower as the recording logged it: the observer's state after the last update
         # (velocity and RFOB torque lag the encoder by one 1 ms step, as they do in a real loop).
         robot = RobotObservation(
             k * self.world.dt, k, sched.low_tick_index(k), sched.frame_index(k),
             {
-                "position": data.qpos[self.f_qpos],
+                "position": self._qpos[self.f_qpos],
                 "velocity": np.concatenate([c.obs.w for c in self.ctrls]),
                 "effort": np.concatenate([c.obs.tau_reac for c in self.ctrls]),
             },
@@ -265,18 +275,16 @@ class TrialLoop:
 
     def physics(self) -> None:
         """One control step: every follower tracks the interpolated command, then the world steps."""
-        import mujoco
-
-        model, data, n_j, force = self.world.model, self.world.data, self.n_j, self.force
-        qpos, qfrc_bias, ctrl_arr = data.qpos, data.qfrc_bias, data.ctrl
+        n_j, force = self.n_j, self.force
+        qpos, qfrc_bias, ctrl_arr = self._qpos, self._qfrc_bias, self._ctrl
         c = self.interp.value()
         pos, vel, eff = c[:n_j], c[n_j : 2 * n_j], c[2 * n_j :]
-        for fi, ctrl, mt, sl in zip(self.followers, self.ctrls, self.model_torques, self.slices, strict=True):
+        for act, q_idx, ctrl, mt, sl in self._arms:
             tau_model = mt(qfrc_bias, ctrl.obs.w)
-            ctrl_arr[fi.act] = ctrl.step(qpos[fi.qpos], tau_model, pos[sl], vel[sl], eff[sl] if force else None)
+            ctrl_arr[act] = ctrl.step(qpos[q_idx], tau_model, pos[sl], vel[sl], eff[sl] if force else None)
         # The leader arms are in the model (hidden, no contacts) but unused: hold them against gravity.
         ctrl_arr[self.leader_act] = qfrc_bias[self.leader_dof]
-        mujoco.mj_step(model, data)
+        self._mj_step(self._model, self._data)
 
     def rollout(self, lockstep: int) -> Rollout:
         """The trial's outcome; `lockstep`: how many trials it started beside (its wall and policy times are
