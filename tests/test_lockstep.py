@@ -114,7 +114,7 @@ def test_oracle_and_hold_in_lockstep_are_bit_identical_to_one_at_a_time(make_cfg
         assert np.array_equal(batch_cmds[t.seed], alone_cmds[t.seed]), t
     if variant == "oracle":
         assert all(r.n_completed >= 1 for i, r in enumerate(batched) if i != 1)
-        assert batched[0].extra["lockstep"] == 3 and "lockstep" not in alone[0].extra
+        assert batched[0].extra["lockstep"] == 3 and alone[0].extra["lockstep"] == 1
 
 
 def _hierarchy(cfg, low_variant="bihil"):

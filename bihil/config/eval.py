@@ -59,7 +59,13 @@ class EvalConfig:
     ensemble_k: Optional[float] = None  # noqa: UP045
     torch_threads: int = 1  # per rollout worker (workers x threads <= cores)
     # Trials a worker runs together in lockstep (bihil/eval/lockstep.py): one batched forward of each model a
-    # tick for all of them; 1: one trial at a time. The aggregate stage's rollouts too.
+    # tick for all of them; 1: one trial at a time. The aggregate stage's rollouts too. Only the models' share
+    # of a trial shrinks (physics and the controller stay per world). bench/evaluate.py, quick profile, the
+    # untrained stand-in Bi-HIL, 8 trials of 5 s, two runs on the loaded 2-core machine, CPU s per trial
+    # against one at a time: balls x0.86-0.87 at 2, x0.82-0.83 at 4, x0.74-0.80 at 8; pegs (physics 60 % of
+    # the loop) x0.97-0.98, x0.93-0.95, x0.91-0.95. 4: most of 8's saving, and the quick profile's 20 trials
+    # a system / 40 rollouts a round split into batches that 2 workers share evenly (8 leaves one worker a
+    # batch alone at the end).
     lockstep: int = 4
     device: str = "cpu"
     high_checkpoint: str = "best.pt"  # in <high run dir>/checkpoints/; falls back to last.pt

@@ -292,9 +292,7 @@ class TrialLoop:
         if self.end == END_TIME_LIMIT and self.wrong:
             self.failure = f"final state: {self.wrong}"
         tracker = self.world.tracker
-        extra: dict[str, Any] = {"renders": self.frames.renders}
-        if lockstep > 1:
-            extra["lockstep"] = lockstep
+        extra: dict[str, Any] = {"renders": self.frames.renders, "lockstep": lockstep}
         demo = getattr(self.policy, "demo", None)
         if demo is not None:  # the oracle: did the demonstration it replays succeed?
             extra["demo_success"] = bool(demo.success)
