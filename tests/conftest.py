@@ -55,3 +55,18 @@ def prefect_harness():
 
     with prefect_test_harness(server_startup_timeout=180):
         yield
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist's own hook reads the marks (scripts/test.sh runs `-n`)
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist's `--dist loadgroup` (pyproject's addopts): the tests that request a module-scoped
+    fixture (a recorded demo, the balls pipeline's first run that the next tests continue from, in order) run on
+    one worker, so the fixture is built once and the order holds. A test file's own `xdist_group` mark wins.
+    Without xdist the mark does nothing."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is not None:
+            continue
+        defs = getattr(item, "_fixtureinfo", None)
+        scopes = {fd.scope for fds in (defs.name2fixturedefs.values() if defs else ()) for fd in fds}
+        if "module" in scopes:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))

@@ -23,7 +23,9 @@ import pytest
 from bihil.data.layout import DatasetLayout
 from bihil.paths import PROJECT_ROOT
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
+# One xdist worker for the whole file (scripts/test.sh runs `-n`): test_tally reads what every case before it
+# wrote into TALLY, in this process.
+pytestmark = [pytest.mark.usefixtures("one_torch_thread"), pytest.mark.xdist_group("tests/test_faults.py")]
 
 CASES = (
     "mistyped raw folder", "empty raw folder", "truncated MCAP", "corrupted MCAP", "renamed MCAP",
