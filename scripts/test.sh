@@ -8,8 +8,9 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/bootstrap.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
-# Each worker starts its own Prefect test server and imports torch, MLflow and Prefect: more workers than this
-# buy little while the longest group (the balls pipeline's run and the tests that continue from it) runs alone.
+# Each worker imports torch, MLflow and Prefect and starts its own Prefect test server (18.4 s user + 1.8 s sys
+# alone, measured 2026-12-18), and the balls pipeline's first run with the seven tests that continue from it stays
+# on one worker; workers past 4 would mostly add servers (only 2 cores measured).
 MAX_WORKERS=4
 cores="$(nproc)"
 exec .venv/bin/python -m pytest -n "$(( cores < MAX_WORKERS ? cores : MAX_WORKERS ))" "$@"

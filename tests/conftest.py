@@ -57,16 +57,35 @@ def prefect_harness():
         yield
 
 
-@pytest.hookimpl(tryfirst=True)  # before pytest-xdist's own hook reads the marks (scripts/test.sh runs `-n`)
+
+def xdist_group_of(item) -> str | None:
+    """The worker group a test belongs to: its file's own `xdist_group` mark, else its file when it requests a
+    module-scoped fixture (a recorded demo; the balls pipeline's first run, which the next tests continue from,
+    in order); None: any worker."""
+    mark = item.get_closest_marker("xdist_group")
+    if mark is not None:
+        return str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+    info = getattr(item, "_fixtureinfo", None)
+    scopes = {fd.scope for fds in (info.name2fixturedefs.values() if info else ()) for fd in fds}
+    return item.nodeid.split("::")[0] if "module" in scopes else None
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist's own hook, which reads the marks
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist's `--dist loadgroup` (pyproject's addopts): the tests that request a module-scoped
-    fixture (a recorded demo, the balls pipeline's first run that the next tests continue from, in order) run on
-    one worker, so the fixture is built once and the order holds. A test file's own `xdist_group` mark wins.
-    Without xdist the mark does nothing."""
+    """Under pytest-xdist's `--dist loadgroup` (scripts/test.sh runs `-n`; pyproject's addopts): the tests of a
+    group run on one worker, so a module-scoped fixture is built once and the order holds. Without xdist the
+    marks do nothing.
+
+    pytest-xdist 3.8.0 groups by a `@group` suffix it writes into `item._nodeid`, which pytest 9.2 no longer
+    reads (its ids are structured: pytest-dev/pytest-xdist#1386, open); without the suffix every test was
+    scheduled on its own and the balls pipeline's first run was built twice (measured 2026-12-18). So the
+    suffix goes into the structured id here; tests/test_xdist_groups.py checks that the grouping holds."""
+    regroup = bool(getattr(config.option, "loadgroup", False))  # set on xdist's workers under loadgroup
     for item in items:
-        if item.get_closest_marker("xdist_group") is not None:
+        group = xdist_group_of(item)
+        if group is None:
             continue
-        defs = getattr(item, "_fixtureinfo", None)
-        scopes = {fd.scope for fds in (defs.name2fixturedefs.values() if defs else ()) for fd in fds}
-        if "module" in scopes:
-            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(group))
+        if regroup and not item.nodeid.endswith(f"@{group}") and hasattr(item, "_id"):
+            item._id = type(item._id).parse(f"{item.nodeid}@{group}")
