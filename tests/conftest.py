@@ -57,7 +57,6 @@ def prefect_harness():
         yield
 
 
-
 def xdist_group_of(item) -> str | None:
     """The worker group a test belongs to: its file's own `xdist_group` mark, else its file when it requests a
     module-scoped fixture (a recorded demo; the balls pipeline's first run, which the next tests continue from,
