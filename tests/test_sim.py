@@ -313,10 +313,11 @@ def test_leader_feels_what_the_follower_feels(demo):
     tau_f = demo.joints["follower"]["effort"][contact, :4]
     each = min(np.abs(tau_l).mean(), np.abs(tau_f).mean())
     # Each side clearly non-zero (tens of mN m), their sum small: the action-reaction goal tau_l + tau_f = 0.
-    # The residual is the force loop's transient at contact onsets (observer bandwidth 200 rad/s);
-    # measured ~0.17 of each side's mean.
+    # The residual is the force loop's transient at contact onsets (observer bandwidth 200 rad/s): measured
+    # ~0.17 of each side's mean with a 0.05 N drawer slide friction, 0.34 (0.026 against 0.077 N m) with the
+    # real drawer's 1 N (the default since 2026-12-18).
     assert each > 0.05
-    assert np.abs(tau_l + tau_f).mean() < 0.3 * each
+    assert np.abs(tau_l + tau_f).mean() < 0.4 * each
 
 
 def test_rfob_follows_the_true_external_torque(demo):
