@@ -23,7 +23,7 @@ from typing import Any
 
 from bihil.atomic import atomic_write_text
 from bihil.eval.closed_loop import Rollout, TrialSpec, trial_plan
-from bihil.eval.lockstep import lockstep_batches, lockstep_size, policy_forks, run_lockstep
+from bihil.eval.lockstep import lockstep_batches, lockstep_size, run_lockstep
 from bihil.eval.policies import EvalPolicy, make_policy
 from bihil.eval.report import ALL, ResultTable, outcomes_csv, read_outcomes_csv, result_table
 from bihil.runs_layout import RunsLayout
@@ -57,10 +57,10 @@ def policy_for(cfg: Mapping[str, Any], variant: str) -> EvalPolicy:
 def policies_for(cfg: Mapping[str, Any], variant: str, n: int) -> list[EvalPolicy]:
     """`n` policies of the variant for trials in lockstep: the process's one (`policy_for`) and forks of it."""
     key = (variant, _cfg_key(cfg), threading.get_ident())
-    have = _FORKS.get(key) or [policy_for(cfg, variant)]
-    if len(have) < n:
-        have = have + policy_forks(have[0], n - len(have) + 1)[1:]
-    _FORKS[key] = have
+    if key not in _FORKS:
+        _FORKS[key] = [policy_for(cfg, variant)]
+    have = _FORKS[key]
+    have.extend(have[0].fork() for _ in range(n - len(have)))
     return have[:n]
 
 
