@@ -24,6 +24,8 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 
+from bihil import stop
+
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for a Ctrl-C'd command
 
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -163,7 +165,10 @@ class _Stopper:
         done = ""
         if self.progress is not None:
             try:
-                done = self.progress()
+                # inside the guard the training loop writes its checkpoints in: none is half-done now, and none
+                # comes after (the stop flag is set), so the message names the last one
+                with stop.checkpoint_guard(timeout_s=self.grace_s):
+                    done = self.progress()
             except Exception as err:  # a report that fails must not keep the process from stopping
                 done = f"(could not tell what finished: {type(err).__name__}: {err})"
         self.say(
@@ -185,6 +190,7 @@ class _Stopper:
             first = self.signals == 1
         if first:
             self.first = signum
+            stop.request_stop()  # work in threads the signal does not reach stops at its next check
         elif signum == signal.SIGINT:  # Ctrl-C again. (A SIGTERM again is Prefect's: it re-sends the one
             self.hard_stop()  # it caught during a flow run to the handler before its own; the timer stands.)
         else:
@@ -234,6 +240,7 @@ def stop_on_signal(what: str, progress: Callable[[], str] | None, grace_s: float
     old_fd = signal.set_wakeup_fd(stopper.write_fd, warn_on_full_buffer=False)
     stopper.watcher.start()
     _active.set()
+    stop.clear()
     try:
         yield
     except BaseException as err:
@@ -251,6 +258,8 @@ def stop_on_signal(what: str, progress: Callable[[], str] | None, grace_s: float
         raise Interrupted(stopper.first) from None
     finally:
         _active.clear()
+        if stopper.signals == 0:
+            stop.clear()  # else it stays set: the process is stopping, and a worker thread must not write on
         signal.set_wakeup_fd(old_fd)
         for sig, handler in old.items():
             signal.signal(sig, handler)

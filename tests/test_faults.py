@@ -341,11 +341,10 @@ def test_ctrl_c_and_sigterm_during_train_stop_and_training_resumes(api_env, tmp_
     said = re.search(r"low/bi_act: last checkpoint at step (\d+) of 1000", log.read_text())
     first = load_checkpoint(ckpts / "last.pt")["step"]
     gone = group_gone(proc.pid)
-    # KNOWN DEFECT (2026-12-18): the training runs in a Prefect worker thread that can write one more checkpoint
-    # (atomically) after the stop message was composed, while the process exits; seen 2 times in 5 quiet runs as
-    # "said step 4; last.pt step 6". The rerun resumes from last.pt, so no work is lost, but the message can name
-    # the checkpoint before the last. Until the loop stops checkpointing once a stop began, allow that one.
-    said_ok = said is not None and first - 2 <= int(said[1]) <= first  # 2: the checkpoint_interval above
+    # The message names the last checkpoint there is: the training thread (a Prefect worker thread the signal does
+    # not reach) writes none once the stop began (bihil/stop.py); before that, 2 of 5 runs said step 4 with step 6
+    # in last.pt.
+    said_ok = said is not None and int(said[1]) == first
     caught = code == 130 and took < STOP_WITHIN_S and said_ok and gone
     detail = f"(exit {code} after {took:.1f} s; said step {said and said[1]}; last.pt step {first}; group gone {gone})"
     tally("Ctrl-C during train", caught, bool(temporaries(ckpts)) or first < 4, detail)
@@ -358,7 +357,7 @@ def test_ctrl_c_and_sigterm_during_train_stop_and_training_resumes(api_env, tmp_
     code, took = interrupt(proc, signal.SIGTERM, group=False)
     second = load_checkpoint(ckpts / "last.pt")["step"]
     said2 = re.findall(r"low/bi_act: last checkpoint at step (\d+) of 1000", log.read_text())
-    said2_ok = bool(said2) and second - 2 <= int(said2[-1]) <= second  # the KNOWN DEFECT above
+    said2_ok = bool(said2) and int(said2[-1]) == second
     caught = code == 143 and took < STOP_WITHIN_S and said2_ok
     # resumed, not started again: in the run's loss history (one MLflow run, continued) no step up to the
     # first run's last checkpoint shows twice (a step after it may: logged, then cut off before its checkpoint)

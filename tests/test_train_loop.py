@@ -270,3 +270,42 @@ def test_only_rank_zero_tracks(make_cfg, monkeypatch):
     monkeypatch.setenv("RANK", "1")
     with start_run(make_cfg(), "not-rank-0") as run:
         assert run is None and mlflow.active_run() is None
+
+
+def test_a_stop_flag_set_from_another_thread_ends_training_without_another_checkpoint(tmp_path):
+    """bihil/stop.py: the flag `bihil.interrupt` sets on a signal stops a training loop that runs in a thread
+    the signal does not reach, and from then on no checkpoint is written, so the stop message names the last."""
+    import threading
+
+    from bihil import stop
+
+    seen: dict[str, object] = {}
+    ckpts = checkpoint_dir(tmp_path)
+
+    def loss(model, batch):
+        # the stop begins in the step after the checkpoint at step 10 (the next is due at step 20)
+        if len(list(ckpts.glob("step_*.pt"))) == 1 and "stopped" not in seen:
+            seen["stopped"] = True
+            t = threading.Thread(target=stop.request_stop)
+            t.start()
+            t.join()
+        return _loss(model, batch)
+
+    def run():
+        try:
+            _fit(tmp_path, steps=40, loss=loss, keep_checkpoints=5)
+        except BaseException as err:  # noqa: BLE001 - what the thread ended with is the test
+            seen["err"] = err
+
+    try:
+        worker = threading.Thread(target=run)
+        worker.start()
+        worker.join(timeout=60)
+        assert not worker.is_alive()
+        assert isinstance(seen.get("err"), stop.StopRequested), seen
+        assert load_checkpoint(ckpts / LAST)["step"] == 10  # the one written before the stop, and no later one
+        assert sorted(p.name for p in ckpts.glob("step_*.pt")) == ["step_00000010.pt"]
+    finally:
+        stop.clear()
+    _, res = _fit(tmp_path, steps=40)  # cleared: the same run resumes from step 10 and finishes
+    assert res.resumed_from == 10 and res.step == 40

@@ -41,6 +41,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from bihil.atomic import atomic_path, atomic_write_text
 from bihil.config.train import ScheduleConfig, TrainConfig
 from bihil.policy.checkpoints import BEST, CHECKPOINT_FORMAT, LAST, checkpoint_dir, load_checkpoint
+from bihil.stop import checkpoint_guard, raise_if_stopping
 from bihil.train.distributed import (
     DistContext,
     all_reduce_mean,
@@ -441,6 +442,7 @@ def _fit(
         batches = iter(loader)
         model.train()
         for step in range(start_step, sched.steps):
+            raise_if_stopping(model_name)  # a worker thread the signal does not reach stops here
             batch = to_device(next(batches), device)
             with autocast:
                 loss, metrics = loss_fn(net, batch)
@@ -479,10 +481,15 @@ def _fit(
                 validate(done)
             if main and ((sched.checkpoint_interval and done % sched.checkpoint_interval == 0) or last):
                 extra = extra_state() if extra_state else None
-                save_checkpoint(last_path, model, optimizer, done, result.best_val, extra)
-                if tcfg.keep_checkpoints > 0:
-                    save_checkpoint(ckpt_dir / f"step_{done:08d}.pt", model, optimizer, done, result.best_val, extra)
-                    _prune(ckpt_dir, tcfg.keep_checkpoints)
+                # No checkpoint once a stop has begun (bihil/stop.py): the stop message names the last one.
+                with checkpoint_guard():
+                    raise_if_stopping(model_name)
+                    save_checkpoint(last_path, model, optimizer, done, result.best_val, extra)
+                    if tcfg.keep_checkpoints > 0:
+                        save_checkpoint(
+                            ckpt_dir / f"step_{done:08d}.pt", model, optimizer, done, result.best_val, extra
+                        )
+                        _prune(ckpt_dir, tcfg.keep_checkpoints)
                 result.last_checkpoint = last_path
             result.step = done
     result.seconds = time.perf_counter() - t0
