@@ -33,7 +33,6 @@ from bihil.eval.policies import (
     PrivilegedObservation,
     RobotObservation,
     TrialSetup,
-    make_current,
 )
 from bihil.eval.schedule import CommandInterpolator, HierarchySchedule
 from bihil.seeds import aggregate_seeds, check_unused, eval_seed, training_seeds
@@ -225,7 +224,6 @@ class TrialLoop:
             why = f"final state: {self.wrong}" if self.wrong else f"no subtask completed in {self.stall_s:g} s"
             return self._stop(k, END_FAILURE, f"stalled: {why}")
         if self.film and k % self.video_every == 0:
-            make_current(world.cameras)
             self.on_frame(world.cameras.render(data))
             self.n_video += 1
         return False
@@ -321,8 +319,6 @@ class TrialLoop:
         )
 
     def close(self) -> None:
-        if self.world.cameras is not None:
-            make_current(self.world.cameras)  # its GL objects are freed in its own context
         self.world.close()
 
 

@@ -70,7 +70,7 @@ class LiveFrames:
 
     def __init__(self, world, cameras: list[str]):
         cams, data = world.cameras, world.data
-        self._capture = None if cams is None else (lambda: capture_here(cams, data))
+        self._capture = None if cams is None else (lambda: cams.capture(data))
         self.cameras = list(cameras)
         self._k = -1
         self._jpegs: list[bytes] | None = None
@@ -122,21 +122,6 @@ class LiveFrames:
 
 
 Mapping.register(LiveFrames)
-
-
-def make_current(cameras) -> None:
-    """Make the world's own GL context current. Several worlds in one process (a lockstep batch,
-    bihil/eval/lockstep.py) each have a context, and `Cameras` renders with whichever is current: without
-    this every world would draw with the last-built world's GL objects (the same meshes and textures for
-    worlds of one task, so the frames come out right by accident; freeing them would break the others)."""
-    gl = getattr(cameras, "_gl", None)  # bihil/sim/episode.py's Cameras keeps it private
-    if gl is not None:
-        gl.make_current()
-
-
-def capture_here(cameras, data) -> list[bytes]:
-    make_current(cameras)
-    return cameras.capture(data)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ camera rate, subtask spans and completions); writing the MCAP file is the record
 from __future__ import annotations
 
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -152,6 +153,9 @@ def contact_joint_torque(model, data, dofs: np.ndarray) -> np.ndarray:
     return jac[contact][:, dofs].T @ data.efc_force[: data.nefc][contact]
 
 
+_GL_CURRENT = threading.local()  # .cameras: whose GL context is current in this thread (only Cameras makes any)
+
+
 class Cameras:
     """Offscreen rendering of the scene's cameras into JPEG.
 
@@ -175,6 +179,7 @@ class Cameras:
         try:
             self._gl = gl_context.GLContext(n * self.w, self.h)
             self._gl.make_current()
+            _GL_CURRENT.cameras = self
             self._mjr = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
         except Exception as err:  # GLFW without a display, a missing EGL / OSMesa library, ...
             raise RuntimeError(
@@ -201,9 +206,12 @@ class Cameras:
         self._model = model
 
     def render(self, data) -> np.ndarray:
-        """All cameras side by side, RGB, top row first: (h, n*w, 3)."""
+        """All cameras side by side, RGB, top row first: (h, n*w, 3). In this world's own GL context: several
+        worlds in one process (a lockstep batch, bihil/eval/lockstep.py) each have one, and rendering uses
+        whichever is current (without this every world would draw with the last-built world's GL objects)."""
         import mujoco
 
+        self._make_current()
         for cam, rect in zip(self._cams, self._rects, strict=True):
             mujoco.mjv_updateScene(self._model, data, self._opt, self._pert, cam, mujoco.mjtCatBit.mjCAT_ALL, self._scn)
             mujoco.mjr_render(rect, self._scn, self._mjr)
@@ -224,8 +232,16 @@ class Cameras:
         return out
 
     def close(self) -> None:
+        self._make_current()  # its GL objects are freed in its own context
         self._mjr.free()
         self._gl.free()
+        if getattr(_GL_CURRENT, "cameras", None) is self:
+            _GL_CURRENT.cameras = None
+
+    def _make_current(self) -> None:
+        if getattr(_GL_CURRENT, "cameras", None) is not self:  # eglMakeCurrent ~12 us; 2 cameras' frame ~0.7 ms
+            self._gl.make_current()
+            _GL_CURRENT.cameras = self
 
 
 def _nothing_wrong(data) -> None:
