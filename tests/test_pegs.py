@@ -27,6 +27,7 @@ from bihil.sim.peg_shapes import (
     polygon_area,
 )
 from bihil.sim.pegs_board import PegsScene
+from bihil.sim.task import base_to_world
 
 SCENE = PegsScene()
 NAMES = [p.name for p in SCENE.pegs]
@@ -192,8 +193,61 @@ def test_pick_check_is_both_pads_of_the_right_pair_on_the_peg(world):
     assert not check(data)
 
 
-def _op() -> dict:
-    return {"speed": 1.0, "speed_jitter": 0.0}
+def _op(realign: bool = False) -> dict:
+    return {"speed": 1.0, "speed_jitter": 0.0, "realign": realign}
+
+
+def test_an_insertion_is_planned_from_where_the_peg_sits_in_the_fingers(world):
+    """sim.operator.realign: as the insertion starts, the hand lines up the peg it holds. A peg where the pick
+    meant it to be gives the plan made at the start; one shifted in the fingers moves every target over the hole
+    by the opposite shift (turned with the peg to the hole's yaw); one turned in the fingers turns the hand back
+    by as much, the targets staying put."""
+    scene, model = world
+    data = mujoco.MjData(model)
+    name = "rectangle"
+    info = scene.facts["pegs"][name]
+    pair = scene.pairs[info["pair"]]
+    subs = [{"name": f"pick_{name}", "instruction": "x"}, {"name": f"insert_{name}", "instruction": "y"}]
+    plain = pegs.make_plan(scene, subs, _op(), np.random.default_rng(0))
+    plan = pegs.make_plan(scene, subs, _op(realign=True), np.random.default_rng(0))
+    assert plain[1].refine is None and plan[0].refine is None and plan[1].refine is not None
+    nominal = plan[1].waypoints[pair.name]
+    assert nominal == plain[1].waypoints[pair.name]  # the same draws: realigning changes nothing up front
+
+    layout = pegs.PegsLayout(**scene.facts["layout"])
+    pad_half = float(scene.facts["pad_half_width"])
+    yaw = float(info["yaw"])
+    grasp = pegs.peg_grasp(SCENE, layout, name, pad_half, yaw, pegs._natural_opening(pair, np.asarray(info["xy"])))
+    hand = base_to_world(pair, plan[0].waypoints[pair.name][-1].pose[:3])  # the lift: where the pick ends
+
+    def held(shift=(0.0, 0.0, 0.0), turn=0.0):
+        bottom = hand - pegs._yaw_mat(yaw + turn) @ grasp.point + np.asarray(shift)
+        _place(model, data, scene, name, bottom, (math.cos((yaw + turn) / 2), 0.0, 0.0, math.sin((yaw + turn) / 2)))
+        return plan[1].refine(data)[pair.name]
+
+    def poses(wps):
+        return np.array([w.pose for w in wps])
+
+    np.testing.assert_allclose(poses(held()), poses(nominal), atol=1e-9)
+    shift = np.array([0.002, -0.001, 0.0])
+    moved = held(shift)
+    # the peg turns from its yaw on the table to the hole's, and the shift with it
+    period = 2 * math.pi / SCENE.shape(next(p for p in SCENE.pegs if p.name == name)).symmetry
+    to_hole = pegs._nearest_symmetric(yaw, float(scene.facts["board"]["yaw"]), period) - yaw
+    for a, b in zip(moved[:5], nominal[:5], strict=True):  # over the hole: carry, descend, rim, press, let go
+        da = base_to_world(pair, a.pose[:3]) - base_to_world(pair, b.pose[:3])
+        np.testing.assert_allclose(da, -pegs._yaw_mat(to_hole) @ shift, atol=1e-9)
+        np.testing.assert_allclose(a.pose[3:], b.pose[3:], atol=1e-9)
+    np.testing.assert_allclose(poses(moved[5:]), poses(nominal[5:])[:, :], atol=0.003)  # retreat, park: noise only
+    turned = held(turn=math.radians(5))
+    d = math.radians(-5)
+    back = np.array([[math.cos(d), -math.sin(d), 0.0], [math.sin(d), math.cos(d), 0.0], [0.0, 0.0, 1.0]])
+    for a, b in zip(turned[:5], nominal[:5], strict=True):
+        np.testing.assert_allclose(a.pose[:3], b.pose[:3], atol=1e-9)
+        ra, rb = np.zeros(9), np.zeros(9)
+        mujoco.mju_quat2Mat(ra, np.asarray(a.pose[3:]))
+        mujoco.mju_quat2Mat(rb, np.asarray(b.pose[3:]))
+        np.testing.assert_allclose(ra.reshape(3, 3) @ rb.reshape(3, 3).T, back, atol=1e-9)  # 5 degrees back
 
 
 # --- a recorded episode ----------------------------------------------------------------------------------------

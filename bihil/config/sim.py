@@ -81,6 +81,10 @@ class OperatorConfig:
     # earlier subtask is done (0: never; the demonstration goes on as if it had worked). A subtask that works
     # the first time is not touched, so a recording without a miss is the same either way.
     retries: int = 0
+    # A person lines up what they hold over where it goes: a task whose subtasks can plan as they start
+    # (pegs: each insertion from where the peg actually sits in the fingers, shifted or turned while they
+    # closed) does so (false: every move as planned when the episode began).
+    realign: bool = True
 
 
 @dataclass

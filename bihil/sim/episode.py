@@ -393,6 +393,7 @@ def run_episode(
         {p: ps.q_home for p, ps in world.pairs.items()},
         dt,
         missed=lambda k: len(tracker.completed) == k,
+        sees=data,
     )
     cam_every, n_max = world.camera_every, world.max_steps
     # Per pair, what the loop touches: (controller, model torque, [leader | follower] qpos, actuators, leader

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -204,10 +205,12 @@ class ScriptedOperator:
         theta0: dict[str, np.ndarray],
         dt: float,
         missed: Callable[[int], bool] | None = None,
+        sees: Any = None,
     ):
         """`arms`/`theta0`: each pair's arm model and the leader's start joints. `missed(k)`: whether subtask k
         is not done although every subtask before it is (what the person sees at the end of its moves); needed
-        when `op_cfg["retries"]` > 0."""
+        when `op_cfg["retries"]` > 0. `sees`: the simulator's state (MjData) that a subtask's `refine` plans
+        from as it starts (None: every subtask runs the plan made at the start)."""
         for sub in plan:
             unknown = sorted(set(sub.waypoints) - set(arms))
             if unknown or not sub.waypoints:
@@ -227,6 +230,7 @@ class ScriptedOperator:
         if self.retries and missed is None:
             raise ValueError("sim.operator.retries > 0 needs the subtask checks (missed=...)")
         self.missed = missed
+        self.sees = sees
         self._retries_left = self.retries
         self.retried: list[tuple[str, float]] = []  # (subtask, time the retry began)
         self._sub = 0
@@ -251,9 +255,12 @@ class ScriptedOperator:
     def _start_subtask(self, t: float) -> None:
         self._pausing = False
         sub = self.plan[self._sub]
-        self._active = [(p, h) for p, h in self._hands if p in sub.waypoints]
+        waypoints = sub.waypoints
+        if sub.refine is not None and self.sees is not None:
+            waypoints = sub.refine(self.sees)
+        self._active = [(p, h) for p, h in self._hands if p in waypoints]
         for p, h in self._active:
-            h.start(t, sub.waypoints[p])
+            h.start(t, waypoints[p])
 
     def _end_of_subtask(self, t: float) -> None:
         """Every named hand is through: try again, or the next subtask (after a pause), or done."""

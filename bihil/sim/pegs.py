@@ -11,8 +11,10 @@ Grasps are top-down, the fingers closing on two parallel faces of the peg (its l
 the axis, for the 3-prong), the TCP a little below the peg's top so that the pads stay clear of the board when the
 peg is home. An insertion: carry above the hole, turn the peg to the hole's yaw (the symmetric yaw nearest the
 grasp's, so the wrist turns least), come down to just above the rim and settle, then press down to beyond the
-hole's bottom (a contact move: the hand pushes and feels the peg stop), let go and retreat. The only alignment is
-the follower's tracking and what the contact forces do to the peg in the compliant grasp.
+hole's bottom (a contact move: the hand pushes and feels the peg stop), let go and retreat. With
+`sim.operator.realign` the insertion is planned when it starts, from where the peg actually sits in the fingers
+(as a person lines up what they hold); otherwise from where it stood, and the only alignment is the follower's
+tracking and what the contact forces do to the peg in the compliant grasp.
 """
 
 from __future__ import annotations
@@ -223,6 +225,7 @@ def make_plan(
     s = PegsScene.from_cfg(facts["scene"])
     pad_half = float(facts["pad_half_width"])
     speed, spread = float(operator_cfg["speed"]), float(operator_cfg["speed_jitter"])
+    realign_on = bool(operator_cfg["realign"])
     board_xy, board_yaw = np.asarray(facts["board"]["xy"]), float(facts["board"]["yaw"])
     holes_x = hole_layout(s)
     board_top = s.base_thickness + s.depth
@@ -253,43 +256,65 @@ def make_plan(
         # The hole: its centre and yaw in the world; the peg's yaw there is the symmetric one nearest its grasp's.
         hole = np.array([board_xy[0], board_xy[1], s.base_thickness]) + _yaw_mat(board_yaw) @ [holes_x[peg.name], 0, 0]
         period = 2 * math.pi / s.shape(peg).symmetry
-        k = round(_wrap(yaw - board_yaw) / period)
-        ins_yaw = board_yaw + k * period
-        ins_open = ins_yaw + math.pi / 2 + grasp.flip
-        offset = _yaw_mat(ins_yaw) @ grasp.point  # grasp point from the peg's bottom centre
-
+        ins_yaw = _nearest_symmetric(yaw, board_yaw, period)
         base_rot = np.array(pair.base_quat)
         park = np.asarray(pair.base_pos) + _quat_rotate(base_rot, [layout.park_ahead, 0.0, 0.0])
         park[2] = layout.park_z
+        # (height of the peg's bottom or a fixed point, noise, grip, duration, contact, dwell) per waypoint; the
+        # draws in the order the plan always made them, so a realigned insertion keeps its timing and noise.
+        moves, press_dwell = [], layout.press_dwell_s
+        for z, noisy, grip, base_s, kw in (
+            (board_top + layout.carry_gap, True, GRIP_CLOSE, layout.carry_s, {}),
+            (board_top + layout.above_rim, False, GRIP_CLOSE, layout.descend_s, {}),
+            (board_top + layout.rim_gap, False, GRIP_CLOSE, layout.align_s, {}),
+            (hole[2] - layout.press_past, False, GRIP_CLOSE, layout.press_s, {"contact": True, "dwell": press_dwell}),
+            (hole[2] - layout.press_past, False, GRIP_OPEN, layout.release_s, {"contact": True, "dwell": 0.2}),
+            (board_top + layout.retreat, True, GRIP_OPEN, layout.retreat_s, {}),
+            (None, True, GRIP_OPEN, layout.park_s, {}),
+        ):
+            n = noise() if noisy else np.zeros(3)
+            moves.append((z, n, grip, dur(base_s), kw))
 
-        def at(bottom_z: float, hole=hole, offset=offset) -> np.ndarray:
-            return np.array([hole[0], hole[1], bottom_z]) + offset
+        def insertion(offset, ins_open, pair=pair, hole=hole, park=park, moves=moves) -> list[Waypoint]:
+            """The insertion's waypoints for the grasp point at `offset` from the peg's bottom centre (world
+            axes, the peg at its insertion yaw) and the fingers opening along `ins_open`."""
+            out = []
+            for z, n, grip, d, kw in moves:
+                if z is None:
+                    pos, oyaw = park + n, _natural_opening(pair, park[:2])
+                else:
+                    pos, oyaw = np.array([hole[0], hole[1], z]) + offset + n, ins_open
+                out.append(Waypoint(tuple(float(v) for v in _base_pose(pair, pos, oyaw)), grip, d, **kw))
+            return out
 
-        insert = [
-            wp(at(board_top + layout.carry_gap) + noise(), ins_open, GRIP_CLOSE, layout.carry_s),
-            wp(at(board_top + layout.above_rim), ins_open, GRIP_CLOSE, layout.descend_s),
-            wp(at(board_top + layout.rim_gap), ins_open, GRIP_CLOSE, layout.align_s),
-            wp(
-                at(hole[2] - layout.press_past),
-                ins_open,
-                GRIP_CLOSE,
-                layout.press_s,
-                contact=True,
-                dwell=layout.press_dwell_s,
-            ),
-            wp(at(hole[2] - layout.press_past), ins_open, GRIP_OPEN, layout.release_s, contact=True, dwell=0.2),
-            wp(at(board_top + layout.retreat) + noise(), ins_open, GRIP_OPEN, layout.retreat_s),
-            wp(park + noise(), _natural_opening(pair, park[:2]), GRIP_OPEN, layout.park_s),
-        ]
-        steps[f"pick_{peg.name}"] = (pair.name, pick)
-        steps[f"insert_{peg.name}"] = (pair.name, insert)
+        nominal = insertion(_yaw_mat(ins_yaw) @ grasp.point, ins_yaw + math.pi / 2 + grasp.flip)
+        hand = (np.array([g_world[0], g_world[1], lift_z]), open_yaw)  # where the pick left the hand
+
+        def realign(data, name=peg.name, hand=hand, board_yaw=board_yaw, period=period, insertion=insertion):
+            """What a person does over the hole: line up the peg as it actually sits in the fingers (shifted or
+            turned while they closed), not as it stood on the table. The hand is where the pick put it."""
+            body = data.body(f"peg_{name}")
+            bottom, rot = np.asarray(body.xpos), np.asarray(body.xmat).reshape(3, 3)
+            peg_yaw = math.atan2(rot[1, 0], rot[0, 0])
+            target = _nearest_symmetric(peg_yaw, board_yaw, period)
+            turn = target - peg_yaw
+            return insertion(_yaw_mat(turn) @ (hand[0] - bottom), hand[1] + turn)
+
+        steps[f"pick_{peg.name}"] = (pair.name, pick, None)
+        steps[f"insert_{peg.name}"] = (pair.name, nominal, realign if realign_on else None)
     plan = []
     for sub in subtasks:
         if sub["name"] not in steps:
             raise ValueError(f"pegs task: no operator plan for subtask {sub['name']!r}; known: {sorted(steps)}")
-        pair_name, wps = steps[sub["name"]]
-        plan.append(SubtaskPlan(sub["name"], sub["instruction"], {pair_name: wps}))
+        pair_name, wps, refine = steps[sub["name"]]
+        again = None if refine is None else (lambda data, p=pair_name, f=refine: {p: f(data)})
+        plan.append(SubtaskPlan(sub["name"], sub["instruction"], {pair_name: wps}, refine=again))
     return plan
+
+
+def _nearest_symmetric(yaw: float, board_yaw: float, period: float) -> float:
+    """The hole's yaw (board yaw plus a multiple of the peg's symmetry period) nearest `yaw`."""
+    return board_yaw + round(_wrap(yaw - board_yaw) / period) * period
 
 
 # --- checks ----------------------------------------------------------------------------------------------------

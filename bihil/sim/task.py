@@ -52,6 +52,9 @@ class SubtaskPlan:
     name: str
     instruction: str
     waypoints: dict[str, list[Waypoint]]
+    # What the person looks at as the subtask starts: the simulator's state -> the waypoints planned from it
+    # (pair name -> waypoints), replacing `waypoints` (None: the plan made at the start stands).
+    refine: Callable[[Any], dict[str, list[Waypoint]]] | None = None
 
 
 @dataclass(frozen=True)
