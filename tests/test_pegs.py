@@ -4,6 +4,7 @@ one short recorded episode read back with the `mcap` library."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -201,7 +202,7 @@ def test_an_insertion_is_planned_from_where_the_peg_sits_in_the_fingers(world):
     """sim.operator.realign: as the insertion starts, the hand lines up the peg it holds. A peg where the pick
     meant it to be gives the plan made at the start; one shifted in the fingers moves every target over the hole
     by the opposite shift (turned with the peg to the hole's yaw); one turned in the fingers turns the hand back
-    by as much, the targets staying put."""
+    by as much, the targets staying put; above the rim it looks again."""
     scene, model = world
     data = mujoco.MjData(model)
     name = "rectangle"
@@ -212,7 +213,9 @@ def test_an_insertion_is_planned_from_where_the_peg_sits_in_the_fingers(world):
     plan = pegs.make_plan(scene, subs, _op(realign=True), np.random.default_rng(0))
     assert plain[1].refine is None and plan[0].refine is None and plan[1].refine is not None
     nominal = plan[1].waypoints[pair.name]
-    assert nominal == plain[1].waypoints[pair.name]  # the same draws: realigning changes nothing up front
+    # the same draws, so realigning changes nothing up front; the press looks again
+    assert [dataclasses.replace(w, look=False) for w in nominal] == plain[1].waypoints[pair.name]
+    assert [w.look for w in nominal] == [False, False, True, False, False, False, False]
 
     layout = pegs.PegsLayout(**scene.facts["layout"])
     pad_half = float(scene.facts["pad_half_width"])
@@ -223,7 +226,7 @@ def test_an_insertion_is_planned_from_where_the_peg_sits_in_the_fingers(world):
     def held(shift=(0.0, 0.0, 0.0), turn=0.0):
         bottom = hand - pegs._yaw_mat(yaw + turn) @ grasp.point + np.asarray(shift)
         _place(model, data, scene, name, bottom, (math.cos((yaw + turn) / 2), 0.0, 0.0, math.sin((yaw + turn) / 2)))
-        return plan[1].refine(data)[pair.name]
+        return plan[1].refine(data, 0, True)[pair.name]
 
     def poses(wps):
         return np.array([w.pose for w in wps])
@@ -240,6 +243,24 @@ def test_an_insertion_is_planned_from_where_the_peg_sits_in_the_fingers(world):
         np.testing.assert_allclose(a.pose[3:], b.pose[3:], atol=1e-9)
     np.testing.assert_allclose(poses(moved[5:]), poses(nominal[5:])[:, :], atol=0.003)  # retreat, park: noise only
     turned = held(turn=math.radians(5))
+    # above the rim, the hand looks again before it goes down to it: a peg 1.5 mm off there moves the rest
+    held()  # the insertion starts as planned
+    ins_yaw = yaw + to_hole
+    rim = base_to_world(pair, nominal[1].pose[:3])  # where the hand is: the descent's end, above the rim
+    off = np.array([-0.0015, 0.0005, 0.0])
+    bottom = rim - pegs._yaw_mat(ins_yaw) @ grasp.point + off
+    _place(model, data, scene, name, bottom, (math.cos(ins_yaw / 2), 0.0, 0.0, math.sin(ins_yaw / 2)))
+    dof = model.jnt_dofadr[model.body(f"peg_{name}").jntadr[0]]
+    data.qvel[dof + 3 : dof + 6] = [0.3, 0.0, 0.0]  # still swinging in the fingers: the hand waits, unless told
+    mujoco.mj_forward(model, data)
+    assert plan[1].refine(data, 2, False) is None and plan[1].refine(data, 2, True) is not None
+    data.qvel[:] = 0.0
+    mujoco.mj_forward(model, data)
+    again = plan[1].refine(data, 2, False)[pair.name]
+    assert len(again) == 5  # down to the rim, the press, let go, retreat, park
+    for a, b in zip(again[:3], nominal[2:5], strict=True):
+        da = base_to_world(pair, a.pose[:3]) - base_to_world(pair, b.pose[:3])
+        np.testing.assert_allclose(da, -off, atol=1e-9)
     d = math.radians(-5)
     back = np.array([[math.cos(d), -math.sin(d), 0.0], [math.sin(d), math.cos(d), 0.0], [0.0, 0.0, 1.0]])
     for a, b in zip(turned[:5], nominal[:5], strict=True):

@@ -90,6 +90,9 @@ class Hand:
         self._moving = False
         self._dwell = 0.0
         self.finished = True
+        # At a `look` waypoint: (its index, whether the hand has waited long enough) -> the waypoints from it on,
+        # planned from what the hand sees then, or None: wait (what it holds still moves); asked each step.
+        self.look: Callable[[int, bool], list[Waypoint] | None] | None = None
 
     # --- the plan -------------------------------------------------------------------------------------
     def hold(self, t: float, until: float) -> None:
@@ -129,9 +132,19 @@ class Hand:
     def _next(self, t: float) -> None:
         self._wp += 1
         if self._wp < len(self._waypoints):
+            if self._waypoints[self._wp].look and self.look is not None:
+                self._phase, self._t_phase = "look", t  # holds the last target meanwhile
+                self._try_look(t)
+                return
             self._start_waypoint(t, self._waypoints[self._wp])
         else:
             self.finished = True  # holds the last target, phase "settle", until the operator moves on
+
+    def _try_look(self, t: float) -> None:
+        rest = self.look(self._wp, t - self._t_phase >= self.patience)
+        if rest is not None:
+            self._waypoints = self._waypoints[: self._wp] + rest
+            self._start_waypoint(t, self._waypoints[self._wp])
 
     def update(self, t: float, theta: np.ndarray, w: np.ndarray) -> None:
         """Advance through the waypoints: a move ends on the clock, a settle on convergence (or the dwell of a
@@ -141,6 +154,8 @@ class Hand:
         if self._phase == "move" and t >= self._phase_end:
             self._phase = "settle"
             self._t_phase = t
+        elif self._phase == "look":
+            self._try_look(t)
         elif self._phase == "settle":
             waited = t - self._t_phase
             if self._contact:
@@ -190,6 +205,10 @@ class Hand:
 
     def pose_home(self) -> np.ndarray:
         return self._pose.copy()
+
+
+def _pair(planned: dict[str, list[Waypoint]] | None, pair: str) -> list[Waypoint] | None:
+    return None if planned is None else planned[pair]
 
 
 class ScriptedOperator:
@@ -256,10 +275,12 @@ class ScriptedOperator:
         self._pausing = False
         sub = self.plan[self._sub]
         waypoints = sub.waypoints
-        if sub.refine is not None and self.sees is not None:
-            waypoints = sub.refine(self.sees)
+        refine, sees = sub.refine, self.sees
+        if refine is not None and sees is not None:
+            waypoints = refine(sees, 0, True)
         self._active = [(p, h) for p, h in self._hands if p in waypoints]
         for p, h in self._active:
+            h.look = None if refine is None or sees is None else (lambda k, now, p=p: _pair(refine(sees, k, now), p))
             h.start(t, waypoints[p])
 
     def _end_of_subtask(self, t: float) -> None:

@@ -64,6 +64,8 @@ class PegsLayout:
     hover: float = 0.05  # above a peg before grasping it (TCP height over the grasp)
     carry_gap: float = 0.02  # a carried peg's bottom above the board's top
     above_rim: float = 0.012  # the peg's bottom over the rim before the final approach
+    # There the hand waits (at most `converge_timeout_s`) until the peg turns slower than this in the fingers.
+    still_rad_s: float = 0.05
     rim_gap: float = 0.003  # ... and where it settles right before pressing in
     press_past: float = 0.004  # the press aims this far below the hole's bottom (the hand feels the stop)
     retreat: float = 0.05  # up after letting go
@@ -260,14 +262,18 @@ def make_plan(
         base_rot = np.array(pair.base_quat)
         park = np.asarray(pair.base_pos) + _quat_rotate(base_rot, [layout.park_ahead, 0.0, 0.0])
         park[2] = layout.park_z
-        # (height of the peg's bottom or a fixed point, noise, grip, duration, contact, dwell) per waypoint; the
-        # draws in the order the plan always made them, so a realigned insertion keeps its timing and noise.
-        moves, press_dwell = [], layout.press_dwell_s
+        # (height of the peg's bottom or a fixed point, noise, grip, duration, keywords) per waypoint; the draws in
+        # the order the plan always made them, so a realigned insertion keeps its timing and noise.
+        # Over the hole, before the last move down to the rim, the hand looks again (realign): the peg swings in
+        # the fingers while it is carried. Looking only as the insertion started, the round peg of episode 9 sat
+        # 3 mm off the axis, tipped 2.3 deg, on the rim; looking there, at the press, was too late: moved over,
+        # the hand tipped the peg further (15 deg) instead of sliding it (bench/pegs.py, 2026-12-18).
+        moves, press = [], {"dwell": layout.press_dwell_s}
         for z, noisy, grip, base_s, kw in (
             (board_top + layout.carry_gap, True, GRIP_CLOSE, layout.carry_s, {}),
             (board_top + layout.above_rim, False, GRIP_CLOSE, layout.descend_s, {}),
-            (board_top + layout.rim_gap, False, GRIP_CLOSE, layout.align_s, {}),
-            (hole[2] - layout.press_past, False, GRIP_CLOSE, layout.press_s, {"contact": True, "dwell": press_dwell}),
+            (board_top + layout.rim_gap, False, GRIP_CLOSE, layout.align_s, {"look": realign_on}),
+            (hole[2] - layout.press_past, False, GRIP_CLOSE, layout.press_s, {"contact": True, **press}),
             (hole[2] - layout.press_past, False, GRIP_OPEN, layout.release_s, {"contact": True, "dwell": 0.2}),
             (board_top + layout.retreat, True, GRIP_OPEN, layout.retreat_s, {}),
             (None, True, GRIP_OPEN, layout.park_s, {}),
@@ -275,30 +281,42 @@ def make_plan(
             n = noise() if noisy else np.zeros(3)
             moves.append((z, n, grip, dur(base_s), kw))
 
-        def insertion(offset, ins_open, pair=pair, hole=hole, park=park, moves=moves) -> list[Waypoint]:
-            """The insertion's waypoints for the grasp point at `offset` from the peg's bottom centre (world
-            axes, the peg at its insertion yaw) and the fingers opening along `ins_open`."""
-            out = []
-            for z, n, grip, d, kw in moves:
-                if z is None:
-                    pos, oyaw = park + n, _natural_opening(pair, park[:2])
-                else:
-                    pos, oyaw = np.array([hole[0], hole[1], z]) + offset + n, ins_open
-                out.append(Waypoint(tuple(float(v) for v in _base_pose(pair, pos, oyaw)), grip, d, **kw))
-            return out
+        def insertion(offset, ins_open, pair=pair, hole=hole, park=park, moves=moves) -> list[tuple[np.ndarray, float]]:
+            """The insertion's TCP targets (world position, opening yaw) for the grasp point at `offset` from the
+            peg's bottom centre (world axes, the peg at its insertion yaw) and the fingers opening along
+            `ins_open`."""
+            return [
+                (park + n, _natural_opening(pair, park[:2]))
+                if z is None
+                else (np.array([hole[0], hole[1], z]) + offset + n, ins_open)
+                for z, n, _, _, _ in moves
+            ]
 
-        nominal = insertion(_yaw_mat(ins_yaw) @ grasp.point, ins_yaw + math.pi / 2 + grasp.flip)
-        hand = (np.array([g_world[0], g_world[1], lift_z]), open_yaw)  # where the pick left the hand
+        def waypoints(targets, first=0, pair=pair, moves=moves) -> list[Waypoint]:
+            return [
+                Waypoint(tuple(float(v) for v in _base_pose(pair, pos, oyaw)), grip, d, **kw)
+                for (pos, oyaw), (_, _, grip, d, kw) in list(zip(targets, moves, strict=True))[first:]
+            ]
 
-        def realign(data, name=peg.name, hand=hand, board_yaw=board_yaw, period=period, insertion=insertion):
+        nominal = waypoints(insertion(_yaw_mat(ins_yaw) @ grasp.point, ins_yaw + math.pi / 2 + grasp.flip))
+        lifted = (np.array([g_world[0], g_world[1], lift_z]), open_yaw)  # where the pick left the hand
+        planned: dict[str, list] = {"targets": []}
+
+        def realign(data, first, now, name=peg.name, lifted=lifted, planned=planned, board_yaw=board_yaw,
+                    period=period, insertion=insertion, waypoints=waypoints):  # fmt: skip
             """What a person does over the hole: line up the peg as it actually sits in the fingers (shifted or
-            turned while they closed), not as it stood on the table. The hand is where the pick put it."""
+            turned while they closed, swung while it was carried), not as it stood on the table. The hand is
+            where the last move put it: the pick's lift as the insertion starts, then the waypoint before."""
+            hand_pos, hand_yaw = lifted if first == 0 else planned["targets"][first - 1]
             body = data.body(f"peg_{name}")
+            if not now and np.linalg.norm(body.cvel[:3]) > layout.still_rad_s:
+                return None  # it still swings in the fingers: wait
             bottom, rot = np.asarray(body.xpos), np.asarray(body.xmat).reshape(3, 3)
             peg_yaw = math.atan2(rot[1, 0], rot[0, 0])
-            target = _nearest_symmetric(peg_yaw, board_yaw, period)
-            turn = target - peg_yaw
-            return insertion(_yaw_mat(turn) @ (hand[0] - bottom), hand[1] + turn)
+            turn = _nearest_symmetric(peg_yaw, board_yaw, period) - peg_yaw
+            targets = insertion(_yaw_mat(turn) @ (hand_pos - bottom), hand_yaw + turn)
+            planned["targets"] = planned["targets"][:first] + targets[first:]
+            return waypoints(targets, first)
 
         steps[f"pick_{peg.name}"] = (pair.name, pick, None)
         steps[f"insert_{peg.name}"] = (pair.name, nominal, realign if realign_on else None)
@@ -307,9 +325,13 @@ def make_plan(
         if sub["name"] not in steps:
             raise ValueError(f"pegs task: no operator plan for subtask {sub['name']!r}; known: {sorted(steps)}")
         pair_name, wps, refine = steps[sub["name"]]
-        again = None if refine is None else (lambda data, p=pair_name, f=refine: {p: f(data)})
+        again = None if refine is None else (lambda data, k, now, p=pair_name, f=refine: _one(p, f(data, k, now)))
         plan.append(SubtaskPlan(sub["name"], sub["instruction"], {pair_name: wps}, refine=again))
     return plan
+
+
+def _one(pair: str, waypoints: list[Waypoint] | None) -> dict[str, list[Waypoint]] | None:
+    return None if waypoints is None else {pair: waypoints}
 
 
 def _nearest_symmetric(yaw: float, board_yaw: float, period: float) -> float:

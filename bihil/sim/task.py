@@ -41,6 +41,9 @@ class Waypoint:
     duration: float
     contact: bool = False
     dwell: float = 0.0
+    # The person looks again as this waypoint starts: the subtask's `refine` plans it and the rest from the
+    # state then (a subtask without `refine` ignores it).
+    look: bool = False
 
 
 @dataclass
@@ -52,9 +55,11 @@ class SubtaskPlan:
     name: str
     instruction: str
     waypoints: dict[str, list[Waypoint]]
-    # What the person looks at as the subtask starts: the simulator's state -> the waypoints planned from it
-    # (pair name -> waypoints), replacing `waypoints` (None: the plan made at the start stands).
-    refine: Callable[[Any], dict[str, list[Waypoint]]] | None = None
+    # What the person sees, planned from: (the simulator's state, the index of the waypoint about to start: 0 as
+    # the subtask starts, then each `look` waypoint's; whether to plan now, not wait) -> pair name -> the waypoints
+    # from that index on, replacing the plan's, or None at a look: wait, the hand holding still (asked again each
+    # step until the operator's `converge_timeout_s` says now). None here: the plan made at the start stands.
+    refine: Callable[[Any, int, bool], dict[str, list[Waypoint]] | None] | None = None
 
 
 @dataclass(frozen=True)
