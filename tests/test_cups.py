@@ -290,3 +290,22 @@ def test_held_for_needs_the_state_without_a_break():
     assert not check(SimpleNamespace(time=1.7))
     assert check(SimpleNamespace(time=2.2))
     assert not check(SimpleNamespace(time=0.1))  # a new episode from t = 0
+
+
+def test_a_cup_knocked_upside_down_is_not_nested_and_no_error(scene):
+    """A trained policy knocked a cup over in closed loop: its axis opposite the other's took the dot product past
+    -1 by rounding, and acos raised (the cups evaluation stopped with 'math domain error', 2026-12-18)."""
+    from bihil.sim.task import angle_between
+
+    up = np.array([0.0, 0.0, 1.0])
+    assert angle_between(up, -up * (1 + 1e-12)) == math.pi and angle_between(up, up * (1 + 1e-12)) == 0.0
+    p = nesting_pitch(scene)
+    flipped = (0.0, 1.0, 0.0, 0.0)  # 180 degrees about x
+    placements = {n: ((0.1 * i, 0.15, 0.0), 0.0) for i, n in enumerate(CUPS)}  # the others apart
+    placements.update({"base_left": ((0.0, 0.0, 0.0), 0.0), "base_centre": ((0.0, 0.0, p), 0.0)})
+    model, data = cups_on_table(scene, placements)
+    adr = model.jnt_qposadr[model.joint("base_centre").id]
+    data.qpos[adr + 3 : adr + 7] = flipped
+    mujoco.mj_forward(model, data)
+    state = CupState(model, scene, {}, set())
+    assert not state.nested_in(data, "base_centre", "base_left")

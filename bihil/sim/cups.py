@@ -32,6 +32,7 @@ from bihil.sim.task import (
     Scene,
     SubtaskPlan,
     Waypoint,
+    angle_between,
     jitter,
     scene_kwargs,
     world_to_base,
@@ -411,7 +412,7 @@ class CupState:
         a_out = self.axis(data, outer)
         along = float(d @ a_out)
         across = float(np.linalg.norm(d - along * a_out))
-        tilt = math.acos(min(1.0, float(self.axis(data, inner) @ a_out)))
+        tilt = angle_between(self.axis(data, inner), a_out)
         return across <= s.axis_tol and abs(along - self.pitch) <= s.pitch_tol and tilt <= s.tilt_tol
 
     def nested_chain(self, data: mujoco.MjData, cups: tuple[str, ...] | list[str]) -> bool:

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from bihil.sim.pegs_board import PegsScene, PegState, add_board, add_peg
+from bihil.sim.task import angle_between
 
 
 @dataclass(frozen=True)
@@ -132,5 +133,5 @@ def run_push(s: PegsScene, peg_name: str, push: RigPush) -> RigResult:
         peak_f = max(peak_f, total)
     drift = float(np.linalg.norm(data.xpos[body] - p0))
     z1 = data.xmat[body].reshape(3, 3)[:, 2]
-    tilt = math.degrees(math.acos(min(1.0, float(z0 @ z1))))
+    tilt = math.degrees(angle_between(z0, z1))
     return RigResult(depth, drift, tilt, max_pen, peak_f)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from types import ModuleType
@@ -191,6 +192,12 @@ def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
             aw * bz + ax * by - ay * bx + az * bw,
         ]
     )
+
+
+def angle_between(u: np.ndarray, v: np.ndarray) -> float:
+    """The angle [rad] between unit vectors: their dot product clipped to [-1, 1] first (rounding takes it past
+    -1 for opposite axes, a cup knocked upside down, and acos refuses that)."""
+    return math.acos(max(-1.0, min(1.0, float(np.dot(u, v)))))
 
 
 def world_to_base(pair: ArmPair, xyz_world: Sequence[float] | np.ndarray) -> np.ndarray:
