@@ -49,6 +49,7 @@ def convert_progress(cfg: Mapping[str, Any]) -> str:
 def train_progress(cfg: Mapping[str, Any], since: float) -> str:
     """The training run dirs written since `since` (time.time()) and the last checkpoint's step of each."""
     from bihil.paths import resolve
+    from bihil.policy.checkpoints import LAST, checkpoint_step
 
     root = resolve(cfg["paths"]["runs_dir"]) / cfg["task"]["name"]
     parts = []
@@ -61,8 +62,7 @@ def train_progress(cfg: Mapping[str, Any], since: float) -> str:
                 if run_dir.stat().st_mtime >= since:
                     parts.append(f"{level}/{run_dir.name}: no checkpoint yet (starts from step 0)")
                 continue
-            steps = [int(f.stem.removeprefix("step_")) for f in files if f.stem.startswith("step_")]
-            where = f"step {max(steps)} of {total}" if steps else "last.pt"
+            where = f"step {checkpoint_step(ckpts / LAST)} of {total}" if (ckpts / LAST).exists() else "none yet"
             parts.append(f"{level}/{run_dir.name}: last checkpoint at {where}")
     if not parts:
         return "No training checkpoint was written."

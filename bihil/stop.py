@@ -1,11 +1,11 @@
 """The process-wide "a stop has begun" flag, below every layer, so that work running in a thread the signal does
-not reach (a Prefect worker thread training a model) can see it.
+not reach (a training in a worker thread of the stage's process, `runner.kind=thread`) can see it.
 
 `bihil.interrupt` sets it on the first SIGINT / SIGTERM and reports what finished inside `checkpoint_guard()`;
-the training loop writes each checkpoint inside the same guard and only while no stop has begun. So the stop
-message names the last checkpoint there will be: without this a worker thread could write one more after the
-message was composed ("said step 4; last.pt step 6", seen 2 times in 5 runs of tests/test_faults.py on
-2026-12-18)."""
+the training loop writes each checkpoint inside the same guard and only while no stop has begun. So no checkpoint
+is half-written while the stop message reads them, and none comes after it. (Trainings in worker processes, the
+default `runner.kind=process`, are stopped and waited for before the report; the message reads the step from
+last.pt itself, `bihil.policy.checkpoints.checkpoint_step`.)"""
 
 from __future__ import annotations
 

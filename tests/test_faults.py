@@ -341,8 +341,8 @@ def test_ctrl_c_and_sigterm_during_train_stop_and_training_resumes(api_env, tmp_
     said = re.search(r"low/bi_act: last checkpoint at step (\d+) of 1000", log.read_text())
     first = load_checkpoint(ckpts / "last.pt")["step"]
     gone = group_gone(proc.pid)
-    # The message names the last checkpoint there is: the training thread (a Prefect worker thread the signal does
-    # not reach) writes none once the stop began (bihil/stop.py); before that, 2 of 5 runs said step 4 with step 6
+    # The message names the step in last.pt, where the rerun resumes. A stop can fall between writing last.pt and
+    # its step_XXXXXXXX.pt copy, and when the message read the step files 2 to 3 runs in 5 said step 4 with step 6
     # in last.pt.
     said_ok = said is not None and int(said[1]) == first
     caught = code == 130 and took < STOP_WITHIN_S and said_ok and gone

@@ -31,3 +31,15 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise RuntimeError(f"{path}: not a bihil checkpoint of format {CHECKPOINT_FORMAT}")
     return state
+
+
+def checkpoint_step(path: str | Path) -> int:
+    """The step a checkpoint holds, read without loading its tensors (memory-mapped): what a resumed run starts
+    from. For the stop message, which must name last.pt's step: a stop can fall between writing last.pt and the
+    step_XXXXXXXX.pt copy of it (2 of 5 Ctrl-C runs of tests/test_faults.py said step 4 with step 6 in last.pt)."""
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        return int(state["step"])
+    except Exception as err:
+        raise RuntimeError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
