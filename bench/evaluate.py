@@ -90,14 +90,13 @@ def policies(cfg, kind: str, n: int) -> list:
 
 def batch_of_trials(cfg, kind: str, first: int, n: int) -> dict:
     """Trials first .. first+n-1 in lockstep in this worker: their outcomes, the wall span and the CPU time."""
-    from bihil.eval.closed_loop import TrialSpec
-    from bihil.eval.lockstep import run_lockstep
+    from bihil.eval.closed_loop import TrialSpec, run_rollouts
     from bihil.seeds import eval_seed
 
     confs = cfg["task"]["configurations"]
     trials = [TrialSpec(kind, confs[i % len(confs)], i, eval_seed(cfg, 0, i)) for i in range(first, first + n)]
     start, cpu0 = time.time(), time.process_time()  # wall clock comparable across processes
-    rs = run_lockstep(cfg, policies(cfg, kind, n), trials)
+    rs = run_rollouts(cfg, policies(cfg, kind, n), trials)
     return {"rows": [r.summary() for r in rs], "start": start, "stop": time.time(), "cpu_s": time.process_time() - cpu0}
 
 
@@ -105,12 +104,11 @@ def _warm(cfg, kind: str, n: int, barrier) -> None:
     """Worker initializer: load the policy and run a short batch (first forwards at this batch size, GL
     contexts, kernels warm up), then wait for every worker, so no timed trial shares the CPU with another's
     start-up."""
-    from bihil.eval.closed_loop import TrialSpec
-    from bihil.eval.lockstep import run_lockstep
+    from bihil.eval.closed_loop import TrialSpec, run_rollouts
 
     short = dict(cfg, eval=dict(cfg["eval"], time_limit_s=WARMUP_S))
     conf = cfg["task"]["configurations"][0]
-    run_lockstep(short, policies(cfg, kind, n), [TrialSpec(kind, conf, i, i) for i in range(n)])
+    run_rollouts(short, policies(cfg, kind, n), [TrialSpec(kind, conf, i, i) for i in range(n)])
     barrier.wait()
 
 

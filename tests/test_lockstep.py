@@ -12,8 +12,8 @@ import torch
 from tiny_models import tiny_low_policy
 
 from bihil.eval import closed_loop
-from bihil.eval.closed_loop import END_FAILURE, TrialSpec, run_rollout
-from bihil.eval.lockstep import lockstep_batches, lockstep_size, policy_forks, run_lockstep
+from bihil.eval.closed_loop import END_FAILURE, TrialSpec, run_rollout, run_rollouts
+from bihil.eval.lockstep import lockstep_batches, lockstep_size, policy_forks
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -62,7 +62,7 @@ def _both(monkeypatch, cfg, policy, trials, cut_seed):
     alone_cmds = {k: np.array(v) for k, v in alone_cmds.items()}
     monkeypatch.undo()
     batch_cmds = _record(monkeypatch, cut_seed)
-    batched = run_lockstep(cfg, policy_forks(policy, len(trials)), trials)
+    batched = run_rollouts(cfg, policy_forks(policy, len(trials)), trials)
     batch_cmds = {k: np.array(v) for k, v in batch_cmds.items()}
     monkeypatch.undo()
     return alone, alone_cmds, batched, batch_cmds
@@ -182,7 +182,7 @@ def test_the_low_level_is_queried_once_a_chunk_for_the_whole_batch(make_cfg, mon
     trials = _trials(cfg, "bihil", 3)
     batches = _spy_low_forward(monkeypatch)
     _record(monkeypatch, cut_seed=1001)
-    run_lockstep(cfg, policy_forks(_hierarchy(cfg), 3), trials)
+    run_rollouts(cfg, policy_forks(_hierarchy(cfg), 3), trials)
     horizon = int(cfg["low"]["execute_horizon"])  # low ticks a chunk lasts (100 Hz)
     before, after = round(CUT_AT_S * 100 / horizon), round((1.0 - CUT_AT_S) * 100 / horizon)
     assert [b.shape[0] for b in batches] == [3] * before + [2] * after
@@ -206,7 +206,7 @@ def test_a_bimanual_task_runs_in_lockstep(make_cfg, monkeypatch):
         alone_imgs.append(torch.cat(seen))
         monkeypatch.undo()
     seen = _spy_low_forward(monkeypatch)
-    run_lockstep(cfg, policy_forks(policy, 2), trials)
+    run_rollouts(cfg, policy_forks(policy, 2), trials)
     monkeypatch.undo()
     batch_imgs = torch.stack(seen)  # (queries, trials, cameras, 3, H, W)
     assert batch_imgs.shape[:3] == (10, 2, 4)  # 50 low ticks, a chunk every 5

@@ -164,8 +164,7 @@ def collect_rollouts(
 ) -> list[dict[str, Any]]:
     """Rollouts of one system and round in lockstep (one batched forward a tick), each labelled and written
     as `collect_rollout` writes it."""
-    from bihil.eval.closed_loop import TrialSpec
-    from bihil.eval.lockstep import run_lockstep
+    from bihil.eval.closed_loop import TrialSpec, run_rollouts
     from bihil.eval.stage import policies_for
 
     if len({(j.system, j.round_index) for j in jobs}) != 1 or len(paths) != len(jobs):
@@ -175,7 +174,7 @@ def collect_rollouts(
     stride = int(cfg["embed"]["frame_stride"])
     recorders = [FrameRecorder(p, stride) for p in policies_for(prev, job0.system, len(jobs))]
     trials = [TrialSpec(j.system, j.configuration, j.index, j.seed) for j in jobs]
-    rollouts = run_lockstep(prev, recorders, trials)
+    rollouts = run_rollouts(prev, recorders, trials)
     return [_write_collected(cfg, j, r, rec, p) for j, r, rec, p in zip(jobs, rollouts, recorders, paths, strict=True)]
 
 

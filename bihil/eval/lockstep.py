@@ -3,7 +3,6 @@
     lockstep_size(cfg) -> int                      `eval.lockstep`, checked
     lockstep_batches(items, n, key) -> [[item]]    consecutive items of one key (variant, system) in groups of n
     policy_forks(policy, n) -> [EvalPolicy]        the policy and n - 1 forks (shared models, own trial state)
-    run_lockstep(cfg, policies, trials) -> [Rollout]
 
 The loop itself is `bihil.eval.closed_loop.run_rollouts`: every trial keeps its own world (same TrialSpec ->
 same world), its own policy state and its own order of operations; only the models' forwards are shared.
@@ -15,7 +14,6 @@ from __future__ import annotations
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from typing import Any, TypeVar
 
-from bihil.eval.closed_loop import FrameSink, Rollout, TrialSpec, run_rollouts
 from bihil.eval.policies import EvalPolicy
 
 T = TypeVar("T")
@@ -44,15 +42,3 @@ def lockstep_batches(items: Sequence[T], n: int, key: Callable[[T], Hashable]) -
 def policy_forks(policy: EvalPolicy, n: int) -> list[EvalPolicy]:
     """`policy` and `n - 1` forks of it: one policy per trial of a batch, the models shared."""
     return [policy, *(policy.fork() for _ in range(n - 1))]
-
-
-def run_lockstep(
-    cfg: Mapping[str, Any],
-    policies: Sequence[EvalPolicy],
-    trials: Sequence[TrialSpec],
-    on_frames: Sequence[FrameSink | None] | None = None,
-) -> list[Rollout]:
-    """The trials together, `policies[i]` (from `policy_forks`) driving trial i; outcomes in trial order."""
-    if len(policies) < len(trials):
-        raise ValueError(f"eval: {len(trials)} trials in lockstep but {len(policies)} policies")
-    return run_rollouts(cfg, list(policies[: len(trials)]), trials, on_frames)

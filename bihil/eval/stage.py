@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from bihil.atomic import atomic_write_text
-from bihil.eval.closed_loop import Rollout, TrialSpec, trial_plan
-from bihil.eval.lockstep import lockstep_batches, lockstep_size, run_lockstep
+from bihil.eval.closed_loop import Rollout, TrialSpec, run_rollouts, trial_plan
+from bihil.eval.lockstep import lockstep_batches, lockstep_size
 from bihil.eval.policies import EvalPolicy, make_policy
 from bihil.eval.report import ALL, ResultTable, outcomes_csv, read_outcomes_csv, result_table
 from bihil.runs_layout import RunsLayout
@@ -116,7 +116,7 @@ def run_trials(cfg: Mapping[str, Any], trials: Sequence[TrialSpec]) -> list[dict
         path = eval_dir(cfg, t.variant) / "videos" / f"{_stem(t)}.mp4"
         writers.append(VideoWriter(path, float(ev["video"]["fps"]), int(ev["video"]["quality"])) if t.film else None)
     try:
-        rollouts = run_lockstep(cfg, policies, trials, writers)
+        rollouts = run_rollouts(cfg, policies, trials, writers)
     except BaseException:
         for w in writers:
             if w is not None:
