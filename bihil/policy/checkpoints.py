@@ -19,13 +19,14 @@ def checkpoint_dir(run_dir: str | Path) -> Path:
     return Path(run_dir) / CHECKPOINT_DIR
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """A checkpoint written by `bihil.train.loop.save_checkpoint` (weights_only: no code runs while loading)."""
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", mmap: bool = False) -> dict[str, Any]:
+    """A checkpoint written by `bihil.train.loop.save_checkpoint` (weights_only: no code runs while loading;
+    `mmap`: the tensors memory-mapped, not read)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such checkpoint")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        state = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as err:  # truncated file, foreign pickle, ...
         raise RuntimeError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
@@ -34,12 +35,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 
 def checkpoint_step(path: str | Path) -> int:
-    """The step a checkpoint holds, read without loading its tensors (memory-mapped): what a resumed run starts
-    from. For the stop message, which must name last.pt's step: a stop can fall between writing last.pt and the
-    step_XXXXXXXX.pt copy of it (2 of 5 Ctrl-C runs of tests/test_faults.py said step 4 with step 6 in last.pt)."""
-    path = Path(path)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        return int(state["step"])
-    except Exception as err:
-        raise RuntimeError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
+    """The step a checkpoint holds, read without loading its tensors: what a resumed run starts from. For the stop
+    message, which must name last.pt's step: a stop can fall between writing last.pt and the step_XXXXXXXX.pt copy
+    of it (2-3 of 5 Ctrl-C runs of tests/test_faults.py said step 4 with step 6 in last.pt)."""
+    return int(load_checkpoint(path, mmap=True)["step"])

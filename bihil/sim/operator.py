@@ -229,7 +229,7 @@ class ScriptedOperator:
         """`arms`/`theta0`: each pair's arm model and the leader's start joints. `missed(k)`: whether subtask k
         is not done although every subtask before it is (what the person sees at the end of its moves); needed
         when `op_cfg["retries"]` > 0. `sees`: the simulator's state (MjData) that a subtask's `refine` plans
-        from as it starts (None: every subtask runs the plan made at the start)."""
+        from, as it starts and at each `look` waypoint (None: every subtask runs the plan made at the start)."""
         for sub in plan:
             unknown = sorted(set(sub.waypoints) - set(arms))
             if unknown or not sub.waypoints:
