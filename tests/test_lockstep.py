@@ -264,7 +264,7 @@ def test_aggregate_rollouts_in_lockstep_keep_the_frames_and_labels_of_one_at_a_t
     cfg = make_cfg("task.time_limit_s=1.1", "embed.frame_stride=10", "aggregate.rollouts_per_configuration=2",
                    "eval.lockstep=3")  # fmt: skip
     hierarchy = _hierarchy(cfg)
-    monkeypatch.setattr(stage, "policy_for", lambda c, v: hierarchy)  # the tiny models, not trained run dirs
+    monkeypatch.setattr(stage, "make_policy", lambda c, v: hierarchy)  # the tiny models, not trained run dirs
     jobs = round_jobs(cfg, "bihil", "bihil", 1)
     assert [len(b) for b in rollout_batches(cfg, jobs)] == [3, 1]
     batch = jobs[:3]

@@ -33,10 +33,9 @@ STAGE = "eval"
 OUTCOMES_FILE = "outcomes.csv"
 
 # Policies loaded in this process, by (variant, config hash, thread): a worker runs many trials of one
-# variant; a policy holds per-trial state, so threads of a thread runner each get their own. With its
-# forks for trials in lockstep (`policies_for`), which share its models.
-_POLICIES: dict[tuple[str, str, int], EvalPolicy] = {}
-_FORKS: dict[tuple[str, str, int], list[EvalPolicy]] = {}
+# variant; a policy holds per-trial state, so threads of a thread runner each get their own. The first of each
+# list is the loaded one, the rest its forks for trials in lockstep (`policies_for`), which share its models.
+_POLICIES: dict[tuple[str, str, int], list[EvalPolicy]] = {}
 
 
 def eval_dir(cfg: Mapping[str, Any], variant: str | None = None) -> Path:
@@ -47,19 +46,12 @@ def _cfg_key(cfg: Mapping[str, Any]) -> str:
     return hashlib.blake2b(json.dumps(cfg, sort_keys=True, default=str).encode(), digest_size=8).hexdigest()
 
 
-def policy_for(cfg: Mapping[str, Any], variant: str) -> EvalPolicy:
+def policies_for(cfg: Mapping[str, Any], variant: str, n: int) -> list[EvalPolicy]:
+    """`n` policies of the variant for trials in lockstep: the process's one and forks of it."""
     key = (variant, _cfg_key(cfg), threading.get_ident())
     if key not in _POLICIES:
-        _POLICIES[key] = make_policy(cfg, variant)
-    return _POLICIES[key]
-
-
-def policies_for(cfg: Mapping[str, Any], variant: str, n: int) -> list[EvalPolicy]:
-    """`n` policies of the variant for trials in lockstep: the process's one (`policy_for`) and forks of it."""
-    key = (variant, _cfg_key(cfg), threading.get_ident())
-    if key not in _FORKS:
-        _FORKS[key] = [policy_for(cfg, variant)]
-    have = _FORKS[key]
+        _POLICIES[key] = [make_policy(cfg, variant)]
+    have = _POLICIES[key]
     have.extend(have[0].fork() for _ in range(n - len(have)))
     return have[:n]
 
