@@ -128,6 +128,9 @@ def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
 # --- rollouts ---
 
 FrameSink = Callable[[np.ndarray], None]
+# Called at every referee check with (the control step, the trial's world) after the tracker has updated: a
+# diagnosis reads the simulator beside the trial (bench/grasp_miss.py) without touching what the policy sees.
+Watcher = Callable[[int, Any], None]
 
 
 class TrialLoop:
@@ -142,11 +145,12 @@ class TrialLoop:
         policy: EvalPolicy,
         trial: TrialSpec,
         on_frame: FrameSink | None = None,
+        watch: Watcher | None = None,
     ):
         from bihil.sim.episode import SimWorld
 
         wall0 = time.perf_counter()
-        self.trial, self.policy, self.sched = trial, policy, sched
+        self.trial, self.policy, self.sched, self.watch = trial, policy, sched, watch
         self.film = trial.film and on_frame is not None
         self.on_frame = on_frame
         render = bool(policy.needs_images or self.film)
@@ -212,6 +216,8 @@ class TrialLoop:
         world, data, tracker = self.world, self.world.data, self.world.tracker
         t = k * world.dt
         tracker.update(t, data)
+        if self.watch is not None:
+            self.watch(k, world)
         failure = world.failed(data)
         if failure:
             return self._stop(k, END_FAILURE, failure)
@@ -338,6 +344,7 @@ def run_rollouts(
     policies: Sequence[EvalPolicy],
     trials: Sequence[TrialSpec],
     on_frames: Sequence[FrameSink | None] | None = None,
+    watchers: Sequence[Watcher | None] | None = None,
 ) -> list[Rollout]:
     """Trials in lockstep, `policies[i]` (forks of one policy: `EvalPolicy.fork`) driving `trials[i]`. At a
     tick the policies of every live trial are asked together (`high_ticks`, `low_ticks` of their class), so a
@@ -351,12 +358,15 @@ def run_rollouts(
     if any(type(p) is not kind for p in policies) or len({id(p) for p in policies}) != n:
         raise ValueError("eval: trials in lockstep need their own policy each, forks of one (EvalPolicy.fork)")
     sinks = list(on_frames) if on_frames is not None else [None] * n
+    watches = list(watchers) if watchers is not None else [None] * n
+    if len(sinks) != n or len(watches) != n:
+        raise ValueError(f"eval: {len(sinks)} frame sinks and {len(watches)} watchers for {n} trials (one each)")
     sched = HierarchySchedule.from_config(cfg)
     loops: list[TrialLoop] = []
     out: dict[int, Rollout] = {}
     try:
-        for p, t, sink in zip(policies, trials, sinks, strict=True):
-            loops.append(TrialLoop(cfg, sched, p, t, sink))
+        for p, t, sink, watch in zip(policies, trials, sinks, watches, strict=True):
+            loops.append(TrialLoop(cfg, sched, p, t, sink, watch))
         live = list(range(n))
         for k in range(max(loop.n_max for loop in loops)):
             t0 = time.perf_counter()

@@ -1,0 +1,134 @@
+"""Where a policy's grasps land against the scripted hand's: the first diagnosis of a low level that picks nothing.
+
+A `GraspProbe` watches one closed-loop trial (`closed_loop.run_rollouts(..., watchers=...)`). At the first check it
+plans the trial's task as the scripted operator would, from the trial's own facts (`make_plan` of the task module),
+and takes, per subtask and arm pair, the pose of the pair's first `close` waypoint: the grasp. Then, whenever a
+follower's gripper starts to close (its opening falls below `close_fraction` of the open width, after being open)
+while the subtask the referee is at has a grasp for that pair, it writes down the follower's TCP against that
+grasp: the position error in the arm's base frame, for a 6-DOF arm the angle between the finger axes and between
+the opening directions (modulo 180 degrees: the two fingers are alike), the closest the TCP had come to the grasp
+point since the subtask began, and the opening the gripper settles at (closed on nothing: about 0).
+
+Only the simulator is read, after the referee's check; the policy sees nothing of it."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from bihil.sim.task import GRIP_CLOSE
+
+SETTLE_CHECKS = 50  # checks (at the camera rate) after a close starts at which its final opening is read
+
+
+@dataclass
+class GraspEvent:
+    t: float
+    subtask: str
+    pair: str
+    dx_mm: float  # follower TCP minus the grasp, in the arm's base frame
+    dy_mm: float
+    dz_mm: float
+    dist_mm: float
+    closest_mm: float  # the closest the TCP came to the grasp point in this subtask before closing
+    axis_deg: float | None  # angle between the finger axes (6-DOF arms)
+    opening_deg: float | None  # angle between the opening directions, modulo 180 degrees
+    final_opening: float | None = None  # the gripper joint SETTLE_CHECKS checks later [m] / [rad]
+
+
+def _rot(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _deg(u: np.ndarray, v: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip(np.dot(u, v), -1.0, 1.0))))
+
+
+def pose_error(tcp: np.ndarray, grasp: np.ndarray) -> dict[str, float | None]:
+    """Base-frame poses (x, y, z[, pitch | qw, qx, qy, qz]) -> position error [mm] and, for quaternion poses, the
+    finger axis (tcp z) and opening direction (tcp y, modulo 180 degrees) angles [deg]."""
+    d = (np.asarray(tcp[:3]) - np.asarray(grasp[:3])) * 1000.0
+    out: dict[str, float | None] = {
+        "dx_mm": float(d[0]), "dy_mm": float(d[1]), "dz_mm": float(d[2]), "dist_mm": float(np.linalg.norm(d)),
+        "axis_deg": None, "opening_deg": None,
+    }  # fmt: skip
+    if len(tcp) == 7 and len(grasp) == 7:
+        r_t, r_g = _rot(np.asarray(tcp[3:])), _rot(np.asarray(grasp[3:]))
+        out["axis_deg"] = _deg(r_t[:, 2], r_g[:, 2])
+        out["opening_deg"] = min(_deg(r_t[:, 1], r_g[:, 1]), _deg(-r_t[:, 1], r_g[:, 1]))
+    return out
+
+
+class GraspProbe:
+    """A `closed_loop.Watcher` for one trial; `events` holds what it saw (`summary()` as plain rows)."""
+
+    def __init__(self, cfg: dict[str, Any], close_fraction: float = 0.7):
+        if not 0.0 < close_fraction < 1.0:
+            raise ValueError(f"grasp probe: close_fraction={close_fraction} must be in (0, 1)")
+        self.cfg, self.close_fraction = cfg, close_fraction
+        self.events: list[GraspEvent] = []
+        self._grasps: list[dict[str, np.ndarray]] | None = None
+        self._open: dict[str, bool] = {}
+        self._closest: dict[str, float] = {}
+        self._subtask = -1
+        self._pending: list[tuple[int, GraspEvent, str]] = []
+
+    def _plan(self, world) -> list[dict[str, np.ndarray]]:
+        task, sim = self.cfg["task"], self.cfg["sim"]
+        # The waypoint noise of the plan's rng moves a free waypoint by about a millimetre; a grasp has none.
+        plan = world.module.make_plan(world.scene, task["subtasks"], sim["operator"], np.random.default_rng(0))
+        out = []
+        for sub in plan:
+            grasps = {}
+            for pair, wps in sub.waypoints.items():
+                close = next((w for w in wps if w.grip == GRIP_CLOSE), None)
+                if close is not None:
+                    grasps[pair] = np.asarray(close.pose, dtype=float)
+            out.append(grasps)
+        return out
+
+    def __call__(self, k: int, world) -> None:
+        if self._grasps is None:
+            self._grasps = self._plan(world)
+        t = k * world.dt
+        i = len(world.tracker.completed)
+        if i != self._subtask:
+            self._subtask, self._closest = i, {}
+        grasps = self._grasps[i] if i < len(self._grasps) else {}
+        qpos = world.data.qpos
+        for name, ps in world.pairs.items():
+            q = qpos[ps.follower.qpos]
+            arm = ps.pair.arm
+            opening = float(q[-1])
+            threshold = self.close_fraction * float(arm.grip_open)
+            for when, ev, pair in list(self._pending):
+                if pair == name and k >= when:
+                    ev.final_opening = opening
+                    self._pending.remove((when, ev, pair))
+            if name not in grasps:
+                self._open[name] = opening >= threshold
+                continue
+            tcp = np.asarray(arm.fk(q[:-1]), dtype=float)
+            dist = float(np.linalg.norm(tcp[:3] - grasps[name][:3]) * 1000.0)
+            self._closest[name] = min(self._closest.get(name, math.inf), dist)
+            was_open = self._open.get(name, True)
+            self._open[name] = opening >= threshold
+            if was_open and opening < threshold:
+                sub = self.cfg["task"]["subtasks"][i]["name"]
+                ev = GraspEvent(t=round(t, 3), subtask=sub, pair=name, closest_mm=self._closest[name],
+                                **pose_error(tcp, grasps[name]))  # fmt: skip
+                self.events.append(ev)
+                self._pending.append((k + SETTLE_CHECKS * world.camera_every, ev, name))
+
+    def summary(self) -> list[dict[str, Any]]:
+        return [asdict(e) for e in self.events]
