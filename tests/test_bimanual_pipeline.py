@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 import pytest
+from lerobot_doctor import assert_structurally_sound
 from test_pipeline import _flow_module, _status
 
 ARMS = ["left/leader", "left/follower", "right/leader", "right/follower"]
@@ -39,6 +40,20 @@ def test_pegs_runs_every_stage_and_drives_both_followers(prefect_harness, tmp_pa
                             "aggregate.bihil": "disabled"}  # fmt: skip
     print("pegs, wall s per stage:", {s["id"]: round(s["wall_s"], 1) for s in doc["stages"]})
 
+    # A recording opens with the mcap library in Foxglove's schemas: every arm's joint states, four cameras.
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    schemas, first = {}, {}
+    with (tmp_path / "raw" / "pegs" / "pegs_000.mcap").open("rb") as f:
+        for schema, channel, _, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            schemas[channel.topic] = schema.name
+            first.setdefault(channel.topic, decoded)
+    assert schemas == {**{f"/{a}/joint_states": "foxglove.JointStates" for a in ARMS},
+                       **{f"/camera/{c}/compressed": "foxglove.CompressedImage" for c in CAMERAS}}  # fmt: skip
+    assert all(len(first[f"/{a}/joint_states"].joints) == 7 for a in ARMS)
+    assert all(first[f"/camera/{c}/compressed"].data[:2] == b"\xff\xd8" for c in CAMERAS)  # JPEG
+
     # The data layer kept every arm and camera of the recordings.
     dabi = json.loads((tmp_path / "processed" / "pegs" / "dabi" / "meta.json").read_text())
     assert dabi["arms"] == ARMS and dabi["cameras"] == CAMERAS
@@ -58,3 +73,17 @@ def test_pegs_runs_every_stage_and_drives_both_followers(prefect_harness, tmp_pa
     table = (ev / "comparison.md").read_text()
     assert "pick_rectangle" in table and "insert_three_prong" in table
     assert Path(ev / "bihil" / "report.md").is_file()
+
+    # The LeRobot v3 export of the bimanual dataset: our checker and LeRobot's dataset doctor find it sound, as
+    # for balls (tests/test_export.py); four videos, the 2 x 7 joints' angle, velocity and torque.
+    from bihil.config import compose_config, to_dict
+    from bihil.data.lerobot_export import check_lerobot_v3, export_for_config
+
+    root = export_for_config(to_dict(compose_config(["profile=test", *dirs, *PEGS_OVERRIDES])))
+    assert check_lerobot_v3(root) == []
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["features"]["observation.state"]["shape"] == [42] and info["features"]["action"]["shape"] == [42]
+    assert sorted(k for k in info["features"] if k.startswith("observation.images.")) == sorted(
+        f"observation.images.{c}" for c in CAMERAS
+    )
+    assert_structurally_sound(root)

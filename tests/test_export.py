@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
+from lerobot_doctor import assert_structurally_sound
 from synthetic_dataset import ARM_CODE, JOINT_NAMES, frame_brightness, write_synthetic_dataset
 from test_annotations import load_flow
 
@@ -155,3 +156,5 @@ def test_annotate_augment_export_run_on_the_converters_output(make_cfg):
     assert check_lerobot_v3(root) == []
     info = json.loads((root / "meta" / "info.json").read_text())
     assert info["features"]["observation.state"]["names"][0].startswith("follower.")
+    # LeRobot's own dataset doctor reads it as a v3 dataset (the bimanual export: tests/test_bimanual_pipeline.py).
+    assert_structurally_sound(root)
