@@ -28,7 +28,7 @@ from mcap_ros2.decoder import DecoderFactory
 from bihil.config.source import Ros2ArmConfig, Ros2Config
 from bihil.data.cdr import QUANTITIES, JointStates, decode_joint_states_bulk
 from bihil.data.resample import NS_PER_S, StreamStats, grid, interpolate, nearest, stream_stats
-from bihil.record.reader import RecordingError, _walk_file
+from bihil.record.reader import RecordingError, walk_file
 from bihil.record.writer import METADATA_NAME, EpisodeRecording
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
@@ -92,7 +92,7 @@ class _Topic:
 
 
 def _topics(path: Path, data: bytes) -> tuple[dict[str, _Topic], dict[str, dict[str, str]]]:
-    walk = _walk_file(path, data)
+    walk = walk_file(path, data)
     out: dict[str, _Topic] = {}
     for cid, c in walk.channels.items():
         times, bufs, starts, ends = walk.messages.get(cid, ([], [], [], []))

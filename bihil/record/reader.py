@@ -57,7 +57,7 @@ class RecordingError(ValueError):
         super().__init__(f"{path}: {problem}")
 
 
-class _Walk:
+class McapWalk:
     """Schemas, channels, metadata and message locations found in one pass over the records."""
 
     def __init__(self) -> None:
@@ -72,7 +72,7 @@ def _opname(op: int) -> str:
     return _OPCODE_NAMES.get(op, f"opcode 0x{op:02x}")
 
 
-def _walk_records(raw: bytes, start: int, end: int, walk: _Walk, where: str, path: Path) -> int | None:
+def _walk_records(raw: bytes, start: int, end: int, walk: McapWalk, where: str, path: Path) -> int | None:
     """Walk the records in raw[start:end]; the offset after the footer record if one ends the walk."""
     buf = memoryview(raw)
     pos = start
@@ -129,7 +129,7 @@ def _walk_records(raw: bytes, start: int, end: int, walk: _Walk, where: str, pat
     return None
 
 
-def _read_chunk(buf: memoryview, body: int, end: int, walk: _Walk, path: Path) -> None:
+def _read_chunk(buf: memoryview, body: int, end: int, walk: McapWalk, path: Path) -> None:
     try:
         _, _, usize, ucrc = _CHUNK_HEAD.unpack_from(buf, body)
         (clen,) = struct.unpack_from("<I", buf, body + 28)
@@ -169,10 +169,13 @@ def _read_chunk(buf: memoryview, body: int, end: int, walk: _Walk, path: Path) -
         raise RecordingError(path, f"corrupt chunk at byte {body - 9}: it holds a footer record")
 
 
-def _walk_file(path: Path, data: bytes) -> _Walk:
+def walk_file(path: Path, data: bytes) -> McapWalk:
+    """One pass over a whole MCAP file's bytes (the episode reader's and the ROS 2 bag reader's): its schemas,
+    channels, metadata and where every message is; a file without the magic, the footer or the closing magic is
+    refused with a `RecordingError` naming it."""
     if len(data) < _MAGIC_LEN or data[:_MAGIC_LEN] != MCAP0_MAGIC:
         raise RecordingError(path, "not an MCAP file (no MCAP magic at the start)")
-    walk = _Walk()
+    walk = McapWalk()
     footer_end = _walk_records(data, _MAGIC_LEN, len(data), walk, "the file", path)
     if footer_end is None:
         raise RecordingError(path, f"truncated: no footer record in {len(data)} bytes; the recording was not finished")
@@ -233,7 +236,7 @@ def read_episode_mcap(path: str | Path, *, data: bytes | None = None) -> Episode
             data = path.read_bytes()
         except OSError as e:
             raise RecordingError(path, f"cannot read: {e}") from e
-    walk = _walk_file(path, data)
+    walk = walk_file(path, data)
 
     if METADATA_NAME not in walk.metadata:
         raise RecordingError(path, f"no {METADATA_NAME!r} metadata record")
