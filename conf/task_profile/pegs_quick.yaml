@@ -1,5 +1,16 @@
 # @package _global_
 # task=pegs, profile=quick (conf/config.yaml composes it after both).
+# 42 demonstrations: 38 for training (-> 380 with DABI), 4 held out; the profile has 20 + 2. Measured 2026-12-21
+# (docs/results.md), the Bi-HIL low level under the oracle high level on the evaluation's first trials: with 38 it
+# picked the first peg in 8 of 10; with 20 (2026-12-18, demonstrations before the lining-up hand, which changes
+# only the insertions) in none of 4, and trained on to 4000 steps in none of 8.
+n_episodes: 42
+low:
+  # A 3x4 feature map a camera (output stride 16) instead of 2x2: the pegs are 16-24 mm across, a few pixels of
+  # the top camera. Same demonstrations and 10 trials: the first pick in 10 of 10 (stride 32: 8 of 10), the
+  # first insertion in 2 (0); with the trained high level 10 (7) and 1 (0). A training step costs x1.17
+  # (bench/low_level.py --variants "task=pegs" "task=pegs low.backbone_output_stride=16").
+  backbone_output_stride: 16
 eval:
   # One configuration, so 20 trials of it: the paper-table figures are out of 20 (balls: 10 per configuration x 2).
   trials_per_configuration: 20
