@@ -2,12 +2,13 @@
 
     .venv/bin/python bench/grasp_miss.py OUT.json SYSTEM TRIALS SECONDS [hydra overrides...]
 
-Runs the first TRIALS trials of SYSTEM (an `eval.variants` name: `oracle_high_bihil` for a trained low level under
-the scripted high level, `oracle` for the control) on the evaluation's seed stream, each cut at SECONDS of
-simulated time, one at a time, and writes every grasp the probe saw and each trial's outcome to OUT.json; prints
-per subtask the median distance of the TCP from the scripted grasp when the gripper starts to close, and the share
-of closes that end on something (opening above a quarter of the open width). Trained systems read their models
-from the runs directory as `flows/evaluate.py` does (run it from the pipeline's directory).
+TRIALS: N (the first N) or A:B (A .. B-1, e.g. ones a table does not use) of the evaluation's trial plan, in its
+order (configuration by configuration). Runs those trials of SYSTEM (an `eval.variants` name: `oracle_high_bihil`
+for a trained low level under the scripted high level, `oracle` for the control) on the evaluation's seed stream,
+each cut at SECONDS of simulated time, one at a time, and writes every grasp the probe saw and each trial's outcome
+to OUT.json; prints per subtask the median distance of the TCP from the scripted grasp when the gripper starts to
+close, and the share of closes that end on something (opening above a quarter of the open width). Trained systems
+read their models from the runs directory as `flows/evaluate.py` does (run it from the pipeline's directory).
 """
 
 from __future__ import annotations
@@ -33,7 +34,10 @@ def main(argv: list[str]) -> None:
     out, system, n, seconds, *overrides = argv
     cfg = to_dict(compose_config(overrides))
     cfg["eval"]["time_limit_s"] = float(seconds)
-    trials = trial_plan(cfg, system)[: int(n)]
+    first, stop = (int(v) for v in n.split(":")) if ":" in n else (0, int(n))
+    per_conf = -(-stop // len(cfg["task"]["configurations"]))
+    cfg["eval"]["trials_per_configuration"] = max(int(cfg["eval"]["trials_per_configuration"]), per_conf)
+    trials = trial_plan(cfg, system)[first:stop]
     rows = []
     for trial in trials:
         probe = GraspProbe(cfg)
