@@ -83,6 +83,12 @@ def test_pegs_runs_every_stage_and_drives_both_followers(prefect_harness, tmp_pa
     assert check_lerobot_v3(root) == []
     info = json.loads((root / "meta" / "info.json").read_text())
     assert info["features"]["observation.state"]["shape"] == [42] and info["features"]["action"]["shape"] == [42]
+    names = info["features"]["observation.state"]["names"]
+    assert (
+        names[:2] == ["left/follower.joint1.pos", "left/follower.joint2.pos"]
+        and names[-1] == "right/follower.gripper.effort"
+    )
+    assert info["features"]["action"]["names"][0] == "left/leader.joint1.pos"
     assert sorted(k for k in info["features"] if k.startswith("observation.images.")) == sorted(
         f"observation.images.{c}" for c in CAMERAS
     )

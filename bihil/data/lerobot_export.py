@@ -77,12 +77,14 @@ def _arms(info: dict[str, Any], role: str) -> list[str]:
 
 def _state_names(arms: list[str], joint_names: Any, joints: pa.Table) -> list[str]:
     """`<arm>.<joint>.pos|vel|effort`; joint names per arm (a dict, as the recorder writes them) or shared
-    (a list), else `joint<i>` from the column width."""
+    (a list), else `joint<i>` from the column width. A name the recorder prefixed with its arm
+    (`left/follower/joint1`) loses the prefix: `left/follower.joint1.pos`, not `left/follower.left/follower/...`."""
     out = []
     for arm in arms:
         names = joint_names.get(arm) if isinstance(joint_names, dict) else joint_names
         width = joints[joint_column(arm, "position")].type.list_size
         names = list(names) if names and len(names) == width else [f"joint{i}" for i in range(width)]
+        names = [j.removeprefix(f"{arm}/") for j in names]
         out += [f"{arm}.{j}.{_QUANTITY_SUFFIX[q]}" for q in JOINT_QUANTITIES for j in names]
     return out
 
