@@ -14,6 +14,11 @@ low:
 eval:
   # One configuration, so 20 trials of it: the paper-table figures are out of 20 (balls: 10 per configuration x 2).
   trials_per_configuration: 20
+  # A trial ends once no subtask has completed for 30 s (a failure, "stalled"), not at the 90 s limit. The 42
+  # demonstrations' longest subtask took 9.1 s; in the 40 trained trials of 2026-12-21 the longest wait between two
+  # completions was 10.7 s, and ending them this way would have changed no outcome and cut their simulated time to
+  # x0.37-0.43 (the trials that stall run most of the evaluation's time).
+  stall_s: 30.0
 aggregate:
   # No aggregation rounds: each round would roll every trained high level out 40 times (about 50 s of 4-arm
   # simulation and 4 cameras each on this machine, docs/results.md) and the 2 h budget of the pipeline goes to the
