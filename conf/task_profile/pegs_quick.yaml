@@ -7,8 +7,9 @@
 n_episodes: 42
 low:
   # A 3x4 feature map a camera (output stride 16) instead of 2x2: the pegs are 16-24 mm across, a few pixels of
-  # the top camera. Same demonstrations and 10 trials: the first pick in 10 of 10 (stride 32: 8 of 10), the
-  # first insertion in 2 (0); with the trained high level 10 (7) and 1 (0). A training step costs x1.17
+  # the top camera. Same demonstrations, oracle high level, evaluation trials 0-19: the first pick in 20 of 20
+  # (stride 32: 18), the first insertion in 4 (1); with the trained high level 20 (17) and 3 (1); trials 10-19
+  # alone, which chose nothing: 10 (10) and 2 (1) both ways. A modest gain, at x1.17 a training step
   # (bench/low_level.py --variants "task=pegs" "task=pegs low.backbone_output_stride=16").
   backbone_output_stride: 16
 eval:
