@@ -46,7 +46,6 @@ def main(argv: list[str]) -> None:
         print(f"trial {trial.trial} seed {trial.seed}: {len(r.completed)} subtasks; closes: "
               + ", ".join(f"{e['subtask']} {e['dist_mm']:.0f} mm" for e in probe.summary()), flush=True)  # fmt: skip
     Path(out).write_text(json.dumps({"system": system, "seconds": float(seconds), "trials": rows}, indent=1))
-    open_w = {name: float(ps.pair.arm.grip_open) for name, ps in _pairs(cfg).items()}
     by_sub: dict[str, list[dict]] = {}
     for row in rows:
         for e in row["events"]:
@@ -61,21 +60,11 @@ def main(argv: list[str]) -> None:
             vals = [e[key] for e in evs if e[key] is not None]
             return f"{float(np.median(vals)):.1f}" if vals else "-"  # "-": a 4-DOF arm has no opening angle
 
-        held = sum(1 for e in evs if (e["final_opening"] or 0.0) > HELD_FRACTION * open_w[e["pair"]])
+        held = sum(1 for e in evs if (e["final_opening"] or 0.0) > HELD_FRACTION * e["grip_open"])
         print(
             f"  {sub}: {len(evs)}, {med('dist_mm')} ({med('dx_mm')}, {med('dy_mm')}, {med('dz_mm')}), "
             f"{med('closest_mm')}, {med('opening_deg')}, {held} / {len(evs)}"
         )
-
-
-def _pairs(cfg):
-    from bihil.sim.episode import SimWorld
-
-    world = SimWorld(cfg, cfg["task"]["configurations"][0], 0, render=False)
-    try:
-        return world.pairs
-    finally:
-        world.close()
 
 
 if __name__ == "__main__":

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from bihil.sim.task import GRIP_CLOSE
+from bihil.sim.alpha import quat_to_mat
+from bihil.sim.task import GRIP_CLOSE, angle_between
 
 SETTLE_CHECKS = 50  # checks (at the camera rate) after a close starts at which its final opening is read
 
@@ -36,22 +37,8 @@ class GraspEvent:
     closest_mm: float  # the closest the TCP came to the grasp point in this subtask before closing
     axis_deg: float | None  # angle between the finger axes (6-DOF arms)
     opening_deg: float | None  # angle between the opening directions, modulo 180 degrees
+    grip_open: float  # the arm's open gripper [m] / [rad], what final_opening compares with
     final_opening: float | None = None  # the gripper joint SETTLE_CHECKS checks later [m] / [rad]
-
-
-def _rot(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _deg(u: np.ndarray, v: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip(np.dot(u, v), -1.0, 1.0))))
 
 
 def pose_error(tcp: np.ndarray, grasp: np.ndarray) -> dict[str, float | None]:
@@ -63,9 +50,11 @@ def pose_error(tcp: np.ndarray, grasp: np.ndarray) -> dict[str, float | None]:
         "axis_deg": None, "opening_deg": None,
     }  # fmt: skip
     if len(tcp) == 7 and len(grasp) == 7:
-        r_t, r_g = _rot(np.asarray(tcp[3:])), _rot(np.asarray(grasp[3:]))
-        out["axis_deg"] = _deg(r_t[:, 2], r_g[:, 2])
-        out["opening_deg"] = min(_deg(r_t[:, 1], r_g[:, 1]), _deg(-r_t[:, 1], r_g[:, 1]))
+        r_t, r_g = quat_to_mat(tcp[3:]), quat_to_mat(grasp[3:])
+        out["axis_deg"] = math.degrees(angle_between(r_t[:, 2], r_g[:, 2]))
+        out["opening_deg"] = math.degrees(
+            min(angle_between(r_t[:, 1], r_g[:, 1]), angle_between(-r_t[:, 1], r_g[:, 1]))
+        )
     return out
 
 
@@ -126,7 +115,7 @@ class GraspProbe:
             if was_open and opening < threshold:
                 sub = self.cfg["task"]["subtasks"][i]["name"]
                 ev = GraspEvent(t=round(t, 3), subtask=sub, pair=name, closest_mm=self._closest[name],
-                                **pose_error(tcp, grasps[name]))  # fmt: skip
+                                grip_open=float(arm.grip_open), **pose_error(tcp, grasps[name]))  # fmt: skip
                 self.events.append(ev)
                 self._pending.append((k + SETTLE_CHECKS * world.camera_every, ev, name))
 
