@@ -67,14 +67,14 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   dropout: 0.0
   beta: 10.0
   schedule: {steps: 2000, batch_size: 32, log_interval: 20, val_interval: 250, checkpoint_interval: 250, grad_clip_norm: 10.0, val_metric: val/l1_prior, warmup_steps: 100, lr_decay: cosine}
-# Two rounds of closed-loop data for every trained high level (flows/aggregate.py): 40 rollouts of the system
-# a round (20 a configuration), labelled by the simulator's subtask checks, and the high level trained again on
-# demos + rollouts. The 20 demonstrations never show the arm hovering at a knob it failed to grip or closing
-# beside a ball; in closed loop the high level met those states and skipped or stalled. Bi-HIL, the 20 eval
-# trials: 11 / 20 without, 16 / 20 with the two rounds; ~23 min of the pipeline a variant on 2 cores
-# (docs/results.md, `aggregate.rounds`, 2026-12-15). 0 switches it off.
+# No aggregation rounds by default (flows/aggregate.py, `aggregate.rounds=2` turns two on): each round rolls
+# every trained high level out 40 times, labels the rollouts by the simulator's subtask checks and trains the
+# high level again on demos + rollouts. On the 20 eval trials Bi-HIL made 16 / 20 with two rounds and 11 / 20
+# without, but on fresh seeds the gain did not hold: 27 against 18 / 40 (stream 31337) and 22 against 26 / 40
+# (a user's unseen stream), 49 against 44 / 80 together, for 74 of the main command's 138 min on 2 cores
+# (docs/results.md, `aggregate.rounds`, 2026-12-15/16).
 aggregate:
-  rounds: 2
+  rounds: 0
 eval:  # closed loop: 10 trials per configuration (20 for balls' two; conf/task_profile/ gives one-configuration tasks 20)
   trials_per_configuration: 10
 pipeline:
