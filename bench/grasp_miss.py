@@ -7,7 +7,9 @@ order (configuration by configuration). Runs those trials of SYSTEM (an `eval.va
 for a trained low level under the scripted high level, `oracle` for the control) on the evaluation's seed stream,
 each cut at SECONDS of simulated time, one at a time, and writes every grasp the probe saw and each trial's outcome
 to OUT.json; prints per subtask the median distance of the TCP from the scripted grasp when the gripper starts to
-close, and the share of closes that end on something (opening above a quarter of the open width). Trained systems
+close, the share of closes that end on something (opening above a quarter of the open width), and across trials
+whether the closes follow the object (`grasp_probe.follow_slopes`: a slope near 0 is a policy that goes to one
+spot wherever the object stands). Trained systems
 read their models from the runs directory as `flows/evaluate.py` does (run it from the pipeline's directory).
 """
 
@@ -28,7 +30,7 @@ def main(argv: list[str]) -> None:
 
     from bihil.config import compose_config, to_dict
     from bihil.eval.closed_loop import run_rollouts, trial_plan
-    from bihil.eval.grasp_probe import GraspProbe
+    from bihil.eval.grasp_probe import GraspProbe, follow_slopes
     from bihil.eval.stage import policies_for
 
     out, system, n, seconds, *overrides = argv
@@ -65,6 +67,14 @@ def main(argv: list[str]) -> None:
             f"  {sub}: {len(evs)}, {med('dist_mm')} ({med('dx_mm')}, {med('dy_mm')}, {med('dz_mm')}), "
             f"{med('closest_mm')}, {med('opening_deg')}, {held} / {len(evs)}"
         )
+        first = [next(e for e in row["events"] if e["subtask"] == sub) for row in rows
+                 if any(e["subtask"] == sub for e in row["events"])]  # fmt: skip
+        slopes = follow_slopes(first)
+        if slopes:
+            print("    first close a trial, across trials (base x, y): grasp spread / TCP spread [mm], slope of TCP on "
+                  "grasp (1: follows the object, 0: one spot): "
+                  + "; ".join(f"{a} {v['grasp_std_mm']:.1f} / {v['tcp_std_mm']:.1f}, {v['slope']:.2f}"
+                              for a, v in slopes.items()))  # fmt: skip
 
 
 if __name__ == "__main__":

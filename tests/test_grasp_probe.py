@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bihil.eval.closed_loop import TrialSpec, run_rollouts
-from bihil.eval.grasp_probe import GraspProbe, pose_error
+from bihil.eval.grasp_probe import GraspProbe, follow_slopes, pose_error
 from bihil.eval.policies import HoldPolicy, OraclePolicy
 from bihil.eval.schedule import HierarchySchedule
 
@@ -69,3 +69,20 @@ def test_the_scripted_hands_closes_land_on_its_grasps_and_a_still_hand_gives_non
 def test_the_probe_refuses_a_threshold_outside_the_opening(make_cfg):
     with pytest.raises(ValueError, match="close_fraction"):
         GraspProbe(make_cfg(), close_fraction=1.5)
+
+
+def test_follow_slopes_tell_a_policy_that_follows_the_object_from_one_that_goes_to_one_spot():
+    rng = np.random.default_rng(0)
+    grasps = rng.normal(0.0, 5.0, (8, 3)) + [300.0, -50.0, 40.0]
+
+    def events(tcp):
+        return [{"grasp_mm": list(g), "dx_mm": t[0] - g[0], "dy_mm": t[1] - g[1], "dz_mm": t[2] - g[2]}
+                for g, t in zip(grasps, tcp, strict=True)]  # fmt: skip
+
+    follows = follow_slopes(events(grasps + [-10.0, 9.0, 0.0]))  # off by a constant, but following
+    blind = follow_slopes(events(np.tile([290.0, -41.0, 40.0], (8, 1)) + rng.normal(0.0, 0.5, (8, 3))))
+    for axis in "xy":
+        assert follows[axis]["slope"] == pytest.approx(1.0)
+        assert follows[axis]["tcp_std_mm"] == pytest.approx(follows[axis]["grasp_std_mm"])
+        assert abs(blind[axis]["slope"]) < 0.2 and blind[axis]["tcp_std_mm"] < 1.0 < blind[axis]["grasp_std_mm"]
+    assert follow_slopes(events(grasps)[:2]) is None  # too few to say

@@ -31,6 +31,7 @@ from bihil.policy.low_level import (
     load_policy,
     masked_l1,
 )
+from bihil.policy.keypoints import SpatialSoftmax
 from bihil.train.low_level_dataset import LowLevelDataError, load_split
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -489,6 +490,41 @@ def test_output_stride_16_gives_a_finer_map_from_the_same_parameters():
     assert fine.features(x).shape[-2:] == feature_hw(48, 64, BackboneSpec(output_stride=16)) == (3, 4)
     with pytest.raises(ValueError, match="output_stride 8"):
         BackboneSpec(output_stride=8)
+
+
+def test_spatial_softmax_finds_the_peak_where_it_is():
+    kp = SpatialSoftmax(1, 1)
+    with torch.no_grad():
+        kp.detect.weight.fill_(1.0)
+        kp.detect.bias.zero_()
+        kp.log_temperature.fill_(math.log(0.01))  # sharp: the expectation sits on the peak
+    x = torch.zeros(2, 1, 12, 16)
+    x[0, 0, 0, 15] = 1.0  # top right
+    x[1, 0, 6, 4] = 1.0
+    xy = kp(x)
+    assert xy.shape == (2, 1, 2)
+    assert torch.allclose(xy[0, 0], torch.tensor([1.0, -1.0]), atol=1e-4)
+    assert torch.allclose(xy[1, 0], torch.tensor([-1.0 + 2 * 4 / 15, -1.0 + 2 * 6 / 11]), atol=1e-4)
+
+
+def test_keypoints_add_one_token_a_camera_that_moves_with_the_image(make_cfg):
+    low = dict(make_cfg()["low"], variant="bihil", keypoints=4, keypoint_stride=4)
+    spec = _spec("bihil")
+    model = LowLevelPolicy(low, spec).eval()
+    plain = LowLevelPolicy(dict(low, keypoints=0), spec)
+    assert model.n_image_tokens == plain.n_image_tokens + len(spec.cameras)
+    batch = _batch(spec)
+    assert model(**batch).actions.shape == plain(**batch).actions.shape
+    # The keypoint token is read off the tapped stage: shifting the image moves its coordinates.
+    x = batch["images"][:, 0].float() / 255.0
+    _, tapped = model.backbone(x, None, tap=model.keypoint_stage)
+    shifted = torch.roll(x, shifts=16, dims=-1)
+    _, tapped2 = model.backbone(shifted, None, tap=model.keypoint_stage)
+    assert not torch.allclose(model.keypoints(tapped), model.keypoints(tapped2))
+    with pytest.raises(ValueError, match="keypoint_stride=3"):
+        LowLevelPolicy(dict(low, keypoint_stride=3), spec)
+    with pytest.raises(ValueError, match="keypoints=-1"):
+        LowLevelPolicy(dict(low, keypoints=-1), spec)
 
 
 def test_space_to_depth_sees_the_full_image_at_the_half_size_cost(tmp_path):

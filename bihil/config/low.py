@@ -66,6 +66,11 @@ class LowLevelConfig:
     # 2: the image (image_height x image_width) folded 2x2 into channels before the stem, so the backbone
     # runs at the cost of an image half the size but its stem sees every pixel (bihil/policy/efficientnet.py).
     backbone_space_to_depth: int = 1
+    # > 0: this many spatial-softmax keypoints a camera (bihil/policy/keypoints.py), read off the last MBConv
+    # stage whose output has `keypoint_stride` over the folded image (4: 12x16 cells of a 48x64 fold), their
+    # expected (x, y) one more token a camera beside the feature map's. 0: none.
+    keypoints: int = 0
+    keypoint_stride: int = 4
     backbone_weights: str = ""  # a torchvision efficientnet_b0 state_dict file; empty: random init
     film: bool = True  # FiLM after every MBConv block (only variants with an instruction)
     # Images are resized to this inside the model (0: the camera's size), so training and runtime agree.

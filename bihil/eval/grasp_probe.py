@@ -38,6 +38,7 @@ class GraspEvent:
     axis_deg: float | None  # angle between the finger axes (6-DOF arms)
     opening_deg: float | None  # angle between the opening directions, modulo 180 degrees
     grip_open: float  # the arm's open gripper [m] / [rad], what final_opening compares with
+    grasp_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the scripted grasp's position, the arm's base frame
     final_opening: float | None = None  # the gripper joint SETTLE_CHECKS checks later [m] / [rad]
 
 
@@ -55,6 +56,26 @@ def pose_error(tcp: np.ndarray, grasp: np.ndarray) -> dict[str, float | None]:
         out["opening_deg"] = math.degrees(
             min(angle_between(r_t[:, 1], r_g[:, 1]), angle_between(-r_t[:, 1], r_g[:, 1]))
         )
+    return out
+
+
+def follow_slopes(events: list[dict[str, Any]], min_events: int = 3) -> dict[str, dict[str, float]] | None:
+    """Across trials, does a policy close where the object is? Per horizontal base axis of the events' grasps
+    (one subtask's, one pair's): the spread (std, mm) of the scripted grasp, of the policy's TCP at the close, and
+    the least-squares slope of TCP on grasp: 1 follows the object, 0 goes to one spot wherever it stands. None:
+    fewer than `min_events` events or grasps that do not vary."""
+    if len(events) < min_events:
+        return None
+    g = np.array([e["grasp_mm"] for e in events], dtype=float)
+    tcp = g + np.array([[e["dx_mm"], e["dy_mm"], e["dz_mm"]] for e in events], dtype=float)
+    out = {}
+    for i, axis in enumerate("xy"):
+        var = float(np.var(g[:, i]))
+        if var <= 0.0:
+            return None
+        cov = float(np.mean((g[:, i] - g[:, i].mean()) * (tcp[:, i] - tcp[:, i].mean())))
+        out[axis] = {"grasp_std_mm": float(np.std(g[:, i])), "tcp_std_mm": float(np.std(tcp[:, i])),
+                     "slope": cov / var}  # fmt: skip
     return out
 
 
@@ -114,8 +135,10 @@ class GraspProbe:
             self._open[name] = opening >= threshold
             if was_open and opening < threshold:
                 sub = self.cfg["task"]["subtasks"][i]["name"]
+                grasp_mm = tuple(float(v) * 1000.0 for v in grasps[name][:3])
                 ev = GraspEvent(t=round(t, 3), subtask=sub, pair=name, closest_mm=self._closest[name],
-                                grip_open=float(arm.grip_open), **pose_error(tcp, grasps[name]))  # fmt: skip
+                                grip_open=float(arm.grip_open), grasp_mm=grasp_mm,
+                                **pose_error(tcp, grasps[name]))  # fmt: skip
                 self.events.append(ev)
                 self._pending.append((k + SETTLE_CHECKS * world.camera_every, ev, name))
 

@@ -168,6 +168,7 @@ class EfficientNet(nn.Module):
         layers: list[nn.Module] = [ConvNormAct(spec.in_channels, stages[0][3], 3, stride=2)]
         block_id = 0
         self.block_channels: list[int] = []
+        self.stage_channels = [s[4] for s in stages]
         for expand, kernel, stride, cin, cout, n in stages:
             stage: list[nn.Module] = []
             for i in range(n):
@@ -215,19 +216,28 @@ class FilmEfficientNet(nn.Module):
         self.film = nn.ModuleList(FiLM(film_dim, c) for c in self.backbone.block_channels) if film_dim else None
         self.out_channels = self.backbone.out_channels
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, cond: torch.Tensor | None = None, tap: int | None = None
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """The feature map; with `tap` (an MBConv stage index), also that stage's (modulated) output."""
         f = self.backbone.features
         x = f[0](self.backbone.fold(x))
-        k = 0
-        for stage in f[1 : 1 + len(B0_STAGES)]:
+        k, tapped = 0, None
+        for i, stage in enumerate(f[1 : 1 + len(B0_STAGES)]):
             for block in stage:
                 x = block(x)
                 if self.film is not None and cond is not None:
                     x = self.film[k](x, cond)
                 k += 1
+            if i == tap:
+                tapped = x
         for layer in f[1 + len(B0_STAGES) :]:
             x = layer(x)
-        return x
+        if tap is None:
+            return x
+        if tapped is None:
+            raise ValueError(f"backbone: no MBConv stage {tap} to tap (it has {len(B0_STAGES)})")
+        return x, tapped
 
 
 def load_backbone_weights(backbone: EfficientNet, path: str | Path) -> list[str]:
@@ -264,6 +274,15 @@ def load_backbone_weights(backbone: EfficientNet, path: str | Path) -> list[str]
         )
     backbone.load_state_dict(feats, strict=False)
     return ignored
+
+
+def stage_output_strides(spec: BackboneSpec) -> list[int]:
+    """Each MBConv stage's output stride over the folded image (the stem halves it first)."""
+    out, stride = [], 2
+    for s in spec.stage_strides():
+        stride *= s
+        out.append(stride)
+    return out
 
 
 def feature_hw(height: int, width: int, spec: BackboneSpec) -> tuple[int, int]:

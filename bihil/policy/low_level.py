@@ -34,7 +34,9 @@ from bihil.policy.efficientnet import (
     FilmEfficientNet,
     feature_hw,
     load_backbone_weights,
+    stage_output_strides,
 )
+from bihil.policy.keypoints import KEYPOINT_DIMS, SpatialSoftmax
 from bihil.variants import LOW_VARIANTS, LowVariant, get_low_variant
 
 POLICY_FORMAT = 2  # bump when the saved policy file's layout changes
@@ -159,7 +161,20 @@ class LowLevelPolicy(nn.Module):
             load_backbone_weights(self.backbone.backbone, cfg.backbone_weights)
         self.input_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
         fh, fw = feature_hw(*self.image_hw, bspec)
-        self.n_image_tokens = len(spec.cameras) * fh * fw
+        self.keypoint_stage: int | None = None
+        if cfg.keypoints < 0:
+            raise ValueError(f"low.keypoints={cfg.keypoints}: expected >= 0 (0: no keypoint token)")
+        if cfg.keypoints:
+            strides = stage_output_strides(bspec)
+            if cfg.keypoint_stride not in strides:
+                raise ValueError(
+                    f"low.keypoint_stride={cfg.keypoint_stride}: the backbone's stages end at strides {sorted(set(strides))}"
+                )
+            self.keypoint_stage = max(i for i, s in enumerate(strides) if s == cfg.keypoint_stride)
+            self.keypoints = SpatialSoftmax(self.backbone.backbone.stage_channels[self.keypoint_stage], cfg.keypoints)
+            self.keypoint_proj = nn.Linear(KEYPOINT_DIMS * cfg.keypoints, d)
+        self.tokens_per_camera = fh * fw + int(cfg.keypoints > 0)
+        self.n_image_tokens = len(spec.cameras) * self.tokens_per_camera
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -236,8 +251,13 @@ class LowLevelPolicy(nn.Module):
             x = F.interpolate(x, size=self.image_hw, mode="area")
         x = (x - self.pixel_mean) / self.pixel_std
         cond = instruction.repeat_interleave(c, dim=0) if instruction is not None else None
-        feats = self.input_proj(self.backbone(x, cond))  # (B*C, d, h, w)
-        return feats.flatten(2).transpose(1, 2).reshape(b, -1, feats.shape[1])
+        if self.keypoint_stage is None:
+            feats = self.input_proj(self.backbone(x, cond))  # (B*C, d, h, w)
+            return feats.flatten(2).transpose(1, 2).reshape(b, -1, feats.shape[1])
+        out, tapped = self.backbone(x, cond, tap=self.keypoint_stage)
+        feats = self.input_proj(out).flatten(2).transpose(1, 2)  # (B*C, h*w, d)
+        kp = self.keypoint_proj(self.keypoints(tapped).flatten(1))[:, None]  # (B*C, 1, d)
+        return torch.cat([feats, kp], dim=1).reshape(b, -1, feats.shape[-1])
 
     def forward(
         self,
