@@ -19,6 +19,7 @@ from bihil.policy.efficientnet import (
     fold_batchnorm,
     load_backbone_weights,
 )
+from bihil.policy.keypoints import SpatialSoftmax
 from bihil.policy.low_level import (
     QUANTITIES_FORCE,
     QUANTITIES_NO_FORCE,
@@ -31,7 +32,6 @@ from bihil.policy.low_level import (
     load_policy,
     masked_l1,
 )
-from bihil.policy.keypoints import SpatialSoftmax
 from bihil.train.low_level_dataset import LowLevelDataError, load_split
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

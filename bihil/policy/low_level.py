@@ -168,7 +168,8 @@ class LowLevelPolicy(nn.Module):
             strides = stage_output_strides(bspec)
             if cfg.keypoint_stride not in strides:
                 raise ValueError(
-                    f"low.keypoint_stride={cfg.keypoint_stride}: the backbone's stages end at strides {sorted(set(strides))}"
+                    f"low.keypoint_stride={cfg.keypoint_stride}: the backbone's stages end at strides "
+                    f"{sorted(set(strides))}"
                 )
             self.keypoint_stage = max(i for i, s in enumerate(strides) if s == cfg.keypoint_stride)
             self.keypoints = SpatialSoftmax(self.backbone.backbone.stage_channels[self.keypoint_stage], cfg.keypoints)
