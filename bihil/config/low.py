@@ -68,7 +68,9 @@ class LowLevelConfig:
     backbone_space_to_depth: int = 1
     # > 0: this many spatial-softmax keypoints a camera (bihil/policy/keypoints.py), read off the last MBConv
     # stage whose output has `keypoint_stride` over the folded image (4: 12x16 cells of a 48x64 fold), their
-    # expected (x, y) one more token a camera beside the feature map's. 0: none.
+    # expected (x, y) one more token a camera beside the feature map's. 0: none. Pegs, 16 keypoints (2026-12-22,
+    # docs/results.md): the learned grasp still hardly follows the peg (slope 0.3 / -0.2 against 0.03 / 0.00),
+    # first insertion 1 / 20 against 3 / 20 without, so off by default.
     keypoints: int = 0
     keypoint_stride: int = 4
     backbone_weights: str = ""  # a torchvision efficientnet_b0 state_dict file; empty: random init
