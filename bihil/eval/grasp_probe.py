@@ -38,7 +38,7 @@ class GraspEvent:
     axis_deg: float | None  # angle between the finger axes (6-DOF arms)
     opening_deg: float | None  # angle between the opening directions, modulo 180 degrees
     grip_open: float  # the arm's open gripper [m] / [rad], what final_opening compares with
-    grasp_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the scripted grasp's position, the arm's base frame
+    grasp_mm: tuple[float, float, float]  # the scripted grasp's position, the arm's base frame
     final_opening: float | None = None  # the gripper joint SETTLE_CHECKS checks later [m] / [rad]
 
 
