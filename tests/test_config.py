@@ -77,7 +77,7 @@ def test_every_task_composes_with_every_profile(task, profile):
 
 
 def test_a_task_profile_file_wins_over_the_profile_and_the_command_line_over_both():
-    """conf/task_profile/pegs_quick.yaml: a one-configuration task gets 20 trials and no aggregation rounds under
+    """conf/task_profile/pegs_quick.yaml: a one-configuration task gets 20 trials (and pegs 42 demonstrations) under
     the quick profile; balls keeps the profile's values; an override on the command line still wins."""
     from pathlib import Path
 
@@ -90,6 +90,7 @@ def test_a_task_profile_file_wins_over_the_profile_and_the_command_line_over_bot
         assert (conf.parent / "profile" / f"{profile}.yaml").exists(), path
     pegs = to_dict(compose_config(["task=pegs"]))
     balls = to_dict(compose_config(["task=balls"]))
-    assert (pegs["eval"]["trials_per_configuration"], pegs["aggregate"]["rounds"]) == (20, 0)
-    assert (balls["eval"]["trials_per_configuration"], balls["aggregate"]["rounds"]) == (10, 2)
+    assert (pegs["eval"]["trials_per_configuration"], pegs["n_episodes"], pegs["aggregate"]["rounds"]) == (20, 42, 0)
+    assert (balls["eval"]["trials_per_configuration"], balls["n_episodes"]) == (10, 22)
     assert to_dict(compose_config(["task=pegs", "aggregate.rounds=1"]))["aggregate"]["rounds"] == 1
+    assert to_dict(compose_config(["task=pegs", "n_episodes=30"]))["n_episodes"] == 30
