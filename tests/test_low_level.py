@@ -517,10 +517,13 @@ def test_keypoints_add_one_token_a_camera_that_moves_with_the_image(make_cfg):
     assert model(**batch).actions.shape == plain(**batch).actions.shape
     # The keypoint token is read off the tapped stage: shifting the image moves its coordinates.
     x = batch["images"][:, 0].float() / 255.0
-    _, tapped = model.backbone(x, None, tap=model.keypoint_stage)
+    _, tapped = model.backbone.tapped(x, None, model.keypoint_stage)
     shifted = torch.roll(x, shifts=16, dims=-1)
-    _, tapped2 = model.backbone(shifted, None, tap=model.keypoint_stage)
+    _, tapped2 = model.backbone.tapped(shifted, None, model.keypoint_stage)
     assert not torch.allclose(model.keypoints(tapped), model.keypoints(tapped2))
+    assert plain.backbone.tapped(x, None, None)[1] is None
+    with pytest.raises(ValueError, match="no MBConv stage 7"):
+        model.backbone.tapped(x, None, 7)
     with pytest.raises(ValueError, match="keypoint_stride=3"):
         LowLevelPolicy(dict(low, keypoint_stride=3), spec)
     with pytest.raises(ValueError, match="keypoints=-1"):

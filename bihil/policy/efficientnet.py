@@ -216,10 +216,16 @@ class FilmEfficientNet(nn.Module):
         self.film = nn.ModuleList(FiLM(film_dim, c) for c in self.backbone.block_channels) if film_dim else None
         self.out_channels = self.backbone.out_channels
 
-    def forward(
-        self, x: torch.Tensor, cond: torch.Tensor | None = None, tap: int | None = None
-    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-        """The feature map; with `tap` (an MBConv stage index), also that stage's (modulated) output."""
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        """The feature map."""
+        return self.tapped(x, cond, None)[0]
+
+    def tapped(
+        self, x: torch.Tensor, cond: torch.Tensor | None, tap: int | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The feature map and, with `tap` (an MBConv stage index), that stage's (modulated) output; None without."""
+        if tap is not None and not 0 <= tap < len(B0_STAGES):
+            raise ValueError(f"backbone: no MBConv stage {tap} to tap (it has {len(B0_STAGES)})")
         f = self.backbone.features
         x = f[0](self.backbone.fold(x))
         k, tapped = 0, None
@@ -233,10 +239,6 @@ class FilmEfficientNet(nn.Module):
                 tapped = x
         for layer in f[1 + len(B0_STAGES) :]:
             x = layer(x)
-        if tap is None:
-            return x
-        if tapped is None:
-            raise ValueError(f"backbone: no MBConv stage {tap} to tap (it has {len(B0_STAGES)})")
         return x, tapped
 
 

@@ -174,8 +174,7 @@ class LowLevelPolicy(nn.Module):
             self.keypoint_stage = max(i for i, s in enumerate(strides) if s == cfg.keypoint_stride)
             self.keypoints = SpatialSoftmax(self.backbone.backbone.stage_channels[self.keypoint_stage], cfg.keypoints)
             self.keypoint_proj = nn.Linear(KEYPOINT_DIMS * cfg.keypoints, d)
-        self.tokens_per_camera = fh * fw + int(cfg.keypoints > 0)
-        self.n_image_tokens = len(spec.cameras) * self.tokens_per_camera
+        self.n_image_tokens = len(spec.cameras) * (fh * fw + int(cfg.keypoints > 0))
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -252,13 +251,11 @@ class LowLevelPolicy(nn.Module):
             x = F.interpolate(x, size=self.image_hw, mode="area")
         x = (x - self.pixel_mean) / self.pixel_std
         cond = instruction.repeat_interleave(c, dim=0) if instruction is not None else None
-        if self.keypoint_stage is None:
-            feats = self.input_proj(self.backbone(x, cond))  # (B*C, d, h, w)
-            return feats.flatten(2).transpose(1, 2).reshape(b, -1, feats.shape[1])
-        out, tapped = self.backbone(x, cond, tap=self.keypoint_stage)
-        feats = self.input_proj(out).flatten(2).transpose(1, 2)  # (B*C, h*w, d)
-        kp = self.keypoint_proj(self.keypoints(tapped).flatten(1))[:, None]  # (B*C, 1, d)
-        return torch.cat([feats, kp], dim=1).reshape(b, -1, feats.shape[-1])
+        out, tapped = self.backbone.tapped(x, cond, self.keypoint_stage)
+        tokens = self.input_proj(out).flatten(2).transpose(1, 2)  # (B*C, h*w, d)
+        if tapped is not None:  # one keypoint token a camera
+            tokens = torch.cat([tokens, self.keypoint_proj(self.keypoints(tapped).flatten(1))[:, None]], dim=1)
+        return tokens.reshape(b, -1, tokens.shape[-1])
 
     def forward(
         self,
