@@ -8,9 +8,9 @@ for a trained low level under the scripted high level, `oracle` for the control)
 each cut at SECONDS of simulated time, one at a time, and writes every grasp the probe saw and each trial's outcome
 to OUT.json; prints per subtask the median distance of the TCP from the scripted grasp when the gripper starts to
 close, the share of closes that end on something (opening above a quarter of the open width), and across trials
-whether the closes follow the object (`grasp_probe.follow_slopes`: a slope near 0 is a policy that goes to one
-spot wherever the object stands). Trained systems
-read their models from the runs directory as `flows/evaluate.py` does (run it from the pipeline's directory).
+whether the closes follow the object, configuration by configuration (`grasp_probe.follow_slopes`: a slope near 0
+is a policy that goes to one spot wherever the object stands). Trained systems read their models from the runs
+directory as `flows/evaluate.py` does (run it from the pipeline's directory).
 """
 
 from __future__ import annotations
@@ -44,8 +44,9 @@ def main(argv: list[str]) -> None:
     for trial in trials:
         probe = GraspProbe(cfg)
         (r,) = run_rollouts(cfg, policies_for(cfg, system, 1), [trial], watchers=[probe])
-        rows.append({"trial": trial.trial, "seed": trial.seed, "completed": r.completed, "events": probe.summary()})
-        print(f"trial {trial.trial} seed {trial.seed}: {len(r.completed)} subtasks; closes: "
+        rows.append({"configuration": trial.configuration, "trial": trial.trial, "seed": trial.seed,
+                     "completed": r.completed, "events": probe.summary()})  # fmt: skip
+        print(f"{trial.configuration} trial {trial.trial} seed {trial.seed}: {len(r.completed)} subtasks; closes: "
               + ", ".join(f"{e['subtask']} {e['dist_mm']:.0f} mm" for e in probe.summary()), flush=True)  # fmt: skip
     Path(out).write_text(json.dumps({"system": system, "seconds": float(seconds), "trials": rows}, indent=1))
     by_sub: dict[str, list[dict]] = {}
@@ -67,14 +68,16 @@ def main(argv: list[str]) -> None:
             f"  {sub}: {len(evs)}, {med('dist_mm')} ({med('dx_mm')}, {med('dy_mm')}, {med('dz_mm')}), "
             f"{med('closest_mm')}, {med('opening_deg')}, {held} / {len(evs)}"
         )
-        first = [next(e for e in row["events"] if e["subtask"] == sub) for row in rows
-                 if any(e["subtask"] == sub for e in row["events"])]  # fmt: skip
-        slopes = follow_slopes(first)
-        if slopes:
-            print("    first close a trial, across trials (base x, y): grasp spread / TCP spread [mm], slope of TCP on "
-                  "grasp (1: follows the object, 0: one spot): "
-                  + "; ".join(f"{a} {v['grasp_std_mm']:.1f} / {v['tcp_std_mm']:.1f}, {v['slope']:.2f}"
-                              for a, v in slopes.items()))  # fmt: skip
+        # Per configuration: where one swaps the objects, slopes over both would count the swap as following.
+        for conf in sorted({row["configuration"] for row in rows}):
+            first = [next(e for e in row["events"] if e["subtask"] == sub) for row in rows
+                     if row["configuration"] == conf and any(e["subtask"] == sub for e in row["events"])]  # fmt: skip
+            slopes = follow_slopes(first)
+            if slopes:
+                print(f"    {conf}, first close a trial ({len(first)}), across trials (base x, y): grasp spread / TCP "
+                      "spread [mm], slope of TCP on grasp (1: follows the object, 0: one spot): "
+                      + "; ".join(f"{a} {v['grasp_std_mm']:.1f} / {v['tcp_std_mm']:.1f}, {v['slope']:.2f}"
+                                  for a, v in slopes.items()))  # fmt: skip
 
 
 if __name__ == "__main__":
