@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from prefect import flow, task
+from prefect import flow, get_run_logger, task
 
 
 @task(name="dabi")
@@ -23,9 +23,17 @@ def dabi_task(cfg: dict[str, Any]) -> str:
 
 @task(name="split")
 def split_task(cfg: dict[str, Any]) -> str:
-    from bihil.data.splits import write_splits
+    from bihil.data.layout import DatasetLayout
+    from bihil.data.splits import read_splits, write_splits
 
-    return str(write_splits(cfg))
+    path = write_splits(cfg)
+    failed = read_splits(DatasetLayout.from_config(cfg))["failed"]
+    if failed:
+        get_run_logger().warning(
+            f"{len(failed)} episode(s) left out of training and validation, their recordings marked unsuccessful: "
+            f"{failed} (data.split.exclude_failed=false keeps them)"
+        )
+    return str(path)
 
 
 @task(name="export-lerobot")

@@ -149,6 +149,7 @@ def test_split_is_by_parent_episode_without_leakage(built):
     doc = read_splits(layout)
     train, val = set(doc["episodes"]["train"]), set(doc["episodes"]["val"])
     assert train and val and not train & val and train | val == set(syn.episodes)
+    assert doc["failed"] == []
     tr, va = read_dabi(layout, split_episode_ids(layout, "train")), read_dabi(layout, split_episode_ids(layout, "val"))
     assert set(tr["parent_episode"].to_pylist()) == train and set(va["parent_episode"].to_pylist()) == val
     assert not set(tr["copy_id"].to_pylist()) & set(va["copy_id"].to_pylist())
@@ -170,6 +171,21 @@ def test_split_is_balanced_seeded_and_overridable():
     assert split_episodes(eps, {**cfg, "val_episodes": ["e5"]}, 0)["val"] == ["e5"]
     with pytest.raises(ValueError, match="unknown episode"):
         split_episodes(eps, {**cfg, "val_episodes": ["e9"]}, 0)
+
+
+def test_failed_demonstrations_are_in_neither_split():
+    eps = {f"e{i}": {"configuration": "left" if i % 2 == 0 else "right", "success": i != 3} for i in range(6)}
+    cfg = {"val_fraction": 0.34, "min_val_episodes": 1, "balance_by": "configuration", "val_episodes": []}
+    for seed in range(10):
+        split = split_episodes(eps, {**cfg, "exclude_failed": True}, seed)
+        assert "e3" not in split["train"] + split["val"]
+        assert sorted(split["train"] + split["val"]) == ["e0", "e1", "e2", "e4", "e5"]
+    kept = split_episodes(eps, {**cfg, "exclude_failed": False}, 0)
+    assert "e3" in kept["train"] + kept["val"]
+    with pytest.raises(ValueError, match="unknown episode.*marked unsuccessful"):
+        split_episodes(eps, {**cfg, "val_episodes": ["e3"]}, 0)
+    with pytest.raises(ValueError, match="every episode .* is marked unsuccessful"):
+        split_episodes({"a": {"configuration": "x", "success": False}}, cfg, 0)
 
 
 def test_rerun_keeps_unchanged_episodes_and_redoes_changed_ones(built):

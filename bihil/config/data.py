@@ -60,6 +60,11 @@ class SplitConfig:
     min_val_episodes: int = 1  # at least this many validation episodes whenever there are 2 or more
     balance_by: str = "configuration"  # episode-table column to stratify by; "" for none
     val_episodes: list[str] = field(default_factory=list)  # explicit validation episodes (overrides the draw)
+    # Leave out of both splits every episode its recording marks unsuccessful (`success` false in
+    # episodes.parquet): the hand missed and went on as if it had worked, so its later segments label moves that
+    # did nothing. The balls quick profile at 42 demonstrations drew one such episode (balls_036) into validation,
+    # which pulled the held-out command accuracy to 0.90 (2026-12-22, docs/results.md). False keeps them.
+    exclude_failed: bool = True
 
 
 @dataclass

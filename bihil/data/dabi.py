@@ -217,8 +217,9 @@ def build_dabi(cfg: dict[str, Any]) -> Path:
         first = first or info
         fp = _fingerprint(info, layout, segments[ep], cfg)
         out = dabi_path(layout, ep)
+        success = info.get("success") is not False  # what the split leaves out (bihil/data/splits.py)
         if old.get(ep, {}).get("fingerprint") == fp and out.is_file():
-            entries[ep] = old[ep]
+            entries[ep] = {**old[ep], "success": success}
             continue
         cameras = list(info["cameras"])
         half_period_ns = NS_PER_S / float(info["joint_rate_hz"]) / 2
@@ -242,6 +243,7 @@ def build_dabi(cfg: dict[str, Any]) -> Path:
             "fingerprint": fp,
             "n_steps": int(len(frame_index)),
             "configuration": str(info["configuration"]),
+            "success": success,
             "copies": [copy_id(ep, k) for k in range(n_copies)],
         }
     for ep in set(old) - set(entries):  # episodes no longer in the table

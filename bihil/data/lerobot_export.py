@@ -137,9 +137,7 @@ def _image_stats(frames: list[np.ndarray]) -> dict[str, list]:
 
 
 def _merge_image_stats(parts: list[dict[str, list]]) -> dict[str, list]:
-    flat = [
-        {k: (np.array(v).reshape(-1).tolist() if k != "count" else v) for k, v in p.items()} for p in parts
-    ]
+    flat = [{k: (np.array(v).reshape(-1).tolist() if k != "count" else v) for k, v in p.items()} for p in parts]
     merged = _merge_stats(flat)
     return {k: ([[[c]] for c in v] if k != "count" else v) for k, v in merged.items()}
 
@@ -196,15 +194,11 @@ def export_lerobot(cfg: dict[str, Any], out_dir: Path) -> Path:
         index = 0
         for ep_i, (ep, info) in enumerate(episodes.items()):
             if list(info["cameras"]) != cameras or float(info["camera_rate_hz"]) != fps:
-                raise ExportError(
-                    f"{layout.episodes_path}: episode {ep} has other cameras or rate than {cameras}"
-                )
+                raise ExportError(f"{layout.episodes_path}: episode {ep} has other cameras or rate than {cameras}")
             if ep not in segments:
                 raise ExportError(f"{layout.annotations_path}: episode {ep} has no annotations")
             fpath = layout.frames_path(ep)
-            frame_index, frame_t_ns, frame_t = read_frame_refs(
-                fpath, cameras, 0.5e9 / float(info["joint_rate_hz"])
-            )
+            frame_index, frame_t_ns, frame_t = read_frame_refs(fpath, cameras, 0.5e9 / float(info["joint_rate_hz"]))
             joints = pq.read_table(layout.joints_path(ep))
             jidx = nearest_joint_index(frame_t_ns, joints[T_NS].to_numpy(), str(layout.joints_path(ep)))
             n = len(frame_index)
@@ -273,9 +267,7 @@ def export_lerobot(cfg: dict[str, Any], out_dir: Path) -> Path:
         epath.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(ep_rows), epath)
         used = sorted(set(data["task_index"].to_pylist()))
-        tasks = pd.DataFrame(
-            {"task_index": used}, index=pd.Index([instructions[i] for i in used], name="task")
-        )
+        tasks = pd.DataFrame({"task_index": used}, index=pd.Index([instructions[i] for i in used], name="task"))
         tasks.to_parquet(tmp / "meta" / "tasks.parquet")
         stats_all = {
             feat: (_merge_image_stats if feat.startswith("observation.images.") else _merge_stats)(
@@ -378,9 +370,7 @@ def check_lerobot_v3(root: str | Path) -> list[str]:
         out.append(f"data file lacks feature columns {missing}")
     if data.num_rows != info["total_frames"] or len(episodes) != info["total_episodes"]:
         out.append("totals in info.json disagree with the data and episode files")
-    if len(tasks) != info["total_tasks"] or not set(data["task_index"].to_pylist()) <= set(
-        tasks["task_index"]
-    ):
+    if len(tasks) != info["total_tasks"] or not set(data["task_index"].to_pylist()) <= set(tasks["task_index"]):
         out.append("task_index values are not all in meta/tasks.parquet")
     fps = float(info["fps"])
     ts, ep_col = data["timestamp"].to_numpy(), data["episode_index"].to_numpy()
@@ -396,9 +386,7 @@ def check_lerobot_v3(root: str | Path) -> list[str]:
                 continue
             span = e[f"videos/{k}/to_timestamp"] - e[f"videos/{k}/from_timestamp"]
             if abs(span - e["length"] / fps) > 1e-4:
-                out.append(
-                    f"episode {e['episode_index']}: video {k} spans {span:.4f} s for {e['length']} frames"
-                )
+                out.append(f"episode {e['episode_index']}: video {k} spans {span:.4f} s for {e['length']} frames")
     for k, f in features.items():
         if f["dtype"] == "video":
             vpath = root / info["video_path"].format(video_key=k, chunk_index=0, file_index=0)
@@ -409,11 +397,7 @@ def check_lerobot_v3(root: str | Path) -> list[str]:
 
 def export_dir(cfg: dict[str, Any]) -> Path:
     ecfg = cfg["data"]["export"]
-    return (
-        resolve(ecfg["out_dir"])
-        if ecfg["out_dir"]
-        else DatasetLayout.from_config(cfg).processed_dir / "lerobot"
-    )
+    return resolve(ecfg["out_dir"]) if ecfg["out_dir"] else DatasetLayout.from_config(cfg).processed_dir / "lerobot"
 
 
 def export_for_config(cfg: dict[str, Any]) -> Path:

@@ -3,7 +3,8 @@ near-duplicates, so a copy in each split would leak the demo into validation.
 
 The draw is seeded (`seed`) and stratified by an episode-table column (`data.split.balance_by`, default the
 task configuration): episodes are shuffled within each configuration and taken round-robin across them, so
-the validation set differs by at most one episode between configurations. Written to `dabi/splits.json`."""
+the validation set differs by at most one episode between configurations. Episodes the recording marks
+unsuccessful are in neither split (`data.split.exclude_failed`), listed as `failed` in `dabi/splits.json`."""
 
 from __future__ import annotations
 
@@ -32,14 +33,30 @@ def n_val_episodes(n: int, split_cfg: dict[str, Any]) -> int:
     return min(want, n - 1)
 
 
+def failed_episodes(episodes: dict[str, dict[str, Any]], split_cfg: dict[str, Any]) -> list[str]:
+    """The episodes the split leaves out: those marked `success: false`, unless `exclude_failed` is off."""
+    if not split_cfg.get("exclude_failed", True):
+        return []
+    return sorted(e for e, info in episodes.items() if info.get("success") is False)
+
+
 def split_episodes(episodes: dict[str, dict[str, Any]], split_cfg: dict[str, Any], seed: int) -> dict[str, list[str]]:
-    """`{"train": [...], "val": [...]}` of episode ids (each sorted)."""
+    """`{"train": [...], "val": [...]}` of episode ids (each sorted), failed episodes in neither."""
+    failed = failed_episodes(episodes, split_cfg)
+    if failed and len(failed) == len(episodes):
+        raise SplitError(
+            f"every episode ({len(failed)}) is marked unsuccessful: nothing to train on "
+            "(data.split.exclude_failed=false keeps them)"
+        )
+    episodes = {e: info for e, info in episodes.items() if e not in {*failed}}
     ids = list(episodes)
     explicit = list(split_cfg.get("val_episodes") or [])
     if explicit:
         unknown = [e for e in explicit if e not in episodes]
         if unknown:
-            raise SplitError(f"data.split.val_episodes names unknown episode(s) {unknown}")
+            marked = set(unknown) & {*failed}
+            why = " (marked unsuccessful: data.split.exclude_failed=false keeps them)" if marked else ""
+            raise SplitError(f"data.split.val_episodes names unknown episode(s) {unknown}{why}")
         val = set(explicit)
     else:
         key = split_cfg.get("balance_by") or ""
@@ -74,6 +91,7 @@ def write_splits(cfg: dict[str, Any]) -> Path:
         "balance_by": cfg["data"]["split"]["balance_by"],
         "seed": int(cfg["seed"]),
         "episodes": split,
+        "failed": failed_episodes(entries, cfg["data"]["split"]),
         "copies": {name: [c for ep in eps for c in entries[ep]["copies"]] for name, eps in split.items()},
     }
     out = splits_path(layout)
