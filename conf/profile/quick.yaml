@@ -6,6 +6,8 @@ profile: quick
 # the balls, and with 3 demonstrations per configuration the low level did not learn where the ball is: it
 # went to the demonstrations' average spot. Command-only low level, oracle high level, 10 trials: 5 whole
 # task successes with 20 demonstrations, none with 6 (both at the folded 96x128 frames; docs/results.md, 2026-12-15).
+# 42 (38 for training) did not do better: Bi-HIL over three training seeds on 40 fresh trials, mean 28 % against
+# 32 % with 22 (docs/results.md, 2026-12-22).
 n_episodes: 22
 data:
   split: {val_fraction: 0.1}
