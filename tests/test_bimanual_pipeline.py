@@ -21,6 +21,7 @@ CAMERAS = ["top", "side", "left_gripper", "right_gripper"]
 PEGS_OVERRIDES = [
     "task=pegs",
     "task.time_limit_s=8.0",
+    "data.split.exclude_failed=false",  # the 8 s recordings stop mid-task, so each is marked unsuccessful
     "embed.frame_stride=10",
     "eval.variants=[bihil,oracle]",
     "eval.time_limit_s=7.0",
