@@ -418,6 +418,36 @@ def test_spr_jitter_only_in_training_and_only_moves_the_level(make_cfg):
         LowLevelPolicy(dataclasses.replace(clean.cfg, spr_jitter_levels=n), clean.spec)
 
 
+def test_random_shift_moves_each_image_within_the_pad_and_keeps_its_content():
+    from bihil.policy.image_shift import random_shift
+
+    images = torch.zeros(64, 3, 12, 16)
+    images[:, :, 6, 8] = 1.0  # one bright pixel, far from the edges
+    images[:, 1] *= 0.5  # channels keep their values
+    shifted = random_shift(images, 3, generator=torch.Generator().manual_seed(0))
+    assert shifted.shape == images.shape
+    where = shifted[:, 0].flatten(1).argmax(1)
+    dy, dx = where // 16 - 6, where % 16 - 8
+    assert dy.abs().max() <= 3 and dx.abs().max() <= 3
+    assert len(set(zip(dy.tolist(), dx.tolist()))) > 10  # each image on its own, not one shift for all
+    assert torch.allclose(shifted.flatten(2).amax(2), torch.tensor([1.0, 0.5, 1.0]).expand(64, 3))
+    assert torch.equal(random_shift(images, 0), images)
+    with pytest.raises(ValueError, match="pad"):
+        random_shift(images, -1)
+
+
+def test_image_shift_only_in_training(make_cfg):
+    shifted, clean, batch = _noisy_and_clean(make_cfg, "bi_act", image_shift_px=2)
+    args = (batch["images"], batch["state"])
+    assert torch.equal(clean(*args).actions, clean(*args).actions)
+    assert not torch.allclose(shifted(*args).actions, shifted(*args).actions)
+    clean.load_state_dict(shifted.state_dict())  # the batch-norm statistics moved with every call above
+    shifted.eval(), clean.eval()
+    assert torch.equal(shifted(*args).actions, clean(*args).actions)  # the robot's frames are not shifted
+    with pytest.raises(ValueError, match="image_shift_px"):
+        LowLevelPolicy(dataclasses.replace(clean.cfg, image_shift_px=-1), clean.spec)
+
+
 def test_state_skip_starts_at_zero_and_passes_the_state_through_per_chunk_step(make_cfg):
     low = dict(make_cfg()["low"], variant="bi_act", dropout=0.0, backbone_stochastic_depth=0.0)
     spec = _spec("bi_act")

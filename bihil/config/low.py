@@ -89,6 +89,9 @@ class LowLevelConfig:
     # lean on the state alone (with the velocity, "continue as before" predicts the next step well and then
     # misses every turn of the demonstration in closed loop). The targets stay relative to the true state.
     state_noise_std: float = 0.0
+    # Training only: every camera image shifted by up to this many pixels in x and y (its edge repeated), each
+    # image of a batch on its own (bihil/policy/image_shift.py; at the model's image size). 0: none.
+    image_shift_px: int = 0
     # Training only: each sample's SPR level moves by a uniform integer in [-k, k] (clamped to the levels).
     # At run time the level comes from the high level's estimate at 1 Hz, held between its ticks (off by a
     # level or two), and a low level that reads its exact phase from the training SPR holds still when the

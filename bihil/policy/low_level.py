@@ -36,6 +36,7 @@ from bihil.policy.efficientnet import (
     load_backbone_weights,
     stage_output_strides,
 )
+from bihil.policy.image_shift import random_shift
 from bihil.policy.keypoints import KEYPOINT_DIMS, SpatialSoftmax
 from bihil.variants import LOW_VARIANTS, LowVariant, get_low_variant
 
@@ -148,6 +149,8 @@ class LowLevelPolicy(nn.Module):
             raise ValueError(f"low: hidden_dim {cfg.hidden_dim} is not divisible by n_heads {cfg.n_heads}")
         if not 0 <= cfg.spr_jitter_levels < cfg.n_spr_levels:
             raise ValueError(f"low.spr_jitter_levels {cfg.spr_jitter_levels}: must be in [0, {cfg.n_spr_levels})")
+        if cfg.image_shift_px < 0:
+            raise ValueError(f"low.image_shift_px={cfg.image_shift_px}: expected >= 0 (0: no shift)")
         d, s_dim, a_dim = cfg.hidden_dim, spec.state_dim, spec.action_dim
         self.image_hw = (cfg.image_height or spec.camera_height, cfg.image_width or spec.camera_width)
 
@@ -249,6 +252,8 @@ class LowLevelPolicy(nn.Module):
         if tuple(x.shape[-2:]) != self.image_hw:
             # Area averaging: alias-free when shrinking and ~10x cheaper than antialiased bilinear at batch 1.
             x = F.interpolate(x, size=self.image_hw, mode="area")
+        if self.training and self.cfg.image_shift_px > 0:
+            x = random_shift(x, self.cfg.image_shift_px)
         x = (x - self.pixel_mean) / self.pixel_std
         cond = instruction.repeat_interleave(c, dim=0) if instruction is not None else None
         out, tapped = self.backbone.tapped(x, cond, self.keypoint_stage)
