@@ -429,7 +429,7 @@ def test_random_shift_moves_each_image_within_the_pad_and_keeps_its_content():
     where = shifted[:, 0].flatten(1).argmax(1)
     dy, dx = where // 16 - 6, where % 16 - 8
     assert dy.abs().max() <= 3 and dx.abs().max() <= 3
-    assert len(set(zip(dy.tolist(), dx.tolist()))) > 10  # each image on its own, not one shift for all
+    assert len(set(zip(dy.tolist(), dx.tolist(), strict=True))) > 10  # each image on its own, not one shift for all
     assert torch.allclose(shifted.flatten(2).amax(2), torch.tensor([1.0, 0.5, 1.0]).expand(64, 3))
     assert torch.equal(random_shift(images, 0), images)
     with pytest.raises(ValueError, match="pad"):
