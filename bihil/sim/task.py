@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from bihil.sim.alpha import quat_multiply, quat_to_mat
+
 if TYPE_CHECKING:
     import mujoco
 
@@ -165,39 +167,13 @@ def jitter(rng: np.random.Generator, scale: float, n: int = 1) -> np.ndarray:
     return rng.uniform(-scale, scale, size=n)
 
 
-# --- world <-> base frames -------------------------------------------------------------------------------
-
-
-def _rotation(quat: Sequence[float]) -> np.ndarray:
-    """The rotation matrix of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = np.asarray(quat, dtype=float) / np.linalg.norm(quat)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
-    """The Hamilton product a * b of quaternions (w, x, y, z)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
 def angle_between(u: np.ndarray, v: np.ndarray) -> float:
     """The angle [rad] between unit vectors: their dot product clipped to [-1, 1] first (rounding takes it past
     -1 for opposite axes, a cup knocked upside down, and acos refuses that)."""
     return math.acos(max(-1.0, min(1.0, float(np.dot(u, v)))))
+
+
+# --- world <-> base frames -------------------------------------------------------------------------------
 
 
 def world_to_base(pair: ArmPair, xyz_world: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -206,13 +182,13 @@ def world_to_base(pair: ArmPair, xyz_world: Sequence[float] | np.ndarray) -> np.
     p = np.asarray(xyz_world, dtype=float)
     if tuple(pair.base_quat) == (1.0, 0.0, 0.0, 0.0) and not any(pair.base_pos):
         return p.copy()
-    return (p - np.asarray(pair.base_pos, dtype=float)) @ _rotation(pair.base_quat)
+    return (p - np.asarray(pair.base_pos, dtype=float)) @ quat_to_mat(pair.base_quat)
 
 
 def base_to_world(pair: ArmPair, xyz_base: Sequence[float] | np.ndarray) -> np.ndarray:
     """The inverse of `world_to_base`: R p + base_pos."""
     p = np.asarray(xyz_base, dtype=float)
-    return p @ _rotation(pair.base_quat).T + np.asarray(pair.base_pos, dtype=float)
+    return p @ quat_to_mat(pair.base_quat).T + np.asarray(pair.base_pos, dtype=float)
 
 
 def world_to_base_quat(pair: ArmPair, quat_world: Sequence[float]) -> np.ndarray:
