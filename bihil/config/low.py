@@ -70,7 +70,8 @@ class LowLevelConfig:
     # stage whose output has `keypoint_stride` over the folded image (4: 12x16 cells of a 48x64 fold), their
     # expected (x, y) one more token a camera beside the feature map's. 0: none. Pegs, 16 keypoints (2026-12-22,
     # docs/results.md): the learned grasp still hardly follows the peg (slope 0.3 / -0.2 against 0.03 / 0.00),
-    # first insertion 1 / 20 against 3 / 20 without, so off by default.
+    # first insertion 1 / 20 against 3 / 20 without; balls (2026-12-23): Bi-HIL 9 / 40 against 20 / 40 for the same
+    # training seed without (10 / 40 for the next seed). Off by default.
     keypoints: int = 0
     keypoint_stride: int = 4
     backbone_weights: str = ""  # a torchvision efficientnet_b0 state_dict file; empty: random init
@@ -90,7 +91,10 @@ class LowLevelConfig:
     # misses every turn of the demonstration in closed loop). The targets stay relative to the true state.
     state_noise_std: float = 0.0
     # Training only: every camera image shifted by up to this many pixels in x and y (its edge repeated), each
-    # image of a batch on its own (bihil/policy/image_shift.py; at the model's image size). 0: none.
+    # image of a batch on its own (bihil/policy/image_shift.py; at the model's image size). 0: none. Balls, 4 px
+    # (2026-12-23, docs/results.md): Bi-HIL 0 / 40 against 20 / 40 without, the first pick made in 8 of 40 (not
+    # tested why; both cameras are fixed to the scene or the hand, so a ball's place in the frame is itself the
+    # grasp cue that a shift moves). Off by default.
     image_shift_px: int = 0
     # Training only: each sample's SPR level moves by a uniform integer in [-k, k] (clamped to the levels).
     # At run time the level comes from the high level's estimate at 1 Hz, held between its ticks (off by a
