@@ -265,6 +265,34 @@ def test_evaluation_can_override_the_low_levels_chunking(make_cfg):
     assert r.extra["renders"] == 30 // 3  # a chunk (and its frames) every 3 ticks
 
 
+def test_evaluation_reads_each_level_from_the_runs_directory_it_is_given(make_cfg, tmp_path):
+    """`eval.high_runs_dir` / `eval.low_runs_dir` pair one run's high level with another's low level (crossed
+    training seeds, a lever's training) with nothing copied; the pipeline, which evaluates what it trains, refuses
+    them."""
+    from bihil.eval.policies import high_run_dir, low_policy_path, make_policy
+    from bihil.eval.stage import missing_models, model_sources
+    from bihil.pipeline import PipelineError, plan
+    from bihil.policy.low_level import save_policy
+
+    home = make_cfg()
+    cfg = make_cfg(f"eval.high_runs_dir={tmp_path / 'run_a'}", f"eval.low_runs_dir={tmp_path / 'run_b'}")
+    task = cfg["task"]["name"]
+    assert low_policy_path(cfg, "bihil") == tmp_path / "run_b" / task / "low" / "bihil" / "policy.pt"
+    assert high_run_dir(cfg, "bihil") == tmp_path / "run_a" / task / "high" / "bihil"
+    assert low_policy_path(home, "bihil") != low_policy_path(cfg, "bihil")  # empty: paths.runs_dir, as before
+    missing = missing_models(cfg, ["bihil"])
+    assert len(missing) == 2 and str(tmp_path / "run_b") in missing[0] and str(tmp_path / "run_a") in missing[1]
+
+    save_policy(low_policy_path(cfg, "bi_act"), tiny_low_policy(cfg, "bi_act"))
+    assert missing_models(cfg, ["bi_act"]) == [] and missing_models(home, ["bi_act"]) != []
+    assert make_policy(cfg, "bi_act").low is not None
+    assert model_sources(cfg, "bi_act") == {"low_model": str(low_policy_path(cfg, "bi_act"))}
+    assert set(model_sources(cfg, "bihil")) == {"low_model", "high_run_dir"} and model_sources(cfg, "oracle") == {}
+    with pytest.raises(PipelineError, match="eval.low_runs_dir=.*flows/evaluate.py"):
+        plan(cfg)
+    assert plan(home)  # the default plans as before
+
+
 def test_replay_check_compares_the_policy_with_the_demonstration_it_is_shown(make_cfg):
     """A policy that always commands the start pose, shown the operator's demonstration: its error is the
     demonstration's distance from the start pose, tick by tick."""

@@ -69,6 +69,12 @@ class EvalConfig:
     lockstep: int = 4
     device: str = "cpu"
     high_checkpoint: str = "best.pt"  # in <high run dir>/checkpoints/; falls back to last.pt
+    # Runs directories (as `paths.runs_dir`) to read the trained high / low levels from; empty: `paths.runs_dir`.
+    # `flows/evaluate.py` only: one evaluation can pair one run's high level with another run's low level, or
+    # try a lever's training, without copying or linking models (the pipeline refuses them: it evaluates what
+    # it trained). Reports still go under `paths.runs_dir`.
+    high_runs_dir: str = ""
+    low_runs_dir: str = ""
     video: VideoConfig = field(default_factory=VideoConfig)
 
     def __post_init__(self) -> None:

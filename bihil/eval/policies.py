@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from bihil.data.layout import follower_leader_arms
+from bihil.paths import resolve
 from bihil.runs_layout import HIGH, LOW, RunsLayout
 from bihil.variants import ORACLE_HIGH, SYSTEMS, System, get_system
 
@@ -305,10 +306,17 @@ class OraclePolicy(EvalPolicy):
 # --- the trained models ---
 
 
+def models_layout(cfg: Mapping[str, Any], level: str) -> RunsLayout:
+    """The runs directory the evaluation reads one level's models from: `eval.<level>_runs_dir`, else
+    `paths.runs_dir`."""
+    other = str(cfg["eval"].get(f"{level}_runs_dir") or "")
+    return RunsLayout(resolve(other), str(cfg["task"]["name"])) if other else RunsLayout.from_config(cfg)
+
+
 def high_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
     """The high level the evaluation loads: `train_high`'s run dir, or with `aggregate.rounds` = R > 0 the
     aggregate stage's round R (a rollout of round r loads round r - 1 through a config with rounds = r - 1)."""
-    runs = RunsLayout.from_config(cfg)
+    runs = models_layout(cfg, HIGH)
     rounds = int(cfg["aggregate"]["rounds"])
     return runs.round_high_dir(variant, rounds) if rounds > 0 else runs.train_dir(HIGH, variant)
 
@@ -316,7 +324,7 @@ def high_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
 def low_policy_path(cfg: Mapping[str, Any], variant: str) -> Path:
     from bihil.policy.checkpoints import POLICY_FILE
 
-    return RunsLayout.from_config(cfg).train_dir(LOW, variant) / POLICY_FILE
+    return models_layout(cfg, LOW).train_dir(LOW, variant) / POLICY_FILE
 
 
 def load_high_level(cfg: Mapping[str, Any], variant: str):

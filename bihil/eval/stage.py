@@ -56,6 +56,20 @@ def policies_for(cfg: Mapping[str, Any], variant: str, n: int) -> list[EvalPolic
     return have[:n]
 
 
+def model_sources(cfg: Mapping[str, Any], variant: str) -> dict[str, str]:
+    """Where a system's trained levels are read from ({} for oracle and hold systems): logged with its eval run,
+    so runs that read other runs directories (`eval.high_runs_dir` / `eval.low_runs_dir`) say which models."""
+    from bihil.eval.policies import high_run_dir, low_policy_path
+
+    spec = get_system(variant)
+    if spec.kind != "trained":
+        return {}
+    out = {"low_model": str(low_policy_path(cfg, spec.low))}
+    if spec.high is not None and spec.high != ORACLE_HIGH:
+        out["high_run_dir"] = str(high_run_dir(cfg, spec.high))
+    return out
+
+
 def missing_models(cfg: Mapping[str, Any], variants: Sequence[str]) -> list[str]:
     """The model files the trained variants need that are not there (checked before any trial runs)."""
     from bihil.eval.policies import high_run_dir, low_policy_path
@@ -203,6 +217,7 @@ def log_variant_report(cfg: Mapping[str, Any], variant: str, report: Mapping[str
             sum(float(o["wall_s"]) - float(o.get("reset_s", 0.0)) for o in outs), 1e-9
         )
         mlflow.log_metrics(metrics)
+        mlflow.log_params(model_sources(cfg, variant))
         for path in report["files"].values():
             mlflow.log_artifact(path)
         for path in report["media"]:
