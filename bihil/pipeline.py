@@ -221,7 +221,11 @@ def training_variants(cfg: Mapping[str, Any]) -> tuple[list[str], list[str]]:
 
 def plan(cfg: Mapping[str, Any]) -> list[Stage]:
     """Every stage in pipeline order, training expanded to one stage per variant."""
-    elsewhere = [f"eval.{k}={cfg['eval'][k]}" for k in ("high_runs_dir", "low_runs_dir") if cfg["eval"].get(k)]
+    elsewhere = [
+        f"eval.{k}={cfg['eval'][k]}"
+        for k in ("high_runs_dir", "low_runs_dir", "low_ensemble_runs_dirs")
+        if cfg["eval"].get(k)
+    ]
     if elsewhere:
         raise PipelineError(
             f"{', '.join(elsewhere)}: the pipeline evaluates the models it trains under paths.runs_dir; to evaluate "

@@ -293,6 +293,37 @@ def test_evaluation_reads_each_level_from_the_runs_directory_it_is_given(make_cf
     assert plan(home)  # the default plans as before
 
 
+def test_a_run_time_ensemble_asks_every_member_and_averages_their_leader_targets(make_cfg, tmp_path):
+    """`eval.low_ensemble_runs_dirs`: other training seeds' low levels join the first in every query; the chunk is
+    the mean of the members' (denormalised) leader targets, and a member of another variant is refused."""
+    from bihil.eval.policies import low_ensemble_paths, low_policy_path, make_policy
+    from bihil.eval.stage import missing_models, model_sources
+    from bihil.policy.low_level import LowLevelRunner, save_policy
+
+    cfg = make_cfg(f"eval.low_ensemble_runs_dirs=['{tmp_path / 'seed1'}']")
+    a, b = (tiny_low_policy(cfg, "bi_act", action_std=0.1, seed=s) for s in (0, 1))
+    spec = a.spec
+    rng = np.random.default_rng(0)
+    images = {c: rng.integers(0, 255, (spec.camera_height, spec.camera_width, 3), dtype=np.uint8) for c in spec.cameras}
+    follower = {q: rng.normal(size=spec.n_joints).astype(np.float32) for q in spec.quantities}
+    both = LowLevelRunner(a, members=[b])
+    inputs = [both._inputs(images, follower, None, None)]
+    qa, qb = (LowLevelRunner(p).query(inputs) for p in (a, b))
+    assert not np.allclose(qa, qb, atol=1e-3)  # the two seeds disagree, so the mean is a test
+    assert np.allclose(both.query(inputs), (qa + qb) / 2, atol=1e-5)
+    with pytest.raises(ValueError, match="members must match"):
+        LowLevelRunner(a, members=[tiny_low_policy(cfg, "bi_act_no_force")])
+
+    save_policy(low_policy_path(cfg, "bi_act"), a)
+    (member,) = low_ensemble_paths(cfg, "bi_act")
+    assert member.is_relative_to(tmp_path / "seed1")
+    assert missing_models(cfg, ["bi_act"]) == [f"bi_act: {member}"]
+    save_policy(member, b)
+    assert missing_models(cfg, ["bi_act"]) == []
+    assert len(make_policy(cfg, "bi_act").low.members) == 1
+    assert model_sources(cfg, "bi_act")["low_ensemble"] == str(member)
+
+
 def test_replay_check_compares_the_policy_with_the_demonstration_it_is_shown(make_cfg):
     """A policy that always commands the start pose, shown the operator's demonstration: its error is the
     demonstration's distance from the start pose, tick by tick."""

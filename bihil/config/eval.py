@@ -75,6 +75,10 @@ class EvalConfig:
     # it trained). Reports still go under `paths.runs_dir`.
     high_runs_dir: str = ""
     low_runs_dir: str = ""
+    # More runs directories whose low level of the same variant joins the one above in a run-time ensemble (other
+    # training seeds of the same data): each query asks every model and the chunk is the mean of their leader
+    # targets (`LowLevelRunner(members=...)`); each model costs its forward a query. `flows/evaluate.py` only.
+    low_ensemble_runs_dirs: list[str] = field(default_factory=list)
     video: VideoConfig = field(default_factory=VideoConfig)
 
     def __post_init__(self) -> None:

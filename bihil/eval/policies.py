@@ -327,6 +327,16 @@ def low_policy_path(cfg: Mapping[str, Any], variant: str) -> Path:
     return models_layout(cfg, LOW).train_dir(LOW, variant) / POLICY_FILE
 
 
+def low_ensemble_paths(cfg: Mapping[str, Any], variant: str) -> list[Path]:
+    """The policy files of `eval.low_ensemble_runs_dirs` for a low-level variant (the run-time ensemble's other
+    members; [] without one)."""
+    from bihil.policy.checkpoints import POLICY_FILE
+
+    task = str(cfg["task"]["name"])
+    dirs = cfg["eval"].get("low_ensemble_runs_dirs") or []
+    return [RunsLayout(resolve(d), task).train_dir(LOW, variant) / POLICY_FILE for d in dirs]
+
+
 def load_high_level(cfg: Mapping[str, Any], variant: str):
     """(model, high config section) of a trained high-level variant, from its run directory."""
     from bihil.policy.checkpoints import LAST, checkpoint_dir, load_checkpoint
@@ -600,7 +610,10 @@ def load_trained(cfg: Mapping[str, Any], variant: str) -> HierarchicalPolicy:
         raise ValueError(
             f"{low_policy_path(cfg, spec.low)}: trained on cameras {low.spec.cameras}, task has {task['cameras']}"
         )
-    runner = LowLevelRunner(low, ev["execute_horizon"], ev["temporal_ensemble"], ev["ensemble_k"], device=ev["device"])
+    members = [load_policy(path, map_location=ev["device"]) for path in low_ensemble_paths(cfg, spec.low)]
+    runner = LowLevelRunner(
+        low, ev["execute_horizon"], ev["temporal_ensemble"], ev["ensemble_k"], device=ev["device"], members=members
+    )
     stepper = encoder = emb = None
     if spec.high == ORACLE_HIGH:
         stepper = OracleHighLevel(cfg)

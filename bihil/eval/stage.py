@@ -59,12 +59,14 @@ def policies_for(cfg: Mapping[str, Any], variant: str, n: int) -> list[EvalPolic
 def model_sources(cfg: Mapping[str, Any], variant: str) -> dict[str, str]:
     """Where a system's trained levels are read from ({} for oracle and hold systems): logged with its eval run,
     so runs that read other runs directories (`eval.high_runs_dir` / `eval.low_runs_dir`) say which models."""
-    from bihil.eval.policies import high_run_dir, low_policy_path
+    from bihil.eval.policies import high_run_dir, low_ensemble_paths, low_policy_path
 
     spec = get_system(variant)
     if spec.kind != "trained":
         return {}
     out = {"low_model": str(low_policy_path(cfg, spec.low))}
+    if members := low_ensemble_paths(cfg, spec.low):
+        out["low_ensemble"] = ",".join(str(m) for m in members)
     if spec.high is not None and spec.high != ORACLE_HIGH:
         out["high_run_dir"] = str(high_run_dir(cfg, spec.high))
     return out
@@ -72,7 +74,7 @@ def model_sources(cfg: Mapping[str, Any], variant: str) -> dict[str, str]:
 
 def missing_models(cfg: Mapping[str, Any], variants: Sequence[str]) -> list[str]:
     """The model files the trained variants need that are not there (checked before any trial runs)."""
-    from bihil.eval.policies import high_run_dir, low_policy_path
+    from bihil.eval.policies import high_run_dir, low_ensemble_paths, low_policy_path
     from bihil.policy.checkpoints import LAST, checkpoint_dir
 
     missing = []
@@ -80,9 +82,9 @@ def missing_models(cfg: Mapping[str, Any], variants: Sequence[str]) -> list[str]
         spec = get_system(v)
         if spec.kind != "trained":
             continue
-        low = low_policy_path(cfg, spec.low)
-        if not low.exists():
-            missing.append(f"{v}: {low}")
+        for low in [low_policy_path(cfg, spec.low), *low_ensemble_paths(cfg, spec.low)]:
+            if not low.exists():
+                missing.append(f"{v}: {low}")
         if spec.high is not None and spec.high != ORACLE_HIGH:
             ckpts = checkpoint_dir(high_run_dir(cfg, spec.high))
             if not any((ckpts / n).exists() for n in (cfg["eval"]["high_checkpoint"], LAST)):

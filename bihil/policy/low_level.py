@@ -401,7 +401,11 @@ class LowLevelRunner:
     """The policy at control rate: one `step` per 100 Hz tick, a model query only when the chunker needs
     one. Give it what the robot has (per-camera RGB uint8 images in `spec.cameras` order, the follower's
     angle / velocity / torque, the current instruction embedding and SPR); it returns the leader targets
-    for this tick. For `bi_act_no_force` there is no `effort` (the follower then runs by position)."""
+    for this tick. For `bi_act_no_force` there is no `effort` (the follower then runs by position).
+
+    `members`: more trained policies of the same variant and data shapes (other training seeds): each query then
+    asks every model and gives the mean of their leader targets (a run-time ensemble; each model denormalises its
+    own chunk). The chunking follows `policy`."""
 
     def __init__(
         self,
@@ -411,15 +415,26 @@ class LowLevelRunner:
         ensemble_k: float | None = None,
         device: str | torch.device = "cpu",
         fold_bn: bool = True,
+        members: Sequence[LowLevelPolicy] = (),
     ):
         from bihil.policy.chunking import ActionChunker
         from bihil.policy.efficientnet import fold_batchnorm
 
         cfg = policy.cfg
-        model = copy.deepcopy(policy).eval().to(device)
-        if fold_bn:
-            fold_batchnorm(model)  # a runtime copy: the saved policy keeps torchvision's keys
-        self.policy, self.device = model, torch.device(device)
+        shape = (cfg.variant, cfg.chunk_size, asdict(policy.spec))
+        for k, m in enumerate(members):
+            if (m.cfg.variant, m.cfg.chunk_size, asdict(m.spec)) != shape:
+                raise ValueError(
+                    f"low-level runner: ensemble member {k} is {m.cfg.variant} (chunk {m.cfg.chunk_size}, {m.spec}); "
+                    f"the first model is {cfg.variant} (chunk {cfg.chunk_size}, {policy.spec}): members must match it"
+                )
+        models = []
+        for p in (policy, *members):
+            model = copy.deepcopy(p).eval().to(device)
+            if fold_bn:
+                fold_batchnorm(model)  # a runtime copy: the saved policy keeps torchvision's keys
+            models.append(model)
+        self.policy, self.members, self.device = models[0], models[1:], torch.device(device)
         self.spec = policy.spec
         self.chunker = ActionChunker(
             cfg.chunk_size,
@@ -484,8 +499,11 @@ class LowLevelRunner:
         img, state, instr, level = (torch.cat(x) for x in zip(*inputs, strict=True))
         v = self.policy.variant
         with torch.inference_mode():
-            out = self.policy(img, state, instr if v.instruction else None, level if v.spr else None)
-            return self.policy.denormalize_actions(out.actions, state).cpu().numpy()
+            chunks = []
+            for model in (self.policy, *self.members):
+                out = model(img, state, instr if v.instruction else None, level if v.spr else None)
+                chunks.append(model.denormalize_actions(out.actions, state))
+            return torch.stack(chunks).mean(0).cpu().numpy()
 
     @staticmethod
     def step_batch(
