@@ -306,11 +306,21 @@ class OraclePolicy(EvalPolicy):
 # --- the trained models ---
 
 
+def _runs_at(cfg: Mapping[str, Any], runs_dir: str) -> RunsLayout:
+    """The task's layout under `runs_dir` (a config path), or under `paths.runs_dir` when it is empty."""
+    return RunsLayout(resolve(runs_dir), str(cfg["task"]["name"])) if runs_dir else RunsLayout.from_config(cfg)
+
+
+def _low_policy_file(runs: RunsLayout, variant: str) -> Path:
+    from bihil.policy.checkpoints import POLICY_FILE
+
+    return runs.train_dir(LOW, variant) / POLICY_FILE
+
+
 def models_layout(cfg: Mapping[str, Any], level: str) -> RunsLayout:
     """The runs directory the evaluation reads one level's models from: `eval.<level>_runs_dir`, else
     `paths.runs_dir`."""
-    other = str(cfg["eval"].get(f"{level}_runs_dir") or "")
-    return RunsLayout(resolve(other), str(cfg["task"]["name"])) if other else RunsLayout.from_config(cfg)
+    return _runs_at(cfg, str(cfg["eval"].get(f"{level}_runs_dir") or ""))
 
 
 def high_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
@@ -322,19 +332,14 @@ def high_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
 
 
 def low_policy_path(cfg: Mapping[str, Any], variant: str) -> Path:
-    from bihil.policy.checkpoints import POLICY_FILE
-
-    return models_layout(cfg, LOW).train_dir(LOW, variant) / POLICY_FILE
+    return _low_policy_file(models_layout(cfg, LOW), variant)
 
 
 def low_ensemble_paths(cfg: Mapping[str, Any], variant: str) -> list[Path]:
     """The policy files of `eval.low_ensemble_runs_dirs` for a low-level variant (the run-time ensemble's other
     members; [] without one)."""
-    from bihil.policy.checkpoints import POLICY_FILE
-
-    task = str(cfg["task"]["name"])
     dirs = cfg["eval"].get("low_ensemble_runs_dirs") or []
-    return [RunsLayout(resolve(d), task).train_dir(LOW, variant) / POLICY_FILE for d in dirs]
+    return [_low_policy_file(_runs_at(cfg, str(d)), variant) for d in dirs]
 
 
 def load_high_level(cfg: Mapping[str, Any], variant: str):
