@@ -271,6 +271,44 @@ def test_an_insertion_is_planned_from_where_the_peg_sits_in_the_fingers(world):
         np.testing.assert_allclose(ra.reshape(3, 3) @ rb.reshape(3, 3).T, back, atol=1e-9)  # 5 degrees back
 
 
+def test_a_searching_hand_sets_the_peg_down_beside_its_hole_and_slides_it_over():
+    """task.scene.search_miss: the hand aims the peg a seeded distance beside its hole, sets it down on the board
+    (a contact move), slides it over the hole pressing down, then presses in as before; off, the plan and its
+    draws are those of a plan without the option; a bad range is refused by name."""
+    cam = {"width": 64, "height": 48}
+    name = "rectangle"
+    subs = [{"name": f"pick_{name}", "instruction": "x"}, {"name": f"insert_{name}", "instruction": "y"}]
+
+    def plan(scene_cfg):
+        scene = pegs.build_scene(scene_cfg, "default", np.random.default_rng(3), cam, 0.01)
+        pair = scene.pairs[scene.facts["pegs"][name]["pair"]]
+        rng = np.random.default_rng(0)
+        ins = pegs.make_plan(scene, subs, _op(), rng)[1].waypoints[pair.name]
+        return scene, pair, [base_to_world(pair, w.pose[:3]) for w in ins], ins, rng.uniform()
+
+    _, _, plain, plain_wps, plain_next = plan({})
+    _, _, off, off_wps, off_next = plan({"search_miss": [0.0, 0.0]})
+    assert off_wps == plain_wps and off_next == plain_next  # no extra draw
+    scene, pair, on, wps, _ = plan({"search_miss": [0.004, 0.012]})
+    assert len(wps) == len(plain_wps) + 2
+    touch, slide = wps[3], wps[4]
+    assert touch.contact and slide.contact and not wps[2].contact and wps[5].contact  # rim, touch, slide, press
+    miss = on[3] - on[4]
+    assert abs(miss[2]) < 1e-12 and 0.004 <= np.linalg.norm(miss[:2]) <= 0.012
+    # above the rim and at it the hand is beside the hole by the same miss; the slide ends where the press starts
+    for k in (1, 2):
+        np.testing.assert_allclose(on[k] - miss, plain[k], atol=1e-9)
+    np.testing.assert_allclose(on[4][:2], on[5][:2], atol=1e-9)
+    np.testing.assert_allclose(on[5:7], plain[3:5], atol=1e-9)  # press, let go
+    np.testing.assert_allclose(on[7:], plain[5:], atol=0.003)  # retreat, park: their noise drawn later
+    # the touch aims the peg's bottom below the board's top (pressing on it), above the press's aim
+    layout = pegs.PegsLayout(**scene.facts["layout"])
+    assert on[2][2] - on[3][2] == pytest.approx(layout.rim_gap + layout.search_press)
+    assert on[5][2] < on[3][2]
+    with pytest.raises(ValueError, match="search_miss"):
+        plan({"search_miss": [0.01, 0.004]})
+
+
 # --- a recorded episode ----------------------------------------------------------------------------------------
 def test_a_short_recording_has_every_arm_and_camera_and_the_first_pick(make_cfg, tmp_path):
     from bihil.record.recorder import record_episode

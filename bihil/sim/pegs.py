@@ -68,6 +68,14 @@ class PegsLayout:
     still_rad_s: float = 0.05
     rim_gap: float = 0.003  # ... and where it settles right before pressing in
     press_past: float = 0.004  # the press aims this far below the hole's bottom (the hand feels the stop)
+    # Search by touch (off at (0, 0)): the hand aims the peg this far [min, max] beside its hole, in a seeded
+    # direction, sets it down on the board, and slides it over the hole pressing down, as a person on a bilateral
+    # leader feels for a hole. The demonstrations then show a peg resting on the board beside its hole and what
+    # to do there: the state a trained low level stopped in (docs/results.md, 2026-12-21).
+    search_miss: tuple[float, float] = (0.0, 0.0)
+    search_press: float = 0.002  # the touch and the slide aim the peg's bottom this far below the board's top
+    touch_s: float = 0.6
+    slide_s: float = 1.2
     retreat: float = 0.05  # up after letting go
     # ... then out of the other arm's way: a hand parked over the board blocks the other arm at the next hole
     # (measured: seed 0's round peg missed its hole by 5 mm with the left hand parked over the hexagon's).
@@ -269,16 +277,29 @@ def make_plan(
         # 3 mm off the axis, tipped 2.3 deg, on the rim; looking there, at the press, was too late: moved over,
         # the hand tipped the peg further (15 deg) instead of sliding it (bench/pegs.py, 2026-12-18).
         moves, press = [], {"dwell": layout.press_dwell_s}
+        miss = _search_miss(layout, rng)  # added to the targets marked `aside` below
+        searching = bool(miss.any())
+        touch = board_top - layout.search_press
+        search = (
+            [
+                (touch, "aside", GRIP_CLOSE, layout.touch_s, {"contact": True, "dwell": 0.2}),
+                (touch, False, GRIP_CLOSE, layout.slide_s, {"contact": True, "dwell": 0.2}),
+            ]
+            if searching
+            else []
+        )
+        aside = "aside" if searching else False
         for z, noisy, grip, base_s, kw in (
             (board_top + layout.carry_gap, True, GRIP_CLOSE, layout.carry_s, {}),
-            (board_top + layout.above_rim, False, GRIP_CLOSE, layout.descend_s, {}),
-            (board_top + layout.rim_gap, False, GRIP_CLOSE, layout.align_s, {"look": realign_on}),
+            (board_top + layout.above_rim, aside, GRIP_CLOSE, layout.descend_s, {}),
+            (board_top + layout.rim_gap, aside, GRIP_CLOSE, layout.align_s, {"look": realign_on}),
+            *search,
             (hole[2] - layout.press_past, False, GRIP_CLOSE, layout.press_s, {"contact": True, **press}),
             (hole[2] - layout.press_past, False, GRIP_OPEN, layout.release_s, {"contact": True, "dwell": 0.2}),
             (board_top + layout.retreat, True, GRIP_OPEN, layout.retreat_s, {}),
             (None, True, GRIP_OPEN, layout.park_s, {}),
         ):
-            n = noise() if noisy else np.zeros(3)
+            n = miss if noisy == "aside" else noise() if noisy else np.zeros(3)
             moves.append((z, n, grip, dur(base_s), kw))
 
         def insertion(offset, ins_open, pair=pair, hole=hole, park=park, moves=moves) -> list[tuple[np.ndarray, float]]:
@@ -328,6 +349,18 @@ def make_plan(
         again = None if refine is None else (lambda data, k, now, p=pair_name, f=refine: _one(p, f(data, k, now)))
         plan.append(SubtaskPlan(sub["name"], sub["instruction"], {pair_name: wps}, refine=again))
     return plan
+
+
+def _search_miss(layout: PegsLayout, rng: np.random.Generator) -> np.ndarray:
+    """Where the hand sets a peg down beside its hole (world x, y, 0), or zeros with the search off (no draw, so
+    the plan's other draws are those of a plan without it)."""
+    lo, hi = (float(v) for v in layout.search_miss)
+    if not 0.0 <= lo <= hi:
+        raise ValueError(f"task.scene.search_miss must be [min, max] with 0 <= min <= max [m], got {[lo, hi]}")
+    if hi == 0.0:
+        return np.zeros(3)
+    r, a = float(rng.uniform(lo, hi)), float(rng.uniform(-math.pi, math.pi))
+    return np.array([r * math.cos(a), r * math.sin(a), 0.0])
 
 
 def _one(pair: str, waypoints: list[Waypoint] | None) -> dict[str, list[Waypoint]] | None:

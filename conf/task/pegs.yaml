@@ -19,7 +19,12 @@ task:
     - {name: insert_round, instruction: "insert the round peg into the round hole"}
     - {name: pick_three_prong, instruction: "pick up the green three-prong peg with the left arm"}
     - {name: insert_three_prong, instruction: "insert the three-prong peg into the three-prong hole"}
-  scene: {}
+  scene:
+    # The hand feels for the hole (bihil/sim/pegs.py, PegsLayout.search_miss): it sets each peg down 4-14 mm beside
+    # its hole and slides it over. A trained low level holds its peg 8-19 mm off where the scripted hand does and
+    # stopped with it resting on the board beside the hole, a state the demonstrations without the search never
+    # show (docs/results.md, 2026-12-21). With it the scripted demonstrations take about 56 s instead of 50.
+    search_miss: [0.004, 0.014]
 sim:
   operator:
     # 1.6 (not the default 1.2): demonstrations of 49.0-51.6 s over 18 seeds, the paper's 50-55 s (docs/pegs.md).
