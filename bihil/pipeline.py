@@ -26,6 +26,7 @@ from typing import Any
 
 from bihil import variants
 from bihil.atomic import atomic_write_text
+from bihil.config.eval import EVALUATE_ONLY_FIELDS
 from bihil.config.pipeline import STAGE_NAMES
 from bihil.data.layout import DatasetLayout
 from bihil.paths import resolve
@@ -223,7 +224,7 @@ def plan(cfg: Mapping[str, Any]) -> list[Stage]:
     """Every stage in pipeline order, training expanded to one stage per variant."""
     elsewhere = [
         f"eval.{k}={cfg['eval'][k]}"
-        for k in ("high_runs_dir", "low_runs_dir", "low_ensemble_runs_dirs")
+        for k in EVALUATE_ONLY_FIELDS
         if cfg["eval"].get(k)
     ]
     if elsewhere:

@@ -85,3 +85,8 @@ class EvalConfig:
         # A structured config built directly (tests, tools); a composed one is checked by bihil/config/counts.py.
         if isinstance(self.lockstep, int) and self.lockstep < 1:
             raise ValueError(f"eval.lockstep={self.lockstep}: trials run together, at least 1 (1: one at a time)")
+
+
+# The options above that read models from other runs directories: `flows/evaluate.py` only (the pipeline refuses
+# them, `bihil.pipeline.plan`).
+EVALUATE_ONLY_FIELDS = ("high_runs_dir", "low_runs_dir", "low_ensemble_runs_dirs")
