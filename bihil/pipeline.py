@@ -222,11 +222,7 @@ def training_variants(cfg: Mapping[str, Any]) -> tuple[list[str], list[str]]:
 
 def plan(cfg: Mapping[str, Any]) -> list[Stage]:
     """Every stage in pipeline order, training expanded to one stage per variant."""
-    elsewhere = [
-        f"eval.{k}={cfg['eval'][k]}"
-        for k in EVALUATE_ONLY_FIELDS
-        if cfg["eval"].get(k)
-    ]
+    elsewhere = [f"eval.{k}={cfg['eval'][k]}" for k in EVALUATE_ONLY_FIELDS if cfg["eval"].get(k)]
     if elsewhere:
         raise PipelineError(
             f"{', '.join(elsewhere)}: the pipeline evaluates the models it trains under paths.runs_dir; to evaluate "

@@ -305,6 +305,9 @@ def test_a_searching_hand_sets_the_peg_down_beside_its_hole_and_slides_it_over()
     layout = pegs.PegsLayout(**scene.facts["layout"])
     assert on[2][2] - on[3][2] == pytest.approx(layout.rim_gap + layout.search_press)
     assert on[5][2] < on[3][2]
+    # slide_converges: the slide waits for the hand to reach the hole (pressing lightly), not only the clock
+    _, _, _, waits, _ = plan({"search_miss": [0.004, 0.012], "slide_converges": True})
+    assert waits[3].contact and not waits[4].contact and waits[4].pose == slide.pose
     with pytest.raises(ValueError, match="search_miss"):
         plan({"search_miss": [0.01, 0.004]})
 

@@ -76,6 +76,10 @@ class PegsLayout:
     search_press: float = 0.002  # the touch and the slide aim the peg's bottom this far below the board's top
     touch_s: float = 0.6
     slide_s: float = 1.2
+    # The slide ends on the clock (a contact move) or once the hand has reached the hole (converged, at most
+    # `converge_timeout_s`): pressing 2 mm, the round peg of recorder episode 27 lagged 3.5 mm behind the hand
+    # when the clock ran out, and the press from there tipped it over.
+    slide_converges: bool = False
     retreat: float = 0.05  # up after letting go
     # ... then out of the other arm's way: a hand parked over the board blocks the other arm at the next hole
     # (measured: seed 0's round peg missed its hole by 5 mm with the left hand parked over the hexagon's).
@@ -280,10 +284,11 @@ def make_plan(
         miss = _search_miss(layout, rng)  # added to the targets marked `aside` below
         searching = bool(miss.any())
         touch = board_top - layout.search_press
+        on_board = {"contact": True, "dwell": 0.2}
         search = (
             [
-                (touch, "aside", GRIP_CLOSE, layout.touch_s, {"contact": True, "dwell": 0.2}),
-                (touch, False, GRIP_CLOSE, layout.slide_s, {"contact": True, "dwell": 0.2}),
+                (touch, "aside", GRIP_CLOSE, layout.touch_s, on_board),
+                (touch, False, GRIP_CLOSE, layout.slide_s, {} if layout.slide_converges else on_board),
             ]
             if searching
             else []
