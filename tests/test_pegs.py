@@ -308,8 +308,19 @@ def test_a_searching_hand_sets_the_peg_down_beside_its_hole_and_slides_it_over()
     # slide_converges: the slide waits for the hand to reach the hole (pressing lightly), not only the clock
     _, _, _, waits, _ = plan({"search_miss": [0.004, 0.012], "slide_converges": True})
     assert waits[3].contact and not waits[4].contact and waits[4].pose == slide.pose
+    # search_cone: the miss points back toward the arm's base (0: straight at it), the same draws as without
+    hole_to_base = np.asarray(pair.base_pos)[:2] - on[5][:2]
+    for cone in (0.0, 0.5):
+        _, _, coned, coned_wps, coned_next = plan({"search_miss": [0.004, 0.012], "search_cone": cone})
+        m = coned[3][:2] - coned[4][:2]
+        angle = math.acos(float(m @ hole_to_base / np.linalg.norm(m) / np.linalg.norm(hole_to_base)))
+        assert angle <= cone + 1e-6 and np.linalg.norm(m) == pytest.approx(np.linalg.norm(miss[:2]))
+        assert [w.duration for w in coned_wps] == [w.duration for w in wps]
+    assert angle > 1e-3  # a cone of 0.5 rad spreads the direction
     with pytest.raises(ValueError, match="search_miss"):
         plan({"search_miss": [0.01, 0.004]})
+    with pytest.raises(ValueError, match="search_cone"):
+        plan({"search_miss": [0.004, 0.012], "search_cone": 4.0})
 
 
 # --- a recorded episode ----------------------------------------------------------------------------------------

@@ -74,6 +74,10 @@ class PegsLayout:
     # to do there: the state a trained low level stopped in (docs/results.md, 2026-12-21).
     search_miss: tuple[float, float] = (0.0, 0.0)
     search_press: float = 0.002  # the touch and the slide aim the peg's bottom this far below the board's top
+    # The miss's direction: any (None), or within this half-angle [rad] of the direction from the hole to the
+    # arm's base: the hand comes up short and slides on the way it was going. A trained low level that stopped
+    # beside the hole had slid the same way whichever side it stood on (docs/results.md, 2026-12-23 night).
+    search_cone: float | None = None
     touch_s: float = 0.6
     slide_s: float = 1.2
     # The slide ends on the clock (a contact move) or once the hand has reached the hole (converged, at most
@@ -281,7 +285,8 @@ def make_plan(
         # 3 mm off the axis, tipped 2.3 deg, on the rim; looking there, at the press, was too late: moved over,
         # the hand tipped the peg further (15 deg) instead of sliding it (bench/pegs.py, 2026-12-18).
         moves, press = [], {"dwell": layout.press_dwell_s}
-        miss = _search_miss(layout, rng)  # added to the targets marked `aside` below
+        short = np.asarray(pair.base_pos)[:2] - hole[:2]  # the way back to the arm's base
+        miss = _search_miss(layout, rng, math.atan2(short[1], short[0]))  # added to the targets marked `aside` below
         searching = bool(miss.any())
         touch = board_top - layout.search_press
         on_board = {"contact": True, "dwell": 0.2}
@@ -356,15 +361,21 @@ def make_plan(
     return plan
 
 
-def _search_miss(layout: PegsLayout, rng: np.random.Generator) -> np.ndarray:
+def _search_miss(layout: PegsLayout, rng: np.random.Generator, toward_base: float) -> np.ndarray:
     """Where the hand sets a peg down beside its hole (world x, y, 0), or zeros with the search off (no draw, so
-    the plan's other draws are those of a plan without it)."""
+    the plan's other draws are those of a plan without it). `toward_base`: the world yaw from the hole to the
+    arm's base, the cone's axis with `search_cone` set (the same two draws either way)."""
     lo, hi = (float(v) for v in layout.search_miss)
     if not 0.0 <= lo <= hi:
         raise ValueError(f"task.scene.search_miss must be [min, max] with 0 <= min <= max [m], got {[lo, hi]}")
+    cone = layout.search_cone
+    if cone is not None and not 0.0 <= float(cone) <= math.pi:
+        raise ValueError(f"task.scene.search_cone must be a half-angle in [0, pi] rad or null, got {cone}")
     if hi == 0.0:
         return np.zeros(3)
     r, a = float(rng.uniform(lo, hi)), float(rng.uniform(-math.pi, math.pi))
+    if cone is not None:
+        a = toward_base + a / math.pi * float(cone)
     return np.array([r * math.cos(a), r * math.sin(a), 0.0])
 
 
