@@ -20,11 +20,12 @@ task:
     - {name: pick_three_prong, instruction: "pick up the green three-prong peg with the left arm"}
     - {name: insert_three_prong, instruction: "insert the three-prong peg into the three-prong hole"}
   scene:
-    # The hand feels for the hole (bihil/sim/pegs.py, PegsLayout.search_miss): it sets each peg down 4-14 mm beside
-    # its hole and slides it over. A trained low level holds its peg 8-19 mm off where the scripted hand does and
-    # stopped with it resting on the board beside the hole, a state the demonstrations without the search never
-    # show (docs/results.md, 2026-12-21). With it the scripted demonstrations take about 56 s instead of 50.
-    search_miss: [0.004, 0.014]
+    # The hand can feel for the hole (bihil/sim/pegs.py, PegsLayout.search_miss: e.g. [0.004, 0.014] sets each peg
+    # down 4-14 mm beside its hole and slides it over). Off: measured 2026-12-23 night (docs/results.md), the
+    # scripted oracle through the closed loop makes 20 / 20 without it and 17 / 20 with it (the round peg tips over
+    # after the slide), and the low level trained on its demonstrations inserted no better (first insertion 1 and
+    # 0 of 10 trials, 2 and 1 with task.scene.search_cone=0.785, against 1 and 2 without the search).
+    search_miss: [0.0, 0.0]
 sim:
   operator:
     # 1.6 (not the default 1.2): demonstrations of 49.0-51.6 s over 18 seeds, the paper's 50-55 s (docs/pegs.md).
