@@ -373,7 +373,10 @@ def test_ctrl_c_and_sigterm_during_train_stop_and_training_resumes(api_env, tmp_
 def test_ctrl_c_during_record_leaves_no_partial_recording(api_env, tmp_path):
     raw = tmp_path / "raw" / "balls"
     log = tmp_path / "record.log"
-    proc = start_stage(api_env, "record", overrides(tmp_path, "n_episodes=1", "runner.kind=sequential"), log)
+    # A slow hand (a tenth of the speed) so the episode is still being simulated when the signal comes: at full speed
+    # the test profile's episode was recorded within the 2 s on a fast CPU (AMD EPYC, 2026-12-24).
+    slow = overrides(tmp_path, "n_episodes=1", "runner.kind=sequential", "sim.operator.speed=0.1")
+    proc = start_stage(api_env, "record", slow, log)
     wait_for(lambda: "Beginning flow run" in log.read_text(), proc, log)
     time.sleep(2.0)  # simulating the first episode
     code, took = interrupt(proc, signal.SIGINT, group=True)

@@ -275,7 +275,9 @@ def test_aggregate_rollouts_in_lockstep_keep_the_frames_and_labels_of_one_at_a_t
         assert b["meta"]["seed"] == batch[i].seed and len(b["t"]) == 11  # frames 0, 10, ..., 100
         for k in ("t", "n_completed", "subtask", "spr", "t_in"):
             np.testing.assert_array_equal(b[k], a[k])
-        # The frames are the same; their embeddings come from one encoder call for the batch (float rounding).
-        np.testing.assert_allclose(b["embeddings"], a["embeddings"], rtol=0, atol=1e-5)
+        # The frames are the same; their embeddings come from one encoder call for the batch: float rounding, up to
+        # 5.7e-3 where the CPU library picks another convolution kernel for a batch (AMD EPYC, AVX-512, 2026-12-24;
+        # 1e-5 on the machine before).
+        np.testing.assert_allclose(b["embeddings"], a["embeddings"], rtol=0, atol=2e-2)
     first = load_rollout(together[0]["path"])["embeddings"]
-    assert np.abs(first - load_rollout(together[1]["path"])["embeddings"]).max() > 1e-3  # two worlds, two views
+    assert np.abs(first - load_rollout(together[1]["path"])["embeddings"]).max() > 0.2  # two worlds, two views

@@ -16,6 +16,11 @@ camera frame before the old test let go of it: 30 mm from the TCP or below 35 mm
 same bytes (the checks do not steer the scripted hand while `sim.operator.retries` is 0), the episode still
 12/12 with its final state right.
 
+On 2026-12-24 the machine was an AMD EPYC with AVX-512, where MuJoCo's arithmetic rounds differently: the joint
+states (and so the file) have other bytes there, the frames and annotations the same. The commit before the
+refactor (dadb935, run from a worktree with this venv) records the same joint digest there as today's code, so
+each CPU has its own pair of file and joint digests, and a recording must match one CPU's set in full.
+
 On 2026-12-18 the balls scene took a real drawer's slide friction (1 N) and a real ball's rolling friction
 (1e-4 m) as its defaults. The digests keep pinning the refactor: the test records with the frictions they were
 taken with (`OLD_FRICTION`).
@@ -36,11 +41,21 @@ from bihil.record.recorder import ANNOTATION_SUFFIX, record_episode
 OLD_FRICTION = ["+task.scene.drawer_friction=0.05", "+task.scene.ball_friction=[1.0,0.01,0.001]"]
 
 # profile=test, episode 0 (balls_000, configuration left, 49.6 s, 12/12 subtasks, 18,236,279 bytes)
-BALLS_TEST_EPISODE = {
-    "file": "f852f6ab56ab65c55fdbeb86a08f2dd62af860eca893107c273eff495d6ab7b5",
-    "joints": "9424f090cc0671356b863f4e9e0b483a8125867f4b12d27e28660033ae8bd1b5",
+_SAME_ON_EVERY_CPU = {
     "frames": "db121014b148eeec8a7d36c38a44cf4c6b736ca1ba938d26fcc36cacff03a29a",
     "annotations": "2f989bc259ced10645762a25df5d2c67bda809d12ff694719a79e458a978582e",
+}
+BALLS_TEST_EPISODE_BY_CPU = {
+    "2-core machine of 2026-12-16": {
+        "file": "f852f6ab56ab65c55fdbeb86a08f2dd62af860eca893107c273eff495d6ab7b5",
+        "joints": "9424f090cc0671356b863f4e9e0b483a8125867f4b12d27e28660033ae8bd1b5",
+        **_SAME_ON_EVERY_CPU,
+    },
+    "AMD EPYC, AVX-512 (2026-12-24)": {
+        "file": "dd96b62720d4ac22e9eb7d469ac0a12fecddf8ec8ca88020c0ad43c61240440f",
+        "joints": "e658be86e56c712f93f3af2b14596b7951701c5b6869632494fa5cd313e8c03f",
+        **_SAME_ON_EVERY_CPU,
+    },
 }
 
 
@@ -78,7 +93,12 @@ def test_balls_records_the_same_bytes_as_before_the_arm_pair_refactor(tmp_path):
     cfg = to_dict(compose_config(["profile=test", f"paths.raw_dir={tmp_path}", *OLD_FRICTION]))
     summary = record_episode(cfg, 0)
     assert summary.success and summary.subtasks_completed == 12
-    assert recording_digests(Path(summary.path)) == BALLS_TEST_EPISODE
+    got = recording_digests(Path(summary.path))
+    assert any(got == known for known in BALLS_TEST_EPISODE_BY_CPU.values()), (
+        f"balls_000's digests {got} match no known CPU's set {BALLS_TEST_EPISODE_BY_CPU}: the recording changed, or "
+        "this is a CPU whose rounding differs (then check frames and annotations, record dadb935 there as the "
+        "docstring says and add its set)"
+    )
 
 
 def test_the_digest_sees_a_changed_joint_sample(tmp_path):
