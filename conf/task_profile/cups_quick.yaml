@@ -1,7 +1,20 @@
 # @package _global_
-# task=cups, profile=quick (conf/config.yaml composes it after both). As conf/task_profile/pegs_quick.yaml: one
-# configuration, so 20 trials of it, and no aggregation rounds (the time goes to the four-camera trainings).
+# task=cups, profile=quick (conf/config.yaml composes it after both). The same data budget, low level and trial
+# ending as conf/task_profile/pegs_quick.yaml, where each was measured (the reasons are there); cups' own
+# figures with them are in docs/results.md (2026-12-24). With 22 demonstrations and output stride 32
+# (2026-12-18) the low level failed the first nesting under the oracle high level in 10 of 10 trials, its
+# held-out prior L1 0.309 and still falling.
+# 42 demonstrations: 38 for training (-> 380 with DABI), 4 held out.
+n_episodes: 42
+low:
+  # A 3x4 feature map a camera instead of 2x2: a cup's rim is a few pixels of the top camera.
+  backbone_output_stride: 16
 eval:
+  # One configuration, so 20 trials of it: the paper-table figures are out of 20 (balls: 10 per configuration x 2).
   trials_per_configuration: 20
+  # A trial ends once no subtask has completed for 30 s ("stalled"), not at the 75 s limit: the scripted cups
+  # demonstrations take 43-47 s for all 8 subtasks (docs/results.md, 50 seeds).
+  stall_s: 30.0
 aggregate:
+  # No aggregation rounds: the 2 h budget goes to the four-camera trainings (as pegs).
   rounds: 0
