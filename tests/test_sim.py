@@ -341,7 +341,7 @@ def test_a_demo_with_the_default_wobbling_hand_succeeds(make_cfg, configuration)
     assert r.success and len(r.completed) == 12
 
 
-def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int = 0, missed=None):
+def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int = 0, missed=None, **op):
     """An operator whose plan is one 4 s free move with the gripper open, then one with it closed."""
     from bihil.sim.operator import ScriptedOperator
     from bihil.sim.robot import OmxArm
@@ -355,6 +355,7 @@ def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int 
         SubtaskPlan("b", "b", {"": [Waypoint((x, y, z, p), GRIP_CLOSE, 4.0)]}),
     ]
     op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=wobble_rad, pause_s=[0.1, 0.1], retries=retries)
+    op_cfg.update(op)
     rng = np.random.default_rng(seed)
     return ScriptedOperator(plan, {"": arm}, op_cfg, rng, {"": q0}, 0.001, missed=missed), q0
 
@@ -383,6 +384,29 @@ def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
     assert off[(t > end_of_first - 0.05) & (t <= end_of_first)].max() < 0.01
     second = np.array([s == 1 for s, _ in phases]) & (t > end_of_first + 0.5)
     assert second.any() and off[second].max() < 0.005
+
+
+def test_operator_idle_wobble_drives_the_held_open_hand_only(make_cfg):
+    """sim.operator.wobble_idle_rad: the hand drifts while it holds its leader still with the gripper open (here
+    the 1 s pause before each move) and not during the moves (wobble_rad 0)."""
+    plain, q0 = _two_move_operator(make_cfg, 0.0, pause_s=[1.0, 1.0])
+    idle, _ = _two_move_operator(make_cfg, 0.0, pause_s=[1.0, 1.0], wobble_idle_rad=0.02)
+    k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"]["omx"][:4])
+    offsets, phases = [], []
+    for i in range(6_000):
+        t = i * 0.001
+        theta, w = {"": q0.copy()}, {"": np.zeros(5)}
+        offsets.append((idle.torque(t, theta, w)[""][:4] - plain.torque(t, theta, w)[""][:4]) / k)
+        phases.append(idle.hands[""]._phase)
+    off = np.abs(np.stack(offsets)).max(1)
+    hold = np.array([ph == "hold" for ph in phases])
+    move = np.array([ph == "move" for ph in phases])
+    assert hold[:900].all() and move.any()
+    assert 0.01 < off[500:1000].max() < 0.1  # a drift of the configured spread while the hand waits
+    first_move = np.flatnonzero(move)[0]
+    assert off[first_move + 1500 : first_move + 2000].max() < 0.005  # faded during the move (tau 0.3 s)
+    with pytest.raises(ValueError, match="wobble_idle_rad"):
+        _two_move_operator(make_cfg, 0.0, wobble_idle_rad=-0.01)
 
 
 def test_operator_without_wobble_draws_nothing_extra(make_cfg):

@@ -76,6 +76,11 @@ class OperatorConfig:
     # before; 43 of 44 seeded demonstrations succeeded at 0.03 rad, 5 of 8 at 0.05 rad.
     wobble_rad: float = 0.03
     wobble_tau_s: float = 0.3
+    # The same offset [rad] driven while a hand holds its leader still with the gripper open (0: off): the arm
+    # with no part in a subtask, or one waiting before its next, is not held perfectly still, and the
+    # demonstrations show it drifting and coming back. Off by default: a trained cups low level let its idle arm
+    # drift off home, a state still demonstrations never show (docs/results.md, 2026-12-24).
+    wobble_idle_rad: float = 0.0
     # A person who sees that a subtask did not work (the drawer still shut after the pull, the ball still on the
     # table) tries it again: this many more times per subtask, the subtask's moves from the start, while every
     # earlier subtask is done (0: never; the demonstration goes on as if it had worked). A subtask that works

@@ -73,8 +73,12 @@ class Hand:
         self.grip_open = arm.grip_open
         self.wobble_rad = float(op_cfg.get("wobble_rad", 0.0))
         self.wobble_tau = float(op_cfg.get("wobble_tau_s", 0.3))
-        if self.wobble_rad < 0 or self.wobble_tau <= 0:
-            raise ValueError(f"sim.operator: wobble_rad {self.wobble_rad} must be >= 0 and wobble_tau_s > 0")
+        self.wobble_idle_rad = float(op_cfg.get("wobble_idle_rad", 0.0))
+        if self.wobble_rad < 0 or self.wobble_tau <= 0 or self.wobble_idle_rad < 0:
+            raise ValueError(
+                f"sim.operator: wobble_rad {self.wobble_rad} and wobble_idle_rad {self.wobble_idle_rad} must be "
+                f">= 0 and wobble_tau_s {self.wobble_tau} > 0"
+            )
         self.wobble = np.zeros(self.n)  # the hand's current offset from the plan [rad]
         # Where the hand "means" to be: the plan's last target, starting from the leader's pose.
         self._pose = arm.fk(theta0[: self.n])
@@ -181,7 +185,7 @@ class Hand:
             q_ref, dq_ref = self._q_path[i], self._dq_path[i]
         else:
             q_ref, dq_ref = self._q_path[-1], 0.0
-        if self.wobble_rad > 0:
+        if self.wobble_rad > 0 or self.wobble_idle_rad > 0:
             q_ref = q_ref + self._step_wobble(t)
         tau = np.empty(n + 1)
         tau[:n] = self.k[:n] * (q_ref - theta[:n]) + self.d[:n] * (dq_ref - w[:n])
@@ -194,13 +198,16 @@ class Hand:
     def _step_wobble(self, t: float) -> np.ndarray:
         """Advance the Ornstein-Uhlenbeck offset by one step: driven during the first part of a free move with
         the gripper open (the hand homes in on the waypoint at the end, as a person does, and carries an object
-        steadily), decaying otherwise."""
+        steadily), decaying otherwise; with `wobble_idle_rad`, driven at that spread while the hand holds its leader
+        still with the gripper open (a hand resting on an arm that has no part in the subtask)."""
         a = self.dt / self.wobble_tau
         self.wobble *= 1.0 - a
         early = t - self._t_phase < WOBBLE_DRIVEN_FRACTION * (self._phase_end - self._t_phase)
         free = self._phase == "move" and self._moving and not self._contact and self._grip != GRIP_CLOSE
-        if free and early:
+        if free and early and self.wobble_rad > 0:
             self.wobble += self.wobble_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(self.n)
+        elif self._phase == "hold" and self._grip != GRIP_CLOSE and self.wobble_idle_rad > 0:
+            self.wobble += self.wobble_idle_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(self.n)
         return self.wobble
 
     def pose_home(self) -> np.ndarray:
