@@ -1,9 +1,9 @@
 # @package _global_
 # task=cups, profile=quick (conf/config.yaml composes it after both). The same data budget, low level and trial
 # ending as conf/task_profile/pegs_quick.yaml, where each was measured (the reasons are there); cups' own
-# figures with them are in docs/results.md (2026-12-24). With 22 demonstrations and output stride 32
-# (2026-12-18) the low level failed the first nesting under the oracle high level in 10 of 10 trials, its
-# held-out prior L1 0.309 and still falling.
+# figures with them are in docs/results.md (2026-12-24): the first nesting fails under the oracle high level in 20
+# of 20 trials, as it did in 10 of 10 with 22 demonstrations at output stride 32 (2026-12-18); the held-out prior
+# L1 0.307 against 0.309.
 # 42 demonstrations: 38 for training (-> 380 with DABI), 4 held out.
 n_episodes: 42
 low:
@@ -12,8 +12,8 @@ low:
 eval:
   # One configuration, so 20 trials of it: the paper-table figures are out of 20 (balls: 10 per configuration x 2).
   trials_per_configuration: 20
-  # A trial ends once no subtask has completed for 30 s ("stalled"), not at the 75 s limit: the scripted cups
-  # demonstrations take 43-47 s for all 8 subtasks (docs/results.md, 50 seeds).
+  # A trial ends once no subtask has completed for 30 s ("stalled"), not at the 75 s limit: the longest subtask of
+  # the 42 demonstrations took 9.6 s (docs/results.md, 2026-12-24).
   stall_s: 30.0
 aggregate:
   # No aggregation rounds: the 2 h budget goes to the four-camera trainings (as pegs).
