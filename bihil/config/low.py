@@ -45,7 +45,9 @@ class LowLevelConfig:
     relative_position: bool = False
     # A learned linear path from the (normalised) follower state to every step of the chunk, beside the
     # transformer (zero at init): the model can pass its state through to the near steps exactly, the
-    # transformer then learns the rest. relative_position fixes that path to the identity on the angles.
+    # transformer then learns the rest. relative_position fixes that path to the identity on the angles. Off:
+    # measured worse in closed loop twice (docs/results.md): balls, oracle first subtask 2 / 10 against 8 / 10
+    # (2026-12-14); cups, held-out L1 0.280 against 0.307 but the idle arm left home sooner (2026-12-24).
     state_skip: bool = False
     # Transformer CVAE (ACT-style).
     hidden_dim: int = 512
