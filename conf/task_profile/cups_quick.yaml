@@ -9,6 +9,13 @@ n_episodes: 42
 low:
   # A 3x4 feature map a camera instead of 2x2: a cup's rim is a few pixels of the top camera.
   backbone_output_stride: 16
+  # The chunk's angles as offsets from the follower's (balls keeps absolute angles: there the offsets integrated).
+  # Absolute angles are normalised by the whole task's spread, and the arm with no part in a subtask drifted off
+  # home and followed the other (docs/results.md, 2026-12-24). Same data, oracle high level, the evaluation's
+  # trials 0-5 (`bench/grasp_miss.py`, 14 s): the working arm closes on a cup in 6 of 6 trials (absolute angles:
+  # 1 close in 4 trials of 20 s), and in trial 0 the idle arm stays within 2 mm of home (`bench/arm_trace.py`). It
+  # closes where the demonstrations' average cup stands (20 mm low), so no nesting completes yet either way (0 / 10).
+  relative_position: true
 eval:
   # One configuration, so 20 trials of it: the paper-table figures are out of 20 (balls: 10 per configuration x 2).
   trials_per_configuration: 20
