@@ -94,8 +94,8 @@ def test_a_task_profile_file_wins_over_the_profile_and_the_command_line_over_bot
     assert (balls["eval"]["trials_per_configuration"], balls["n_episodes"]) == (10, 22)
     cups = to_dict(compose_config(["task=cups"]))  # conf/task_profile/cups_quick.yaml: pegs' budget and low level
     assert (cups["n_episodes"], cups["low"]["backbone_output_stride"], cups["eval"]["stall_s"]) == (42, 16, 30.0)
-    assert cups["low"]["relative_position"] and not pegs["low"]["relative_position"]
+    assert cups["sim"]["operator"]["wobble_idle_rad"] == 0.02 and pegs["sim"]["operator"]["wobble_idle_rad"] == 0.0
     assert balls["low"]["backbone_output_stride"] == 32 and balls["eval"]["stall_s"] == 0.0
-    assert not balls["low"]["relative_position"]
+    assert not balls["low"]["relative_position"] and not cups["low"]["relative_position"]
     assert to_dict(compose_config(["task=pegs", "aggregate.rounds=1"]))["aggregate"]["rounds"] == 1
     assert to_dict(compose_config(["task=pegs", "n_episodes=30"]))["n_episodes"] == 30

@@ -78,8 +78,8 @@ class OperatorConfig:
     wobble_tau_s: float = 0.3
     # The same offset [rad] driven while a hand holds its leader still with the gripper open (0: off): the arm
     # with no part in a subtask, or one waiting before its next, is not held perfectly still, and the
-    # demonstrations show it drifting and coming back. Off by default: a trained cups low level let its idle arm
-    # drift off home, a state still demonstrations never show (docs/results.md, 2026-12-24).
+    # demonstrations show it drifting and coming back. Off by default, 0.02 for cups (conf/task_profile/
+    # cups_quick.yaml): without it a trained cups low level let its idle arm drift off home (docs/results.md).
     wobble_idle_rad: float = 0.0
     # A person who sees that a subtask did not work (the drawer still shut after the pull, the ball still on the
     # table) tries it again: this many more times per subtask, the subtask's moves from the start, while every

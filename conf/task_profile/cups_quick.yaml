@@ -1,7 +1,8 @@
 # @package _global_
 # task=cups, profile=quick (conf/config.yaml composes it after both). The same data budget, low level and trial
 # ending as conf/task_profile/pegs_quick.yaml, where each was measured (the reasons are there); cups' own
-# figures with them are in docs/results.md (2026-12-24): the first nesting fails under the oracle high level in 20
+# figures with them are in docs/results.md (2026-12-24): without the idle hand's drift (below) the first nesting failed
+# under the oracle high level in 20
 # of 20 trials, as it did in 10 of 10 with 22 demonstrations at output stride 32 (2026-12-18); the held-out prior
 # L1 0.307 against 0.309.
 # 42 demonstrations: 38 for training (-> 380 with DABI), 4 held out.
@@ -9,13 +10,17 @@ n_episodes: 42
 low:
   # A 3x4 feature map a camera instead of 2x2: a cup's rim is a few pixels of the top camera.
   backbone_output_stride: 16
-  # The chunk's angles as offsets from the follower's (balls keeps absolute angles: there the offsets integrated).
-  # Absolute angles are normalised by the whole task's spread, and the arm with no part in a subtask drifted off
-  # home and followed the other (docs/results.md, 2026-12-24). Same data, oracle high level, the evaluation's
-  # trials 0-5 (`bench/grasp_miss.py`, 14 s): the working arm closes on a cup in 6 of 6 trials (absolute angles:
-  # 1 close in 4 trials of 20 s), and in trial 0 the idle arm stays within 2 mm of home (`bench/arm_trace.py`). It
-  # closes where the demonstrations' average cup stands (20 mm low), so no nesting completes yet either way (0 / 10).
-  relative_position: true
+  # Absolute angles (`low.relative_position` off, as balls and pegs): offsets kept the idle arm home and closed the
+  # first grasp in 6 of 6 oracle-high trials, but on the demonstrations' average cup, and nested none in 10; with
+  # absolute angles and the idle hand's drift below, 4 of 10 (docs/results.md, 2026-12-24).
+sim:
+  operator:
+    # The hand drifts while it holds a leader still with the gripper open (sim.operator.wobble_idle_rad): the arm
+    # with no part in a subtask is not held perfectly still, and the demonstrations show it coming back. Without it
+    # the trained idle arm drifted off home and followed the other, and no trial nested the first cup (0 / 20 under
+    # the oracle high level); with 0.02 rad, the evaluation's trials 0-9: first nesting 4 / 10 under the oracle high
+    # level, 3 / 10 under Bi-HIL's own (docs/results.md, 2026-12-24). Scripted demonstrations 6 / 6 at 0.02.
+    wobble_idle_rad: 0.02
 eval:
   # One configuration, so 20 trials of it: the paper-table figures are out of 20 (balls: 10 per configuration x 2).
   trials_per_configuration: 20
