@@ -1,10 +1,9 @@
 # @package _global_
 # task=cups, profile=quick (conf/config.yaml composes it after both). The same data budget, low level and trial
 # ending as conf/task_profile/pegs_quick.yaml, where each was measured (the reasons are there); cups' own
-# figures with them are in docs/results.md (2026-12-24): without the idle hand's drift (below) the first nesting failed
-# under the oracle high level in 20
-# of 20 trials, as it did in 10 of 10 with 22 demonstrations at output stride 32 (2026-12-18); the held-out prior
-# L1 0.307 against 0.309.
+# figures with them are in docs/results.md (2026-12-24): without the idle hand's drift (below) the first nesting
+# failed under the oracle high level in 20 of 20 trials, as it did in 10 of 10 with 22 demonstrations at output
+# stride 32 (2026-12-18); the held-out prior L1 0.307 against 0.309.
 # 42 demonstrations: 38 for training (-> 380 with DABI), 4 held out.
 n_episodes: 42
 low:
