@@ -360,19 +360,26 @@ def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int 
     return ScriptedOperator(plan, {"": arm}, op_cfg, rng, {"": q0}, 0.001, missed=missed), q0
 
 
+def _offsets_from(make_cfg, op, plain, q0, steps: int):
+    """Per 1 ms step, the largest joint-target offset of `op` from `plain` (the hand is a joint impedance: tau =
+    k (q_ref + wobble - theta) + ..., so the torque difference over k), at a frozen leader state, and `op`'s
+    (subtask index, phase)."""
+    k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"]["omx"][:4])
+    offsets, phases = [], []
+    for i in range(steps):
+        t = i * 0.001
+        theta, w = {"": q0.copy()}, {"": np.zeros(5)}
+        offsets.append((op.torque(t, theta, w)[""][:4] - plain.torque(t, theta, w)[""][:4]) / k)
+        phases.append((op.subtask_index, op.hands[""]._phase))
+    return np.abs(np.stack(offsets)).max(1), phases
+
+
 def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
     """The wobble is the difference of the hand's torque from that of the same operator without it (the hand
     is a joint impedance: tau = k (q_ref + wobble - theta) + ...), at a frozen leader state."""
     plain, q0 = _two_move_operator(make_cfg, 0.0)
     wobbly, _ = _two_move_operator(make_cfg, 0.03)
-    k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"]["omx"][:4])
-    offsets, phases = [], []
-    for i in range(10_000):
-        t = i * 0.001
-        theta, w = {"": q0.copy()}, {"": np.zeros(5)}
-        offsets.append((wobbly.torque(t, theta, w)[""][:4] - plain.torque(t, theta, w)[""][:4]) / k)
-        phases.append((wobbly.subtask_index, wobbly.hands[""]._phase))
-    off = np.abs(np.stack(offsets)).max(1)
+    off, phases = _offsets_from(make_cfg, wobbly, plain, q0, 10_000)
     t = np.arange(len(off)) * 0.001
     first_move = np.array([s == 0 and ph == "move" for s, ph in phases])
     start = t[first_move][0]
@@ -391,16 +398,9 @@ def test_operator_idle_wobble_drives_the_held_open_hand_only(make_cfg):
     the 1 s pause before each move) and not during the moves (wobble_rad 0)."""
     plain, q0 = _two_move_operator(make_cfg, 0.0, pause_s=[1.0, 1.0])
     idle, _ = _two_move_operator(make_cfg, 0.0, pause_s=[1.0, 1.0], wobble_idle_rad=0.02)
-    k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"]["omx"][:4])
-    offsets, phases = [], []
-    for i in range(6_000):
-        t = i * 0.001
-        theta, w = {"": q0.copy()}, {"": np.zeros(5)}
-        offsets.append((idle.torque(t, theta, w)[""][:4] - plain.torque(t, theta, w)[""][:4]) / k)
-        phases.append(idle.hands[""]._phase)
-    off = np.abs(np.stack(offsets)).max(1)
-    hold = np.array([ph == "hold" for ph in phases])
-    move = np.array([ph == "move" for ph in phases])
+    off, phases = _offsets_from(make_cfg, idle, plain, q0, 6_000)
+    hold = np.array([ph == "hold" for _, ph in phases])
+    move = np.array([ph == "move" for _, ph in phases])
     assert hold[:900].all() and move.any()
     assert 0.01 < off[500:1000].max() < 0.1  # a drift of the configured spread while the hand waits
     first_move = np.flatnonzero(move)[0]
