@@ -360,17 +360,18 @@ def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int 
     return ScriptedOperator(plan, {"": arm}, op_cfg, rng, {"": q0}, 0.001, missed=missed), q0
 
 
-def _offsets_from(make_cfg, op, plain, q0, steps: int):
-    """Per 1 ms step, the largest joint-target offset of `op` from `plain` (the hand is a joint impedance: tau =
-    k (q_ref + wobble - theta) + ..., so the torque difference over k), at a frozen leader state, and `op`'s
-    (subtask index, phase)."""
+def _offsets_from(make_cfg, op, plain, q0, steps: int, pair: str = ""):
+    """Per 1 ms step, the largest joint-target offset of `op`'s hand on `pair` from `plain`'s (the hand is a joint
+    impedance: tau = k (q_ref + wobble - theta) + ..., so the torque difference over k), at a frozen leader
+    state, and `op`'s (subtask index, that hand's phase)."""
     k = np.asarray(make_cfg()["sim"]["operator"]["stiffness"]["omx"][:4])
     offsets, phases = [], []
     for i in range(steps):
         t = i * 0.001
-        theta, w = {"": q0.copy()}, {"": np.zeros(5)}
-        offsets.append((op.torque(t, theta, w)[""][:4] - plain.torque(t, theta, w)[""][:4]) / k)
-        phases.append((op.subtask_index, op.hands[""]._phase))
+        theta = {p: q0.copy() for p in op.hands}
+        w = {p: np.zeros(5) for p in op.hands}
+        offsets.append((op.torque(t, theta, w)[pair][:4] - plain.torque(t, theta, w)[pair][:4]) / k)
+        phases.append((op.subtask_index, op.hands[pair]._phase))
     return np.abs(np.stack(offsets)).max(1), phases
 
 
@@ -393,18 +394,44 @@ def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
     assert second.any() and off[second].max() < 0.005
 
 
-def test_operator_idle_wobble_drives_the_held_open_hand_only(make_cfg):
-    """sim.operator.wobble_idle_rad: the hand drifts while it holds its leader still with the gripper open (here
-    the 1 s pause before each move) and not during the moves (wobble_rad 0)."""
-    plain, q0 = _two_move_operator(make_cfg, 0.0, pause_s=[1.0, 1.0])
-    idle, _ = _two_move_operator(make_cfg, 0.0, pause_s=[1.0, 1.0], wobble_idle_rad=0.02)
-    off, phases = _offsets_from(make_cfg, idle, plain, q0, 6_000)
-    hold = np.array([ph == "hold" for _, ph in phases])
-    move = np.array([ph == "move" for _, ph in phases])
-    assert hold[:900].all() and move.any()
-    assert 0.01 < off[500:1000].max() < 0.1  # a drift of the configured spread while the hand waits
-    first_move = np.flatnonzero(move)[0]
-    assert off[first_move + 1500 : first_move + 2000].max() < 0.005  # faded during the move (tau 0.3 s)
+def _hand_by_hand_operator(make_cfg, **op):
+    """Two hands, "l" and "r": subtask a names only "l" (one 2 s move), subtask b only "r"; 1 s pauses."""
+    from bihil.sim.operator import ScriptedOperator
+    from bihil.sim.robot import OmxArm
+    from bihil.sim.task import GRIP_OPEN, SubtaskPlan, Waypoint
+
+    arm = OmxArm()
+    x, y, z, p = arm.home_tcp
+    move = [Waypoint((x + 0.05, y, z, p), GRIP_OPEN, 2.0)]
+    plan = [SubtaskPlan("a", "a", {"l": move}), SubtaskPlan("b", "b", {"r": move})]
+    op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=0.0, pause_s=[1.0, 1.0], **op)
+    arms, q0 = {"l": arm, "r": arm}, {"l": arm.q_home, "r": arm.q_home}
+    return ScriptedOperator(plan, arms, op_cfg, np.random.default_rng(3), q0, 0.001), arm.q_home
+
+
+def test_operator_idle_wobble_drives_only_the_hand_the_subtask_leaves_out(make_cfg):
+    """sim.operator.wobble_idle_rad: a hand drifts while it holds its leader still with the gripper open and the
+    coming subtask does not name it; the hand that is about to move holds still in the pause, and neither
+    drifts while it moves (wobble_rad 0)."""
+    steps = 10_000  # the frozen leader never converges: each move ends by the 3 s patience
+    q0 = _hand_by_hand_operator(make_cfg)[1]
+    off, phase = {}, {}
+    for pair in ("l", "r"):
+        idle, _ = _hand_by_hand_operator(make_cfg, wobble_idle_rad=0.02)
+        off[pair], phase[pair] = _offsets_from(make_cfg, idle, _hand_by_hand_operator(make_cfg)[0], q0, steps, pair)
+    sub = np.array([s for s, _ in phase["l"]])
+    moving_l = np.flatnonzero([ph == "move" for _, ph in phase["l"]])
+    moving_r = np.flatnonzero([ph == "move" for _, ph in phase["r"]])
+    assert moving_l.size and moving_r.size and moving_l[-1] < moving_r[0] < steps - 500
+    # "l" waits 1 s, then moves: still in the pause (named next), then its move.
+    assert off["l"][: moving_l[0]].max() < 1e-9
+    # "r" has no part in subtask a: it drifts through a's pause and a's move, at the configured spread ...
+    assert 0.01 < off["r"][500 : moving_l[-1]].max() < 0.1
+    # ... then holds still in b's pause (named next) and its drift fades (tau 0.3 s) before it moves.
+    b_pause = np.flatnonzero((sub == 1) & (np.arange(steps) < moving_r[0]))
+    assert b_pause.size > 900 and off["r"][b_pause[-100:]].max() < 0.005
+    # "l", with no part in b, drifts from b's pause on.
+    assert 0.01 < off["l"][b_pause[0] + 300 :].max() < 0.1
     with pytest.raises(ValueError, match="wobble_idle_rad"):
         _two_move_operator(make_cfg, 0.0, wobble_idle_rad=-0.01)
 

@@ -87,6 +87,7 @@ class Hand:
         self._waypoints: list[Waypoint] = []
         self._wp = -1
         self._phase = "hold"  # hold (between and outside its subtasks) | move | settle
+        self._idle = False  # holding with no part in the coming or current subtask (the idle drift's case)
         self._t_phase = 0.0
         self._phase_end = 0.0
         self._grip = "open"
@@ -99,9 +100,11 @@ class Hand:
         self.look: Callable[[int, bool], list[Waypoint] | None] | None = None
 
     # --- the plan -------------------------------------------------------------------------------------
-    def hold(self, t: float, until: float) -> None:
-        """Stay at the last target (the pause before a subtask, or a subtask this hand is not in)."""
+    def hold(self, t: float, until: float, idle: bool) -> None:
+        """Stay at the last target (the pause before a subtask, or a subtask this hand is not in); `idle`: the
+        subtask that comes next does not name this hand (it drifts with `wobble_idle_rad`)."""
         self._phase = "hold"
+        self._idle = idle
         self._t_phase = t
         self._phase_end = until
         self._q_path = self._q_path[-1:]
@@ -199,14 +202,15 @@ class Hand:
         """Advance the Ornstein-Uhlenbeck offset by one step: driven during the first part of a free move with
         the gripper open (the hand homes in on the waypoint at the end, as a person does, and carries an object
         steadily), decaying otherwise; with `wobble_idle_rad`, driven at that spread while the hand holds its leader
-        still with the gripper open (a hand resting on an arm that has no part in the subtask)."""
+        still with the gripper open and has no part in the coming subtask (a hand resting on an arm; a hand about
+        to move holds still: drifting there too cost the cups oracle a trial, docs/results.md 2026-12-24)."""
         a = self.dt / self.wobble_tau
         self.wobble *= 1.0 - a
         early = t - self._t_phase < WOBBLE_DRIVEN_FRACTION * (self._phase_end - self._t_phase)
         free = self._phase == "move" and self._moving and not self._contact and self._grip != GRIP_CLOSE
         if free and early and self.wobble_rad > 0:
             self.wobble += self.wobble_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(self.n)
-        elif self._phase == "hold" and self._grip != GRIP_CLOSE and self.wobble_idle_rad > 0:
+        elif self._phase == "hold" and self._idle and self._grip != GRIP_CLOSE and self.wobble_idle_rad > 0:
             self.wobble += self.wobble_idle_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(self.n)
         return self.wobble
 
@@ -275,8 +279,9 @@ class ScriptedOperator:
     def _start_pause(self, t: float) -> None:
         self._pausing = True
         self._pause_end = t + float(self.rng.uniform(*self.pause_range))
-        for h in self.hands.values():
-            h.hold(t, self._pause_end)
+        coming = self.plan[self._sub].waypoints
+        for p, h in self.hands.items():
+            h.hold(t, self._pause_end, idle=p not in coming)
 
     def _start_subtask(self, t: float) -> None:
         self._pausing = False
@@ -305,7 +310,7 @@ class ScriptedOperator:
         if self._sub >= len(self.plan):
             self.done = True
             for h in self.hands.values():
-                h.hold(t, t)
+                h.hold(t, t, idle=True)
             return
         self._start_pause(t)
 
