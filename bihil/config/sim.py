@@ -76,8 +76,8 @@ class OperatorConfig:
     # before; 43 of 44 seeded demonstrations succeeded at 0.03 rad, 5 of 8 at 0.05 rad.
     wobble_rad: float = 0.03
     wobble_tau_s: float = 0.3
-    # The same offset [rad] driven while a hand holds its leader still with the gripper open (0: off): the arm
-    # with no part in a subtask, or one waiting before its next, is not held perfectly still, and the
+    # The same offset [rad] driven while a hand holds its leader still with the gripper open and the coming
+    # subtask does not name it (0: off): the arm with no part in a subtask is not held perfectly still, and the
     # demonstrations show it drifting and coming back. Off by default, 0.02 for cups (conf/task_profile/
     # cups_quick.yaml): without it a trained cups low level let its idle arm drift off home (docs/results.md).
     wobble_idle_rad: float = 0.0

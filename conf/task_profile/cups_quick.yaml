@@ -18,8 +18,9 @@ sim:
     # with no part in a subtask is not held perfectly still, and the demonstrations show it coming back. Without it
     # the trained idle arm drifted off home and followed the other, and no trial nested the first cup (0 / 20 under
     # the oracle high level); with 0.02 rad, the evaluation's trials 0-9: first nesting 4 / 10 under the oracle high
-    # level, 3 / 10 under Bi-HIL's own (docs/results.md, 2026-12-24). Scripted demonstrations 6 / 6 at 0.02; the
-    # scripted oracle through the closed loop 18 / 20 (19 / 20 without): a cost, the working hand drifts too.
+    # level, 3 / 10 under Bi-HIL's own (docs/results.md, 2026-12-24). Only a hand the coming subtask does not name
+    # drifts: drifting in the working hand's pause too cost the scripted oracle through the closed loop a trial
+    # (18 / 20, 19 / 20 without the drift); with only the idle hands drifting 20 / 20 (docs/results.md, 2026-12-24).
     wobble_idle_rad: 0.02
 eval:
   # One configuration, so 20 trials of it: the paper-table figures are out of 20 (balls: 10 per configuration x 2).
