@@ -58,13 +58,14 @@ def _log_summary(report: dict[str, Any]) -> None:
     from prefect import get_run_logger
 
     get_run_logger().info(
-        "%d episodes (%d recorded, %d unchanged), %d all subtasks done, %d subtasks tried again, %.1f s of "
-        "demonstrations, %.1f MB",
+        "%d episodes (%d recorded, %d unchanged), %d all subtasks done, %d subtasks tried again (%d fumbled on "
+        "purpose first), %.1f s of demonstrations, %.1f MB",
         report["episodes"],
         report["recorded"],
         report["skipped"],
         report["successful"],
         report["retried"],
+        report["fumbled"],
         report["duration_s"],
         report["bytes"] / 1e6,
     )

@@ -162,3 +162,19 @@ def test_oracles_keep_the_privileged_view_and_the_registry_says_which(make_cfg):
     assert seen[-1][1] is robot.follower
     with pytest.raises(TypeError, match="needs a PrivilegedObservation"):
         mixed.low_tick(robot)
+
+
+def test_the_scripted_oracles_never_fumble_on_purpose(make_cfg, monkeypatch):
+    """A recording config with deliberate fumbles (recovery demonstrations) still gives the evaluation a clean
+    scripted operator: the oracle's demonstration and the oracle high level's timing demo fumble nothing."""
+    import bihil.sim.episode as episode
+
+    cfg = make_cfg("sim.operator.retries=1", "sim.operator.fumble_prob=1.0")
+    oracle = OraclePolicy(cfg, 10, 0)
+    oracle.reset(TrialSetup("left", 7))
+    assert oracle.demo.fumbled == [] and oracle.demo.retried == [] and oracle.demo.success
+    assert cfg["sim"]["operator"]["fumble_prob"] == 1.0  # the caller's config is left as it was
+    asked, real = [], episode.run_episode
+    monkeypatch.setattr(episode, "run_episode", lambda c, *a, **k: asked.append(c) or real(c, *a, **k))
+    OracleHighLevel(cfg).reset(TrialSetup("left", 7))
+    assert [c["sim"]["operator"]["fumble_prob"] for c in asked] == [0.0]

@@ -565,6 +565,53 @@ def test_the_operator_tries_a_missed_subtask_again_and_only_that(make_cfg):
         _two_move_operator(make_cfg, 0.0, retries=1)
 
 
+def test_a_fumbled_first_try_is_followed_by_the_planned_retry(make_cfg):
+    """sim.operator.fumble_prob: the first try of a subtask with a fumble plan runs that plan (here a 1 s move
+    instead of a's 4 s one), the check then sees a miss and the retry runs the subtask's own plan; subtasks
+    without a fumble plan and the retry itself are never fumbled."""
+    from bihil.sim.robot import OmxArm
+    from bihil.sim.task import GRIP_OPEN, Waypoint
+
+    x, y, z, p = OmxArm().home_tcp
+    asked: list[int] = []
+
+    def missed_first(k: int) -> bool:  # what the check sees: a's first try missed, everything else worked
+        asked.append(k)
+        return k == 0 and asked.count(0) == 1
+
+    plain, q0 = _two_move_operator(make_cfg, 0.0)
+    fumbler, _ = _two_move_operator(make_cfg, 0.0, retries=1, missed=missed_first, fumble_prob=1.0)
+    fumbler.plan[0].fumble = {"": [Waypoint((x + 0.02, y, z, p), GRIP_OPEN, 1.0)]}
+    (a0, b0), (a1, b1) = _spans_of(plain, q0), _spans_of(fumbler, q0)
+    assert [name for name, _ in fumbler.fumbled] == ["a"] and [name for name, _ in fumbler.retried] == ["a"]
+    # One segment over both tries: the fumble's 1 s move + the 3 s patience, then a's own moves as planned.
+    assert a1[2] - a1[1] == pytest.approx(a0[2] - a0[1] + 1.0 + 3.0, abs=0.01)
+    assert b1[2] - b1[1] == pytest.approx(b0[2] - b0[1], abs=0.01)
+    with pytest.raises(ValueError, match="needs sim.operator.retries >= 1"):
+        _two_move_operator(make_cfg, 0.0, fumble_prob=0.5)
+    with pytest.raises(ValueError, match="a probability"):
+        _two_move_operator(make_cfg, 0.0, retries=1, missed=missed_first, fumble_prob=1.5)
+
+
+def test_a_balls_demonstration_that_fumbles_every_pick_recovers_each(make_cfg):
+    """Each pick's first try shuts the fingers above the ball (on nothing), the check sees the ball still on
+    the table, and the retry picks it: the demonstration still succeeds, one segment per subtask."""
+    cfg = make_cfg("sim.operator.retries=1", "sim.operator.fumble_prob=1.0")
+    r = run_episode(cfg, "t", "left", episode_seed(0, 1), render=False)
+    picks = [s["name"] for s in cfg["task"]["subtasks"] if s["name"].startswith("pick_")]
+    assert [name for name, _ in r.fumbled] == picks
+    assert [name for name, _ in r.retried] == picks  # every fumble missed, and only the fumbles were retried
+    assert r.success and [s.name for s in r.spans] == [s["name"] for s in cfg["task"]["subtasks"]]
+    with pytest.raises(ValueError, match="fumble_rise_m"):
+        run_episode(
+            make_cfg("sim.operator.retries=1", "sim.operator.fumble_prob=1.0", "sim.operator.fumble_rise_m=0.2"),
+            "t",
+            "left",
+            episode_seed(0, 1),
+            render=False,
+        )
+
+
 def test_retries_leave_a_demonstration_without_a_miss_as_it_was(make_cfg):
     seed = episode_seed(0, 1)
     plain = run_episode(make_cfg(), "t", "left", seed, render=False)

@@ -86,6 +86,13 @@ class OperatorConfig:
     # earlier subtask is done (0: never; the demonstration goes on as if it had worked). A subtask that works
     # the first time is not touched, so a recording without a miss is the same either way.
     retries: int = 0
+    # Recovery in the demonstrations: the first try of a subtask whose task plans a fumble (balls: each pick, the
+    # fingers shut `fumble_rise_m` above the grasp, on nothing) runs the fumble with this probability, and the
+    # retry (needs retries >= 1) runs the plan. The annotated segment spans both tries, so the high level sees an
+    # empty lift still labelled "pick", and the low level the way back to the object. 0: never. The evaluation's
+    # scripted oracle never fumbles (bihil/eval/policies.py).
+    fumble_prob: float = 0.0
+    fumble_rise_m: float = 0.03
     # A person lines up what they hold over where it goes: a task whose subtasks can plan as they start
     # (pegs: each insertion from where the peg actually sits in the fingers, shifted or turned while they
     # closed) does so (false: every move as planned when the episode began).

@@ -242,6 +242,14 @@ class HoldPolicy(EvalPolicy):
         return LeaderCommand(self.q, z, z)
 
 
+def unfumbled(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The config the evaluation's scripted operator runs: the recording's, but it never fumbles on purpose
+    (`sim.operator.fumble_prob` makes recovery demonstrations; an oracle is the operator at its best)."""
+    out = dict(cfg)
+    out["sim"] = dict(cfg["sim"], operator=dict(cfg["sim"]["operator"], fumble_prob=0.0))
+    return out
+
+
 class OraclePolicy(EvalPolicy):
     """The scripted operator's demonstration in the trial's world, replayed at the low-level rate (every
     pair's leader: both hands of a bimanual task).
@@ -264,7 +272,7 @@ class OraclePolicy(EvalPolicy):
         from bihil.sim.episode import run_episode
 
         conf, seed = the_setup(setup, self.name).configuration, setup.seed
-        self.demo = run_episode(dict(self.cfg), f"oracle_{conf}_{seed}", conf, seed, render=False)
+        self.demo = run_episode(unfumbled(self.cfg), f"oracle_{conf}_{seed}", conf, seed, render=False)
         # Every pair's leader, in the recording's order: the layout the closed loop splits over the followers.
         _, leaders = follower_leader_arms(list(self.demo.joints), f"oracle demo {self.demo.episode_id}")
         self._traj = {
@@ -409,7 +417,7 @@ class OracleHighLevel:
         from bihil.sim.episode import run_episode
 
         conf, seed = the_setup(setup, "oracle high level").configuration, setup.seed
-        demo = run_episode(dict(self.cfg), f"oracle_high_{conf}_{seed}", conf, seed, render=False)
+        demo = run_episode(unfumbled(self.cfg), f"oracle_high_{conf}_{seed}", conf, seed, render=False)
         self.set_timing(demo.spans, dict(zip(demo.completed, demo.completed_at, strict=True)))
         self._done, self._start, self._switch_at = 0, 0.0, None
 

@@ -40,6 +40,7 @@ class EpisodeSummary:
     wall_s: float
     skipped: bool = False  # an identical recording was already there
     retried: int = 0  # subtasks the operator tried again (sim.operator.retries)
+    fumbled: int = 0  # subtasks whose first try the operator fumbled on purpose (sim.operator.fumble_prob)
 
 
 def episode_plan(cfg: dict[str, Any], index: int) -> tuple[str, str, int]:
@@ -109,6 +110,8 @@ def to_recording(cfg: dict[str, Any], result: EpisodeResult, key: str) -> Episod
     }
     if result.retried:  # only then: a recording without a retry is the same whether retries are on or off
         metadata["operator_retried"] = [name for name, _ in result.retried]
+    if result.fumbled:
+        metadata["operator_fumbled"] = [name for name, _ in result.fumbled]
     return EpisodeRecording(
         episode_id=result.episode_id,
         metadata=metadata,
@@ -153,6 +156,7 @@ def record_episode(cfg: dict[str, Any], index: int) -> EpisodeSummary:
             0.0,
             skipped=True,
             retried=len(meta.get("operator_retried", [])),
+            fumbled=len(meta.get("operator_fumbled", [])),
         )
     result = run_episode(cfg, ep_id, configuration, seed)
     rec = to_recording(cfg, result, key)
@@ -173,6 +177,7 @@ def record_episode(cfg: dict[str, Any], index: int) -> EpisodeSummary:
         size,
         result.wall_s,
         retried=len(result.retried),
+        fumbled=len(result.fumbled),
     )
 
 
@@ -184,6 +189,7 @@ def summary_table(summaries: list[EpisodeSummary]) -> dict[str, Any]:
         "skipped": sum(s.skipped for s in summaries),
         "successful": sum(s.success for s in summaries),
         "retried": sum(s.retried for s in summaries),
+        "fumbled": sum(s.fumbled for s in summaries),
         "duration_s": round(sum(s.duration_s for s in summaries), 2),
         "bytes": sum(s.bytes for s in summaries),
         "rows": [asdict(s) for s in summaries],

@@ -286,6 +286,14 @@ def make_plan(
         return Waypoint((x + n[0], y + n[1], z, pitch), grip, dur(base_s), **kw)
 
     steps: dict[str, list[Waypoint]] = {}
+    fumbles: dict[str, list[Waypoint]] = {}
+    fumbling = float(op.get("fumble_prob", 0.0)) > 0  # plan (and draw for) the fumbles only when they can happen
+    rise = float(op.get("fumble_rise_m", 0.0))
+    if fumbling and not 0 < rise < s.hover_z - s.grasp_z:
+        raise ValueError(
+            f"sim.operator.fumble_rise_m={rise}: the fingers shut this far above the grasp height, so it must be in "
+            f"(0, {s.hover_z - s.grasp_z:.3f}) m (below the hover height)"
+        )
     for drawer in DRAWERS:
         ball = BALL_FOR_DRAWER[drawer]
         kx, kz = _knob(s, drawer)
@@ -312,6 +320,13 @@ def make_plan(
             Waypoint((bx, by, s.grasp_z, down), GRIP_CLOSE, dur(0.6), contact=True, dwell=0.2),
             Waypoint((bx, by, s.lift_z, down), GRIP_CLOSE, dur(1.0)),
         ]
+        if fumbling:  # the same moves, but the hand shuts its fingers too high, on nothing, and lifts
+            fumbles[f"pick_{ball}_ball"] = [
+                wp(bx, by, s.hover_z, down, GRIP_OPEN, 2.0),
+                Waypoint((bx, by, s.grasp_z + rise, down), GRIP_OPEN, dur(1.0)),
+                Waypoint((bx, by, s.grasp_z + rise, down), GRIP_CLOSE, dur(0.6), contact=True, dwell=0.2),
+                Waypoint((bx, by, s.lift_z, down), GRIP_CLOSE, dur(1.0)),
+            ]
         steps[f"place_{ball}_ball"] = [
             # Up first, then across: the ball must pass above the open drawer's front.
             Waypoint((bx, by, drop_z, s.drop_pitch), GRIP_CLOSE, dur(0.8)),
@@ -336,7 +351,15 @@ def make_plan(
     for sub in subtasks:
         if sub["name"] not in steps:
             raise ValueError(f"balls task: no operator plan for subtask {sub['name']!r}; known: {sorted(steps)}")
-        plan.append(SubtaskPlan(sub["name"], sub["instruction"], {UNIMANUAL: [in_base(w) for w in steps[sub["name"]]]}))
+        fumble = fumbles.get(sub["name"])
+        plan.append(
+            SubtaskPlan(
+                sub["name"],
+                sub["instruction"],
+                {UNIMANUAL: [in_base(w) for w in steps[sub["name"]]]},
+                fumble=None if fumble is None else {UNIMANUAL: [in_base(w) for w in fumble]},
+            )
+        )
     return plan
 
 

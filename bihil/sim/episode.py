@@ -106,6 +106,7 @@ class EpisodeResult:
     true_contact_torque: dict[str, np.ndarray] | None = None
     hand_torque: dict[str, np.ndarray] | None = None
     retried: list[tuple[str, float]] = field(default_factory=list)  # (subtask, time) of each retry by the operator
+    fumbled: list[tuple[str, float]] = field(default_factory=list)  # (subtask, time) of each fumbled first try
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -510,4 +511,5 @@ def run_episode(
         true_contact_torque={p: v[:n] for p, v in diag_contact.items()} if diagnostics else None,
         hand_torque={p: v[:n] for p, v in diag_hand.items()} if diagnostics else None,
         retried=list(op.retried),
+        fumbled=list(op.fumbled),
     )

@@ -257,12 +257,21 @@ class ScriptedOperator:
         self.retries = int(op_cfg.get("retries", 0))
         if self.retries < 0:
             raise ValueError(f"sim.operator.retries={self.retries}: must be >= 0")
+        self.fumble_prob = float(op_cfg.get("fumble_prob", 0.0))
+        if not 0.0 <= self.fumble_prob <= 1.0:
+            raise ValueError(f"sim.operator.fumble_prob={self.fumble_prob}: a probability, in [0, 1]")
+        if self.fumble_prob > 0 and self.retries < 1:
+            raise ValueError(
+                f"sim.operator.fumble_prob={self.fumble_prob} needs sim.operator.retries >= 1 (a fumbled subtask is "
+                f"tried again); it is {self.retries}"
+            )
         if self.retries and missed is None:
             raise ValueError("sim.operator.retries > 0 needs the subtask checks (missed=...)")
         self.missed = missed
         self.sees = sees
         self._retries_left = self.retries
         self.retried: list[tuple[str, float]] = []  # (subtask, time the retry began)
+        self.fumbled: list[tuple[str, float]] = []  # (subtask, time the fumbled first try began)
         self._sub = 0
         self._pausing = True
         self._pause_end = 0.0
@@ -283,12 +292,16 @@ class ScriptedOperator:
         for p, h in self.hands.items():
             h.hold(t, self._pause_end, idle=p not in coming)
 
-    def _start_subtask(self, t: float) -> None:
+    def _start_subtask(self, t: float, retry: bool = False) -> None:
         self._pausing = False
         sub = self.plan[self._sub]
         waypoints = sub.waypoints
         refine, sees = sub.refine, self.sees
-        if refine is not None and sees is not None:
+        # The coin is drawn only where a fumble can happen, so fumble_prob 0 leaves every recording as it was.
+        if not retry and sub.fumble is not None and self.fumble_prob > 0 and self.rng.uniform() < self.fumble_prob:
+            waypoints, refine = sub.fumble, None
+            self.fumbled.append((sub.name, t))
+        elif refine is not None and sees is not None:
             waypoints = refine(sees, 0, True)
         self._active = [(p, h) for p, h in self._hands if p in waypoints]
         for p, h in self._active:
@@ -301,7 +314,7 @@ class ScriptedOperator:
         if self._retries_left > 0 and self.missed(self._sub):  # retries > 0 needs `missed` (__init__)
             self._retries_left -= 1
             self.retried.append((sub.name, t))
-            self._start_subtask(t)
+            self._start_subtask(t, retry=True)
             return
         self._retries_left = self.retries
         self.spans.append(SubtaskSpan(sub.name, sub.instruction, self._span_start, t))

@@ -63,6 +63,10 @@ class SubtaskPlan:
     # from that index on, replacing the plan's, or None at a look: wait, the hand holding still (asked again each
     # step until the operator's `converge_timeout_s` says now). None here: the plan made at the start stands.
     refine: Callable[[Any, int, bool], dict[str, list[Waypoint]] | None] | None = None
+    # A first try that misses (the hand closes where the object is not), pair name -> waypoints, run instead of
+    # `waypoints` with probability `sim.operator.fumble_prob` the first time the subtask starts; the retry that
+    # follows runs the plan. None: this subtask is never fumbled.
+    fumble: dict[str, list[Waypoint]] | None = None
 
 
 @dataclass(frozen=True)
