@@ -1,0 +1,69 @@
+"""The diagnostic scripts under bench/ that the results cite (trial_facts.py, arm_trace.py) on the test profile:
+they run, read what they claim to read, and refuse input that does not fit."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _overrides(data_dirs) -> list[str]:
+    return ["profile=test"] + [f"{k}={v}" for k, v in data_dirs.items()]
+
+
+def test_trial_facts_lists_each_trials_positions_in_mm_and_checks_the_seed(data_dirs, make_cfg, tmp_path, capsys):
+    facts = _script("trial_facts")
+    assert facts.positions({"configuration": "left", "scene": {"a": [1.0]}, "balls_xy": {"green": [0.1, -0.02]}}) == {
+        "balls_xy.green": [100.0, -20.0]
+    }
+    from bihil.eval.report import outcomes_csv
+    from bihil.seeds import eval_seed
+
+    cfg = make_cfg()
+    seed = eval_seed(cfg, 0, 0)
+    row = {"variant": "bihil", "configuration": "left", "trial": 0, "seed": seed, "n_subtasks": 12, "n_completed": 3}
+    row |= {"success": False, "end": "time_limit"}
+    (tmp_path / "ev" / "bihil").mkdir(parents=True)
+    (tmp_path / "ev" / "bihil" / "outcomes.csv").write_text(outcomes_csv([row]))
+    facts.main([str(tmp_path / "ev"), "bihil", *_overrides(data_dirs)])
+    out = capsys.readouterr().out
+    assert out.startswith("left 0: 3/12 time_limit") and "balls_xy.green" in out and "balls_xy.white" in out
+    (tmp_path / "ev" / "bihil" / "outcomes.csv").write_text(outcomes_csv([row | {"seed": seed + 1}]))
+    with pytest.raises(SystemExit, match="has seed"):
+        facts.main([str(tmp_path / "ev"), "bihil", *_overrides(data_dirs)])
+    with pytest.raises(SystemExit, match="does not exist"):
+        facts.main([str(tmp_path / "nowhere"), "bihil", *_overrides(data_dirs)])
+
+
+def test_arm_trace_follows_the_oracle_from_home_every_quarter_second(data_dirs, make_cfg, tmp_path):
+    from bihil.eval.closed_loop import trial_plan
+    from bihil.sim.episode import SimWorld
+
+    trace = _script("arm_trace")
+    out = tmp_path / "trace.json"
+    trace.main([str(out), "oracle", "0", "2.0", *_overrides(data_dirs)])
+    got = json.loads(out.read_text())
+    rows = got["rows"]
+    assert [r["t"] for r in rows] == [0.25 * i for i in range(len(rows))] and len(rows) >= 8
+    cfg = make_cfg()
+    trial = trial_plan(cfg, "oracle")[0]
+    assert got["seed"] == trial.seed
+    world = SimWorld(cfg, trial.configuration, trial.seed, render=False)
+    ((pair, ps),) = world.pairs.items()
+    home = 1000.0 * ps.pair.arm.fk(ps.q_home[:-1])[:3]
+    first, last = np.array(rows[0][pair][:3]), np.array(rows[-1][pair][:3])
+    assert np.abs(first - home).max() < 2.0  # mm: the trial starts at home
+    assert np.abs(last - first).max() > 10.0  # and the scripted hand has moved the follower within 2 s
