@@ -8,7 +8,8 @@
 
 The server listens on `pipeline.server.host:port` (127.0.0.1:4200) with its SQLite database under the
 repository (`pipeline.server.home`, `.prefect/`), so the runs stay browsable: start `--ui` later and look.
-A server that already answers there (e.g. a `--ui` one in another terminal) is used and left running.
+A server that already answers there (e.g. a `--ui` one in another terminal) is used and left running, unless it
+serves another pipeline (`server_for_this_run`): then this run starts its own on the next free port.
 Every process started here gets PREFECT_API_URL, so the flow's process-pool workers talk to this server
 instead of each starting a temporary one."""
 
@@ -32,6 +33,8 @@ from bihil.runs_layout import RunsLayout
 
 FLOW_FILE = PROJECT_ROOT / "flows" / "pipeline.py"
 DEPLOYMENT = "bihil/full-pipeline"
+PORT_SEARCH = 20  # ports after pipeline.server.port tried for a run's own server when another pipeline uses it
+RUNNER_FRESH_POLLS = 5  # a runner that polled within this many pipeline.server.poll_s is serving
 SERVER_LOG = "server.log"
 
 
@@ -58,6 +61,13 @@ def prefect_env(server: dict[str, Any]) -> dict[str, str]:
 
 def _get_json(url: str, timeout: float = 5.0) -> Any:
     with urllib.request.urlopen(url, timeout=timeout) as resp:  # noqa: S310 (a local http URL we built)
+        return json.loads(resp.read() or b"null")
+
+
+def _post_json(url: str, body: Any, timeout: float = 5.0) -> Any:
+    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
+                                 headers={"Content-Type": "application/json"})  # fmt: skip
+    with urllib.request.urlopen(req, timeout=timeout) as resp:  # noqa: S310 (a local http URL we built)
         return json.loads(resp.read() or b"null")
 
 
@@ -120,6 +130,51 @@ def stop(proc: subprocess.Popen | None, timeout_s: float, first: int = signal.SI
             if proc.poll() is not None and not group_alive(proc.pid):
                 return
             time.sleep(0.1)
+
+
+def pipeline_in_use(api_url: str, poll_s: float) -> str | None:
+    """Why the server at `api_url` serves another pipeline now (a run of the deployment running or pending, or
+    a runner that polled for it within the last few polls), or None."""
+    flow, name = DEPLOYMENT.split("/")
+    runs = {
+        "flow_runs": {"state": {"type": {"any_": ["RUNNING", "PENDING"]}}},
+        "deployments": {"name": {"any_": [name]}},
+    }
+    try:  # urllib's HTTPError is an OSError: a server that does not answer these serves no pipeline of ours
+        active = int(_post_json(f"{api_url}/flow_runs/count", runs) or 0)
+    except (OSError, ValueError, TypeError):
+        return None
+    if active:
+        return f"{active} run(s) of {DEPLOYMENT} running or pending"
+    try:
+        dep = _get_json(f"{api_url}/deployments/name/{flow}/{name}")
+    except (OSError, ValueError):  # 404: never deployed here
+        return None
+    polled = (dep or {}).get("last_polled")
+    if polled:
+        age = (datetime.now().astimezone() - datetime.fromisoformat(polled.replace("Z", "+00:00"))).total_seconds()
+        if age < RUNNER_FRESH_POLLS * poll_s:
+            return f"a runner polled for {DEPLOYMENT} {age:.0f} s ago"
+    return None
+
+
+def server_for_this_run(server: dict[str, Any]) -> dict[str, Any]:
+    """The configured server, or, when another pipeline is served on it (another checkout or terminal), one of
+    this run's own on the next free port with its own database. Two pipelines on one server serve one
+    deployment, so a run could go to the other's runner (its code, its directory), and the first to finish would
+    stop the server under the other (2026-12-24: a balls run killed when a cups pipeline ended)."""
+    host, port, poll = str(server["host"]), int(server["port"]), float(server["poll_s"])
+    url = prefect_env(server)["PREFECT_API_URL"]
+    why = pipeline_in_use(url, poll) if healthy(url) else None
+    if why is None:
+        return server
+    for other in range(port + 1, port + 1 + PORT_SEARCH):
+        if port_free(host, other):
+            print(f"serve: the Prefect server at {url} serves another pipeline ({why}); this run starts its own "
+                  f"on {host}:{other}", flush=True)  # fmt: skip
+            return dict(server, port=other, database=f"{Path(server['database']).stem}-{other}.db")
+    raise ServeError(f"the Prefect server at {url} serves another pipeline ({why}) and ports {port + 1}-"
+                     f"{port + PORT_SEARCH} are taken: set pipeline.server.port=<free port>")  # fmt: skip
 
 
 def start_server(server: dict[str, Any], env: dict[str, str]) -> subprocess.Popen | None:
@@ -272,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
     overrides = [a for a in args if a not in ("--ui", "--serve")]
     cfg = to_dict(compose_config(overrides))  # here only for the server settings; the flow composes its own
     server = cfg["pipeline"]["server"]
+    if not ui_only:  # a UI shares any server; a run or a runner gets one no other pipeline serves on
+        server = server_for_this_run(server)
     env = prefect_env(server)
     srv = serving = None
     interrupted, started = 0, time.time()

@@ -422,6 +422,70 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _fake_prefect(active: int, polled_s_ago: float | None):
+    """A stand-in Prefect API on a free port: healthy, `active` running runs of the deployment, and a deployment
+    whose runner last polled `polled_s_ago` seconds ago (None: never deployed here)."""
+    import http.server
+    import threading
+    from datetime import UTC, datetime, timedelta
+
+    class Api(http.server.BaseHTTPRequestHandler):
+        def _send(self, code: int, body) -> None:
+            data = json.dumps(body).encode()
+            self.send_response(code)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+
+        def do_GET(self) -> None:  # noqa: N802
+            if self.path.endswith("/health"):
+                self._send(200, True)
+            elif self.path.endswith("/deployments/name/bihil/full-pipeline") and polled_s_ago is not None:
+                when = datetime.now(UTC) - timedelta(seconds=polled_s_ago)
+                self._send(200, {"last_polled": when.isoformat().replace("+00:00", "Z")})
+            else:
+                self._send(404, {"detail": "not found"})
+
+        def do_POST(self) -> None:  # noqa: N802
+            body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+            wanted = body["deployments"]["name"]["any_"] == ["full-pipeline"]
+            self._send(200, active if self.path.endswith("/flow_runs/count") and wanted else 0)
+
+        def log_message(self, *args) -> None:
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Api)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    return srv
+
+
+@pytest.mark.parametrize(
+    ("active", "polled_s_ago", "moves"),
+    [(0, None, False), (0, 3600.0, False), (1, None, True), (0, 1.0, True)],
+    ids=["idle-ui-server", "stale-runner", "a-run-in-progress", "a-live-runner"],
+)
+def test_a_second_pipeline_gets_its_own_server_beside_a_busy_one(make_cfg, tmp_path, active, polled_s_ago, moves):
+    """bihil.serve joins a server that only shows a UI, but not one that serves another pipeline (a run going
+    or a runner polling): there it starts its own on the next free port, with its own database."""
+    from bihil.serve import pipeline_in_use, server_for_this_run
+
+    fake = _fake_prefect(active, polled_s_ago)
+    try:
+        port = fake.server_address[1]
+        cfg = make_cfg(f"pipeline.server.home={tmp_path / 'pf'}", f"pipeline.server.port={port}")
+        server = cfg["pipeline"]["server"]
+        assert (pipeline_in_use(f"http://127.0.0.1:{port}/api", float(server["poll_s"])) is not None) == moves
+        chosen = server_for_this_run(server)
+    finally:
+        fake.shutdown()
+        fake.server_close()
+    if moves:
+        assert port < chosen["port"] <= port + 20 and chosen["database"] == f"prefect-{chosen['port']}.db"
+    else:
+        assert chosen == server
+
+
 @pytest.mark.slow
 def test_served_deployment_runs_and_everything_stops(tmp_path):
     """bihil.serve end to end: own server (SQLite under the given home), the served deployment, one run
