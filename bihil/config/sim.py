@@ -90,7 +90,10 @@ class OperatorConfig:
     # fingers shut `fumble_rise_m` above the grasp, on nothing) runs the fumble with this probability, and the
     # retry (needs retries >= 1) runs the plan. The annotated segment spans both tries, so the high level sees an
     # empty lift still labelled "pick", and the low level the way back to the object. 0: never. The evaluation's
-    # scripted oracle never fumbles (bihil/eval/policies.py).
+    # scripted oracle never fumbles (bihil/eval/policies.py). Off: balls at 0.3 (16 of 66 picks fumbled), Bi-HIL
+    # 0 / 40 on stream 20261224 against 19 / 40 without, 38 of the 40 stopping at the first pick (docs/results.md,
+    # 2026-12-24): the low level learns the fumble too and shuts its fingers ~26 mm above the ball. It needs the
+    # fumbled moves kept out of the low level's training targets (not done).
     fumble_prob: float = 0.0
     fumble_rise_m: float = 0.03
     # A person lines up what they hold over where it goes: a task whose subtasks can plan as they start
