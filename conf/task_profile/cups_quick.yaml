@@ -20,7 +20,9 @@ sim:
     # the oracle high level); with 0.02 rad, the evaluation's trials 0-9: first nesting 4 / 10 under the oracle high
     # level, 3 / 10 under Bi-HIL's own (docs/results.md, 2026-12-24). Only a hand the coming subtask does not name
     # drifts: drifting in the working hand's pause too cost the scripted oracle through the closed loop a trial
-    # (18 / 20, 19 / 20 without the drift); with only the idle hands drifting 20 / 20 (docs/results.md, 2026-12-24).
+    # (18 / 20, 19 / 20 without the drift); with only the idle hands drifting 20 / 20, and in the full pipeline the
+    # trained idle arm stays home; first nestings there 9 / 20 with the command-only low level, 1 / 20 with the
+    # SPR-conditioned one (docs/results.md, 2026-12-24 morning).
     wobble_idle_rad: 0.02
 eval:
   # One configuration, so 20 trials of it: the paper-table figures are out of 20 (balls: 10 per configuration x 2).
