@@ -6,7 +6,8 @@ gripper. It only ever applies torque to its leader: a follower moves because its
 it. Like a person, a hand moves on once its leader has converged to a waypoint (or a patience timeout
 passes), not on a clock. A subtask's plan names the hands that act (`SubtaskPlan.waypoints`); they start
 together after a short pause, the subtask ends once every one of them is through its waypoints, and a hand
-not named holds where it is.
+not named holds where it is. A subtask the checks see missed is tried again (`retries`); one with a fumble plan
+may be fumbled on purpose first (`fumble_prob`).
 """
 
 from __future__ import annotations
