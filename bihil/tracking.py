@@ -93,9 +93,14 @@ def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
     return out
 
 
+# Config sections that say how a run is served, not what it computes: not params, so a training resumed
+# behind another Prefect server (bihil.serve moves a second pipeline to the next free port) is still the same run.
+NOT_PARAMS = ("pipeline.server.",)
+
+
 def log_params(params: Mapping[str, Any]) -> None:
     """Log params; a changed value on a resumed run is an error that names the param."""
-    flat = flatten(params)
+    flat = {k: v for k, v in flatten(params).items() if not k.startswith(NOT_PARAMS)}
     try:
         mlflow.log_params(flat)
     except MlflowException as err:

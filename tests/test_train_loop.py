@@ -196,6 +196,15 @@ def test_mlflow_params_metrics_and_model(tmp_path, make_cfg):
     # The run directory remembers the run: a resumed training continues it rather than starting another.
     with start_run(cfg, "loop-test", run_dir=tmp_path) as again:
         assert again.info.run_id == run.info.run_id
+    # Served elsewhere, still the same run; a changed training setting is refused.
+    moved = {**cfg, "pipeline": {**cfg["pipeline"], "server": {**cfg["pipeline"]["server"], "port": 4211}}}
+    with start_run(moved, "loop-test", run_dir=tmp_path) as again:
+        assert again.info.run_id == run.info.run_id
+    assert not any(k.startswith("pipeline.server.") for k in client.get_run(run.info.run_id).data.params)
+    changed = {**cfg, "low": {**cfg["low"], "hidden_dim": cfg["low"]["hidden_dim"] + 1}}
+    with pytest.raises(mlflow.exceptions.MlflowException, match="low.hidden_dim"):
+        with start_run(changed, "loop-test", run_dir=tmp_path):
+            pass
 
 
 def test_tracking_uri_is_absolute(make_cfg):
