@@ -40,8 +40,10 @@ RUN_DIR_STAGE_NAMES = (*TRAINING_STAGE_NAMES, "aggregate")
 RECORD_FORMAT = 2  # bump when the stage record's layout changes (old records then count as absent)
 RUN_DIR_MARKER = ".pipeline_fingerprint"  # in a training run dir: the fingerprint it was trained for
 
-# Config keys that never change a stage's outputs (display, where logs go, how work is spread).
-IGNORED_KEYS = ("train.progress",)
+# Config keys that never change a stage's outputs (display, where logs go, how work is spread). `train.resume`:
+# a stage that runs again continues its checkpoint or starts over, to the same weights (training is
+# deterministic, tests/test_train_loop.py); as a fingerprint key, `train.resume=false` retrained every stage.
+IGNORED_KEYS = ("train.progress", "train.resume")
 
 
 class PipelineError(RuntimeError):

@@ -89,6 +89,7 @@ def test_fingerprints_follow_the_config_sections_each_stage_reads(make_cfg):
     assert changed("eval.trials_per_configuration=7", "eval.seed_stream=31337") == {"evaluate"}
     assert changed("eval.time_limit_s=50") == {"aggregate.bihil", "evaluate"}
     assert changed("train.progress=false", "runner.kind=thread", "mlflow.experiment_prefix=x") == set()
+    assert changed("train.resume=false", "pipeline.server.port=4211") == set()
 
 
 def test_variants_to_train_come_from_the_systems_to_evaluate(make_cfg):
