@@ -59,7 +59,7 @@ def prefect_env(server: dict[str, Any]) -> dict[str, str]:
     }
 
 
-def _get_json(url: str, timeout: float = 5.0) -> Any:
+def _get_json(url: str | urllib.request.Request, timeout: float = 5.0) -> Any:
     with urllib.request.urlopen(url, timeout=timeout) as resp:  # noqa: S310 (a local http URL we built)
         return json.loads(resp.read() or b"null")
 
@@ -67,8 +67,7 @@ def _get_json(url: str, timeout: float = 5.0) -> Any:
 def _post_json(url: str, body: Any, timeout: float = 5.0) -> Any:
     req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
                                  headers={"Content-Type": "application/json"})  # fmt: skip
-    with urllib.request.urlopen(req, timeout=timeout) as resp:  # noqa: S310 (a local http URL we built)
-        return json.loads(resp.read() or b"null")
+    return _get_json(req, timeout)
 
 
 def healthy(api_url: str) -> bool:

@@ -285,6 +285,15 @@ def make_plan(
         n = jitter(rng, 0.0015, 2)  # a hand never hits the same spot twice
         return Waypoint((x + n[0], y + n[1], z, pitch), grip, dur(base_s), **kw)
 
+    def pick(bx: float, by: float, close_z: float) -> list[Waypoint]:
+        """Over the ball, down, shut the fingers at `close_z`, lift."""
+        return [
+            wp(bx, by, s.hover_z, down, GRIP_OPEN, 2.0),
+            Waypoint((bx, by, close_z, down), GRIP_OPEN, dur(1.0)),
+            Waypoint((bx, by, close_z, down), GRIP_CLOSE, dur(0.6), contact=True, dwell=0.2),
+            Waypoint((bx, by, s.lift_z, down), GRIP_CLOSE, dur(1.0)),
+        ]
+
     steps: dict[str, list[Waypoint]] = {}
     fumbles: dict[str, list[Waypoint]] = {}
     fumbling = float(op.get("fumble_prob", 0.0)) > 0  # plan (and draw for) the fumbles only when they can happen
@@ -314,18 +323,9 @@ def make_plan(
             Waypoint((kx_open - s.pull_past, 0.0, kz, fwd), GRIP_OPEN, dur(0.5), contact=True),
             wp(kx_open - s.pull_past - s.retreat_back, 0, kz + s.retreat_up, fwd, GRIP_OPEN, 1.0),
         ]
-
-        def pick(close_z: float, bx=bx, by=by) -> list[Waypoint]:
-            return [
-                wp(bx, by, s.hover_z, down, GRIP_OPEN, 2.0),
-                Waypoint((bx, by, close_z, down), GRIP_OPEN, dur(1.0)),
-                Waypoint((bx, by, close_z, down), GRIP_CLOSE, dur(0.6), contact=True, dwell=0.2),
-                Waypoint((bx, by, s.lift_z, down), GRIP_CLOSE, dur(1.0)),
-            ]
-
-        steps[f"pick_{ball}_ball"] = pick(s.grasp_z)
+        steps[f"pick_{ball}_ball"] = pick(bx, by, s.grasp_z)
         if fumbling:  # the same moves, but the hand shuts its fingers too high, on nothing, and lifts
-            fumbles[f"pick_{ball}_ball"] = pick(s.grasp_z + rise)
+            fumbles[f"pick_{ball}_ball"] = pick(bx, by, s.grasp_z + rise)
         steps[f"place_{ball}_ball"] = [
             # Up first, then across: the ball must pass above the open drawer's front.
             Waypoint((bx, by, drop_z, s.drop_pitch), GRIP_CLOSE, dur(0.8)),
