@@ -127,6 +127,32 @@ def test_labels_are_those_of_the_image_time_in_every_copy(built):
         assert c["instruction"].to_pylist() == want["instruction"].tolist()
 
 
+def _set_excluded(layout, spans_by_episode):
+    """The episode table with an `excluded_s` column as the converter writes it (nested lists: JSON)."""
+    table = pq.read_table(layout.episodes_path)
+    table = table.drop_columns([c for c in table.column_names if c == "excluded_s"])
+    col = [json.dumps(spans_by_episode[e]) if e in spans_by_episode else None for e in table["episode_id"].to_pylist()]
+    pq.write_table(table.append_column("excluded_s", pa.array(col, pa.string())), layout.episodes_path)
+
+
+def test_excluded_spans_mark_their_steps_in_every_copy(built):
+    """A recording's `excluded_s` (the operator's fumbled tries) marks the steps in [start, end) of every copy;
+    other episodes, and a table rebuilt after the spans changed, follow the episode table."""
+    cfg, layout, syn = built
+    ep, other = syn.episodes[1], syn.episodes[4]
+    _set_excluded(layout, {ep: [[0.5, 0.8], [2.0, 2.105]]})
+    build_dabi(cfg)
+    t = pq.read_table(dabi_path(layout, ep))
+    step, excluded = t["step"].to_numpy(), t["excluded"].to_numpy(zero_copy_only=False)
+    want = ((step >= 50) & (step < 80)) | ((step >= 200) & (step < 211))  # frame i at 10 i ms
+    np.testing.assert_array_equal(excluded, want)
+    assert excluded.sum() == 10 * (30 + 11)
+    assert not pc.any(pq.read_table(dabi_path(layout, other))["excluded"]).as_py()
+    _set_excluded(layout, {ep: [[0.5, 0.8], [2.0, 9.0]]})  # past the episode's 3 s
+    with pytest.raises(DabiError, match=rf"{layout.episodes_path} \(episode {ep}\): excluded_s\[1\] = \[2\.0, 9\.0\]"):
+        build_dabi(cfg)
+
+
 def test_augmented_table_is_not_ten_times_the_source(built):
     cfg, layout, _ = built
     build_dabi(cfg)

@@ -6,6 +6,8 @@ import dataclasses
 import math
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pytest
 import torch
 
@@ -285,6 +287,33 @@ def test_dataset_follows_the_dabi_contract(make_cfg, synthetic):
     assert nf[0]["state"].shape == (10,) and "instruction" not in nf[0] and len(nf) == 2 * 2 * 20
     with pytest.raises(LowLevelDataError, match="no embedding for instruction"):
         load_split(layout, "train", low, {"other": np.zeros(12, np.float32)}, 1)
+
+
+def test_excluded_steps_are_never_targets_and_start_no_sample(make_cfg, synthetic):
+    """A failed try the DABI table marks `excluded` (the scripted operator's fumble): no sample's first target
+    lies in it, and a sample before it has its targets there masked like padding; what follows is learned."""
+    from bihil.data.dabi import read_dabi, read_meta
+    from bihil.data.splits import split_episode_ids
+    from bihil.train.low_level_dataset import FrameStore, LowLevelDataset
+
+    layout, emb = synthetic
+    table = read_dabi(layout, split_episode_ids(layout, "train"))
+    assert not pc.any(table["excluded"]).as_py()  # a recording without spans excludes nothing
+    step = table["step"].to_numpy()
+    marked = table.set_column(table.column_names.index("excluded"), "excluded", pa.array((step >= 20) & (step < 30)))
+    frames = FrameStore(layout.frames_path, read_meta(layout)["cameras"])
+    ds = LowLevelDataset(marked, frames, "bihil", 10, 1, emb)
+    plain = LowLevelDataset(table, frames, "bihil", 10, 1, emb)
+    assert len(plain) == 4 * 60 and len(ds) == 4 * 50  # per copy the samples at steps 19..28 are gone
+    assert sorted(set(step[ds.rows])) == [s for s in range(60) if not 19 <= s <= 28]
+    first_copy = list(ds.rows[:50])
+    before, after = ds[first_copy.index(15)], ds[first_copy.index(29)]
+    assert before["is_pad"].tolist() == [False] * 4 + [True] * 6  # targets 16..25: 20..25 are the try's
+    assert torch.equal(before["actions"], plain[15]["actions"])  # the same targets, only masked
+    assert not after["is_pad"].any()  # the retry from step 30 on is a target
+    with pytest.raises(LowLevelDataError, match="every sample's first target is an excluded step"):
+        LowLevelDataset(marked.set_column(marked.column_names.index("excluded"), "excluded",
+                                          pa.array(np.ones(len(step), bool))), frames, "bihil", 10, 1, emb)
 
 
 BIMANUAL_ARMS = ("left/leader", "left/follower", "right/leader", "right/follower")

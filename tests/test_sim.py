@@ -587,6 +587,11 @@ def test_a_fumbled_first_try_is_followed_by_the_planned_retry(make_cfg):
     # One segment over both tries: the fumble's 1 s move + the 3 s patience, then a's own moves as planned.
     assert a1[2] - a1[1] == pytest.approx(a0[2] - a0[1] + 1.0 + 3.0, abs=0.01)
     assert b1[2] - b1[1] == pytest.approx(b0[2] - b0[1], abs=0.01)
+    # The fumbled try, from its start to the retry's, is the span the low level must not learn.
+    ((fumble_t, retry_t),) = [(fumbler.fumbled[0][1], fumbler.retried[0][1])]
+    assert fumbler.excluded_spans(100.0) == [(fumble_t, retry_t)]
+    assert retry_t - fumble_t == pytest.approx(1.0 + 3.0, abs=0.01)
+    assert plain.excluded_spans(100.0) == []
     with pytest.raises(ValueError, match="needs sim.operator.retries >= 1"):
         _two_move_operator(make_cfg, 0.0, fumble_prob=0.5)
     with pytest.raises(ValueError, match="a probability"):
@@ -602,6 +607,16 @@ def test_a_balls_demonstration_that_fumbles_every_pick_recovers_each(make_cfg):
     assert [name for name, _ in r.fumbled] == picks
     assert [name for name, _ in r.retried] == picks  # every fumble missed, and only the fumbles were retried
     assert r.success and [s.name for s in r.spans] == [s["name"] for s in cfg["task"]["subtasks"]]
+    # Each fumbled try is an excluded span, from its start to its retry's, inside its pick's segment; the
+    # recording carries them (`excluded_s`) for the low level's targets.
+    assert r.excluded_s == [(t0, t1) for (_, t0), (_, t1) in zip(r.fumbled, r.retried, strict=True)]
+    seg = {s.name: (s.start_s, s.end_s) for s in r.spans}
+    for (name, _), (a, b) in zip(r.fumbled, r.excluded_s, strict=True):
+        assert seg[name][0] <= a < b < seg[name][1]
+    from bihil.record.recorder import to_recording
+
+    meta = to_recording(cfg, r, "key").metadata
+    assert meta["excluded_s"] == [[round(a, 3), round(b, 3)] for a, b in r.excluded_s]
     with pytest.raises(ValueError, match="fumble_rise_m"):
         run_episode(
             make_cfg("sim.operator.retries=1", "sim.operator.fumble_prob=1.0", "sim.operator.fumble_rise_m=0.2"),

@@ -16,7 +16,9 @@ Images are never copied: a row references frame (`parent_episode`, camera, `fram
 `dabi/<parent_episode>.parquet`, holds its N copies (rows ordered by offset, then step); columns:
 `DABI_COLUMNS` then one `<arm>_<quantity>` column per arm and quantity (followers: the policy's input,
 leaders: its target). Labels (subtask, SPR, bin, keyframe) are those of the image time, the same in every
-copy."""
+copy. `excluded` marks the steps inside the episode's `excluded_s` spans (a recording's failed tries, e.g. the
+scripted operator's fumbles): the low level does not learn those moves (`bihil/train/low_level_dataset.py`),
+the high level still sees them."""
 
 from __future__ import annotations
 
@@ -41,7 +43,7 @@ NS_PER_S = 1_000_000_000
 DABI_COLUMNS = (
     "copy_id", "parent_episode", "configuration", "offset_index", "offset_samples",
     "step", "frame_index", "t", "frame_t_ns", "joint_index", "joint_t_ns",
-    "segment", "subtask_index", "instruction", "spr", "spr_bin", "keyframe",
+    "segment", "subtask_index", "instruction", "spr", "spr_bin", "keyframe", "excluded",
 )  # fmt: skip
 META_NAME = "meta.json"
 
@@ -112,6 +114,22 @@ def read_frame_refs(
     return ref
 
 
+def excluded_steps(t: np.ndarray, spans: Any, duration_s: float, where: str) -> np.ndarray:
+    """Which steps (times `t`, s) lie in one of the episode's `excluded_s` spans [start, end) (None or []: none).
+    A span that is not two finite times start < end within the episode is an error naming `where`."""
+    out = np.zeros(len(t), dtype=bool)
+    for i, span in enumerate(spans or []):
+        ok = isinstance(span, list | tuple) and len(span) == 2 and all(isinstance(x, int | float) for x in span)
+        a, b = (float(span[0]), float(span[1])) if ok else (np.nan, np.nan)
+        if not (np.isfinite(a) and np.isfinite(b) and 0.0 <= a < b <= duration_s + 1e-6):
+            raise DabiError(
+                f"{where}: excluded_s[{i}] = {span!r}: expected [start_s, end_s] with 0 <= start < end <= the "
+                f"episode's {duration_s:.3f} s"
+            )
+        out |= (t >= a) & (t < b)
+    return out
+
+
 def augment_episode(
     episode: dict[str, Any],
     joints: pa.Table,
@@ -121,8 +139,10 @@ def augment_episode(
     labels: dict[str, np.ndarray],
     n_copies: int,
     where: str = "",
+    excluded: np.ndarray | None = None,
 ) -> pa.Table:
-    """The N aligned copies of one episode: one row per (copy, step)."""
+    """The N aligned copies of one episode: one row per (copy, step). `excluded`: per step (`excluded_steps`);
+    None: no step is."""
     ep = str(episode["episode_id"])
     offsets = dabi_offsets(float(episode["joint_rate_hz"]), float(episode["camera_rate_hz"]), n_copies)
     joint_t_ns = joints[T_NS].to_numpy()
@@ -159,6 +179,7 @@ def augment_episode(
         "spr": pa.array(tile(labels["spr"]), pa.float32()),
         "spr_bin": pa.array(tile(labels["spr_bin"]), pa.int8()),
         "keyframe": pa.array(tile(labels["keyframe"]), pa.bool_()),
+        "excluded": pa.array(tile(np.zeros(n_steps, bool) if excluded is None else excluded), pa.bool_()),
     }
     take = pa.array(jidx, pa.int32())
     for arm in episode["arms"]:
@@ -192,6 +213,8 @@ def _fingerprint(episode: dict[str, Any], layout: DatasetLayout, segments: Segme
         "segments": [segments.start_s.tolist(), segments.end_s.tolist(), segments.subtask_index.tolist()],
         "labels": cfg["data"]["labels"],
         "dabi": cfg["data"]["dabi"],
+        "excluded_s": episode.get("excluded_s"),
+        "columns": DABI_COLUMNS,  # a table of another layout is rebuilt
     }
     return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -235,6 +258,9 @@ def build_dabi(cfg: dict[str, Any]) -> Path:
             labels,
             n_copies,
             where=str(layout.joints_path(ep)),
+            excluded=excluded_steps(
+                frame_t, info.get("excluded_s"), float(info["duration_s"]), f"{layout.episodes_path} (episode {ep})"
+            ),
         )
         with atomic_path(out) as tmp:
             pq.write_table(table, tmp, compression=dcfg["compression"], row_group_size=int(dcfg["row_group_size"]))

@@ -15,7 +15,7 @@ from bihil.data.layout import EPISODE_ID
 
 # Columns the stages after conversion need.
 REQUIRED = (EPISODE_ID, "configuration", "duration_s", "joint_rate_hz", "camera_rate_hz", "cameras", "arms")
-_LIST_FIELDS = ("cameras", "arms", "joint_names", "subtasks_completed")
+_LIST_FIELDS = ("cameras", "arms", "joint_names", "subtasks_completed", "excluded_s")
 
 
 class EpisodeTableError(ValueError):

@@ -112,6 +112,8 @@ def to_recording(cfg: dict[str, Any], result: EpisodeResult, key: str) -> Episod
         metadata["operator_retried"] = [name for name, _ in result.retried]
     if result.fumbled:
         metadata["operator_fumbled"] = [name for name, _ in result.fumbled]
+    if result.excluded_s:  # the fumbled tries' moves: kept out of the low level's targets (docs/contracts.md)
+        metadata["excluded_s"] = [[round(a, 3), round(b, 3)] for a, b in result.excluded_s]
     return EpisodeRecording(
         episode_id=result.episode_id,
         metadata=metadata,

@@ -107,6 +107,7 @@ class EpisodeResult:
     hand_torque: dict[str, np.ndarray] | None = None
     retried: list[tuple[str, float]] = field(default_factory=list)  # (subtask, time) of each retry by the operator
     fumbled: list[tuple[str, float]] = field(default_factory=list)  # (subtask, time) of each fumbled first try
+    excluded_s: list[tuple[float, float]] = field(default_factory=list)  # (start, end) of each fumbled try
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -512,4 +513,5 @@ def run_episode(
         hand_torque={p: v[:n] for p, v in diag_hand.items()} if diagnostics else None,
         retried=list(op.retried),
         fumbled=list(op.fumbled),
+        excluded_s=op.excluded_spans((n - 1) * dt),
     )

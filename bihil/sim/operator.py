@@ -273,6 +273,9 @@ class ScriptedOperator:
         self._retries_left = self.retries
         self.retried: list[tuple[str, float]] = []  # (subtask, time the retry began)
         self.fumbled: list[tuple[str, float]] = []  # (subtask, time the fumbled first try began)
+        # (start, end) of each fumbled try: the moves a low level must not learn (`excluded_spans`).
+        self._fumble_spans: list[tuple[float, float]] = []
+        self._fumble_start: float | None = None  # the fumbled try under way
         self._sub = 0
         self._pausing = True
         self._pause_end = 0.0
@@ -302,6 +305,7 @@ class ScriptedOperator:
         if not retry and sub.fumble is not None and self.fumble_prob > 0 and self.rng.uniform() < self.fumble_prob:
             waypoints, refine = sub.fumble, None
             self.fumbled.append((sub.name, t))
+            self._fumble_start = t
         elif refine is not None and sees is not None:
             waypoints = refine(sees, 0, True)
         self._active = [(p, h) for p, h in self._hands if p in waypoints]
@@ -312,6 +316,9 @@ class ScriptedOperator:
     def _end_of_subtask(self, t: float) -> None:
         """Every named hand is through: try again, or the next subtask (after a pause), or done."""
         sub = self.plan[self._sub]
+        if self._fumble_start is not None:
+            self._fumble_spans.append((self._fumble_start, t))
+            self._fumble_start = None
         if self._retries_left > 0 and self.missed(self._sub):  # retries > 0 needs `missed` (__init__)
             self._retries_left -= 1
             self.retried.append((sub.name, t))
@@ -327,6 +334,12 @@ class ScriptedOperator:
                 h.hold(t, t, idle=True)
             return
         self._start_pause(t)
+
+    def excluded_spans(self, t_end: float) -> list[tuple[float, float]]:
+        """(start_s, end_s) of every fumbled try, the one under way at `t_end` closed there: the recording's
+        `excluded_s` (its moves are kept out of the low level's targets; the high level sees them)."""
+        open_ = [] if self._fumble_start is None or t_end <= self._fumble_start else [(self._fumble_start, t_end)]
+        return [*self._fumble_spans, *open_]
 
     def step(self, t: float, theta: dict[str, np.ndarray], w: dict[str, np.ndarray]) -> None:
         """Advance the plan to time t."""

@@ -4,7 +4,9 @@ One sample per (copy, step), every `sample_stride`-th step: the images of every 
 frame (`frames/<parent_episode>.parquet`, JPEG, shared by the ten copies), the followers' aligned state
 (angle, velocity[, torque]) as input, the leaders' states at steps t + action_offset ... of the same copy
 as the target chunk (past the copy's end: the last state repeated, marked `is_pad`), the SigLIP embedding
-of the step's instruction and its SPR level (`spr_bin`).
+of the step's instruction and its SPR level (`spr_bin`). Steps the DABI table marks `excluded` (a failed try
+of the demonstrator's) are never targets: inside a chunk they are marked `is_pad` like the padding, and a
+step whose first target is excluded is no sample (what follows the try, the retry, is learned).
 
 Every arm pair of the recording (the DABI metadata's `arms`, `bihil.data.layout.follower_leader_arms`) is in
 the state and the action, quantity by quantity: [angles of every follower, velocities of every follower,
@@ -167,7 +169,18 @@ class LowLevelDataset(Dataset):
         self.parent = table["parent_episode"].combine_chunks().cast(pa.string()).to_numpy(zero_copy_only=False)
         self.frame_index = table["frame_index"].to_numpy().astype(np.int64)
         self.spr_bin = table["spr_bin"].to_numpy().astype(np.int64)
-        self.rows = np.flatnonzero(step % sample_stride == 0)
+        # A table written before the column existed has no excluded steps.
+        n = table.num_rows
+        self.excluded = (
+            table["excluded"].to_numpy(zero_copy_only=False).astype(bool)
+            if "excluded" in table.column_names
+            else np.zeros(n, dtype=bool)
+        )
+        rows = np.flatnonzero(step % sample_stride == 0)
+        first = np.minimum(rows + action_offset, self.copy_end[rows] - 1)
+        self.rows = rows[~self.excluded[first]]
+        if len(self.rows) == 0:
+            raise LowLevelDataError(f"{where}: every sample's first target is an excluded step")
 
         self.instruction = None
         self.instruction_dim = 0
@@ -204,10 +217,11 @@ class LowLevelDataset(Dataset):
 
     def chunk_indices(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Row indices of the target chunk of each row in `rows` ((n, chunk), past the copy's end: its last
-        row) and which of them are padding."""
+        row) and which of them are no target: padding, or an excluded step."""
         idx = rows[:, None] + self.action_offset + np.arange(self.chunk_size)[None]
         end = self.copy_end[rows][:, None]
-        return np.minimum(idx, end - 1), idx >= end
+        idx_in = np.minimum(idx, end - 1)
+        return idx_in, (idx >= end) | self.excluded[idx_in]
 
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         i = int(self.rows[k])
