@@ -28,6 +28,7 @@ from bihil import variants
 from bihil.atomic import atomic_write_text
 from bihil.config.eval import EVALUATE_ONLY_FIELDS
 from bihil.config.pipeline import STAGE_NAMES
+from bihil.config.runtime import NEUTRAL_KEYS
 from bihil.data.layout import DatasetLayout
 from bihil.paths import resolve
 from bihil.runs_layout import RunsLayout
@@ -39,11 +40,6 @@ TRAINING_STAGE_NAMES = ("train_high", "train_low")  # stages that train one vari
 RUN_DIR_STAGE_NAMES = (*TRAINING_STAGE_NAMES, "aggregate")
 RECORD_FORMAT = 2  # bump when the stage record's layout changes (old records then count as absent)
 RUN_DIR_MARKER = ".pipeline_fingerprint"  # in a training run dir: the fingerprint it was trained for
-
-# Config keys that never change a stage's outputs (display, where logs go, how work is spread). `train.resume`:
-# a stage that runs again continues its checkpoint or starts over, to the same weights (training is
-# deterministic, tests/test_train_loop.py); as a fingerprint key, `train.resume=false` retrained every stage.
-IGNORED_KEYS = ("train.progress", "train.resume")
 
 
 class PipelineError(RuntimeError):
@@ -293,7 +289,7 @@ def stage_config(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any]:
     other variants removed, so another variant's change does not rerun this one)."""
     cfg = variant_config(cfg, stage)
     out = {key: json.loads(json.dumps(_get_dotted(cfg, key), default=str)) for key in stage.spec.sections}
-    for key in IGNORED_KEYS:
+    for key in NEUTRAL_KEYS:
         head, _, rest = key.partition(".")
         if head in out and rest:
             _drop(out[head], rest)

@@ -15,6 +15,7 @@ from typing import Any
 import mlflow
 from mlflow.exceptions import MlflowException
 
+from bihil.config.runtime import NEUTRAL_KEYS
 from bihil.paths import resolve
 
 DEFAULT_DB_NAME = "mlflow.db"
@@ -93,14 +94,10 @@ def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
     return out
 
 
-# Config sections that say how a run is served, not what it computes: not params, so a training resumed
-# behind another Prefect server (bihil.serve moves a second pipeline to the next free port) is still the same run.
-NOT_PARAMS = ("pipeline.server.",)
-
-
 def log_params(params: Mapping[str, Any]) -> None:
     """Log params; a changed value on a resumed run is an error that names the param."""
-    flat = {k: v for k, v in flatten(params).items() if not k.startswith(NOT_PARAMS)}
+    neutral = tuple(k + "." for k in NEUTRAL_KEYS)
+    flat = {k: v for k, v in flatten(params).items() if k not in NEUTRAL_KEYS and not k.startswith(neutral)}
     try:
         mlflow.log_params(flat)
     except MlflowException as err:

@@ -312,8 +312,14 @@ def test_excluded_steps_are_never_targets_and_start_no_sample(make_cfg, syntheti
     assert torch.equal(before["actions"], plain[15]["actions"])  # the same targets, only masked
     assert not after["is_pad"].any()  # the retry from step 30 on is a target
     with pytest.raises(LowLevelDataError, match="every sample's first target is an excluded step"):
-        LowLevelDataset(marked.set_column(marked.column_names.index("excluded"), "excluded",
-                                          pa.array(np.ones(len(step), bool))), frames, "bihil", 10, 1, emb)
+        LowLevelDataset(
+            marked.set_column(marked.column_names.index("excluded"), "excluded", pa.array(np.ones(len(step), bool))),
+            frames,
+            "bihil",
+            10,
+            1,
+            emb,
+        )
 
 
 BIMANUAL_ARMS = ("left/leader", "left/follower", "right/leader", "right/follower")

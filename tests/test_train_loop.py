@@ -200,7 +200,9 @@ def test_mlflow_params_metrics_and_model(tmp_path, make_cfg):
     moved = {**cfg, "pipeline": {**cfg["pipeline"], "server": {**cfg["pipeline"]["server"], "port": 4211}}}
     with start_run(moved, "loop-test", run_dir=tmp_path) as again:
         assert again.info.run_id == run.info.run_id
-    assert not any(k.startswith("pipeline.server.") for k in client.get_run(run.info.run_id).data.params)
+    params = client.get_run(run.info.run_id).data.params
+    assert not any(k.startswith("pipeline.server.") for k in params)  # bihil.config.runtime.NEUTRAL_KEYS
+    assert "train.resume" not in params and "train.progress" not in params
     changed = {**cfg, "low": {**cfg["low"], "hidden_dim": cfg["low"]["hidden_dim"] + 1}}
     with pytest.raises(mlflow.exceptions.MlflowException, match="low.hidden_dim"):
         with start_run(changed, "loop-test", run_dir=tmp_path):

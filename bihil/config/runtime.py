@@ -4,6 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+# Config keys that say how a run is shown, resumed or served, never what it computes: left out of the stage
+# fingerprints (bihil/pipeline.py) and of the MLflow params (bihil/tracking.py), one list for both.
+# `train.resume`: a stage that runs again continues its checkpoint or starts over, to the same weights
+# (training is deterministic, tests/test_train_loop.py); as a fingerprint key `train.resume=false` retrained
+# every stage. `pipeline.server`: bihil.serve moves a second pipeline to the next free port, and a training
+# resumed behind it is still the same run.
+NEUTRAL_KEYS = ("train.progress", "train.resume", "pipeline.server")
+
 
 @dataclass
 class PathsConfig:
