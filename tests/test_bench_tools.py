@@ -1,5 +1,5 @@
-"""The diagnostic scripts under bench/ that the results cite (trial_facts.py, arm_trace.py) on the test profile:
-they run, read what they claim to read, and refuse input that does not fit."""
+"""The diagnostic scripts under bench/ that the results cite (trial_facts.py, arm_trace.py, grasp_miss.py) on the test
+profile: they run, read what they claim to read, and refuse input that does not fit."""
 
 from __future__ import annotations
 
@@ -67,3 +67,25 @@ def test_arm_trace_follows_the_oracle_from_home_every_quarter_second(data_dirs, 
     first, last = np.array(rows[0][pair][:3]), np.array(rows[-1][pair][:3])
     assert np.abs(first - home).max() < 2.0  # mm: the trial starts at home
     assert np.abs(last - first).max() > 10.0  # and the scripted hand has moved the follower within 2 s
+
+
+def test_grasp_miss_writes_every_close_of_the_trials_and_prints_them_per_subtask(data_dirs, make_cfg, tmp_path, capsys):
+    """bench/grasp_miss.py on the scripted control: the trial it ran, its first close on the first subtask's knob
+    within the probe's tolerance of the scripted grasp, and the per-subtask line that the results cite."""
+    from test_grasp_probe import FIRST_CLOSE_S, ORACLE_MISS_MM
+
+    from bihil.eval.closed_loop import trial_plan
+
+    miss = _script("grasp_miss")
+    out = tmp_path / "grasps.json"
+    miss.main([str(out), "oracle", "1", str(FIRST_CLOSE_S), *_overrides(data_dirs)])
+    got = json.loads(out.read_text())
+    assert got["system"] == "oracle" and got["seconds"] == FIRST_CLOSE_S
+    (trial,) = got["trials"]
+    assert trial["seed"] == trial_plan(make_cfg(), "oracle")[0].seed
+    first = trial["events"][0]
+    sub = make_cfg()["task"]["subtasks"][0]["name"]
+    assert first["subtask"] == sub and first["dist_mm"] < ORACLE_MISS_MM
+    n_sub = sum(e["subtask"] == sub for e in trial["events"])
+    printed = capsys.readouterr().out
+    assert f"oracle, 1 trials of {FIRST_CLOSE_S} s" in printed and f"  {sub}: {n_sub}," in printed
