@@ -56,6 +56,8 @@ def main(argv: list[str]) -> None:
                 row = val.rows[start + n]
                 sub = sub_of_code.get(int(val.instruction[row]), "?") if val.instruction is not None else "-"
                 keep = ~pad[n]
+                if not keep.any():  # every target past the copy's end or in an excluded try: nothing to compare
+                    continue
                 for a, arm in enumerate(val.followers):
                     sl = slice(a * per_arm, (a + 1) * per_arm)
                     p, t = pred[n, keep][:, sl], target[n, keep][:, sl]

@@ -92,8 +92,9 @@ class OperatorConfig:
     # empty lift still labelled "pick", and the low level the way back to the object. 0: never. The evaluation's
     # scripted oracle never fumbles (bihil/eval/policies.py). Off: balls at 0.3 (16 of 66 picks fumbled), Bi-HIL
     # 0 / 40 on stream 20261224 against 19 / 40 without, 38 of the 40 stopping at the first pick (docs/results.md,
-    # 2026-12-24): the low level learns the fumble too and shuts its fingers ~26 mm above the ball. It needs the
-    # fumbled moves kept out of the low level's training targets (not done).
+    # 2026-12-24): the low level learns the fumble too and shuts its fingers ~26 mm above the ball. Since then the
+    # fumbled tries are the recording's `excluded_s` and no low-level target: 14 / 40 on the same trials, the white
+    # ball's pick holding but the green one's failing (docs/results.md, 2026-12-24 day).
     fumble_prob: float = 0.0
     fumble_rise_m: float = 0.03
     # A person lines up what they hold over where it goes: a task whose subtasks can plan as they start
