@@ -377,6 +377,35 @@ def test_training_stages_run_side_by_side_in_worker_processes(first_run):
     assert set(_status(again).values()) == {"cached", "disabled"}
 
 
+def test_low_offline_reads_the_pipelines_low_level_on_its_held_out_split(first_run, capsys):
+    """bench/low_offline.py (what docs/results.md cites for "which arm works when") on this pipeline's Bi-HIL
+    low level: one line per subtask and follower arm of the held-out split, every sample counted once."""
+    import importlib.util
+
+    import numpy as np
+
+    from bihil.config import compose_config, to_dict
+    from bihil.data.layout import DatasetLayout
+    from bihil.embed.stage import instruction_embeddings
+    from bihil.train.low_level_dataset import load_split
+
+    spec = importlib.util.spec_from_file_location("bench_low_offline", FLOWS.parent / "bench" / "low_offline.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.main(["bihil", *first_run["overrides"]])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("balls bihil, held-out samples every 10th step")
+    rows = [ln.split() for ln in lines[1:]]
+    cfg = to_dict(compose_config(first_run["overrides"]))
+    layout = DatasetLayout.from_config(cfg)
+    val = load_split(layout, "val", {**cfg["low"], "variant": "bihil"}, instruction_embeddings(cfg, layout), 10)
+    with_targets = sum(not val[k]["is_pad"].all() for k in range(len(val)))
+    names = {s["name"] for s in cfg["task"]["subtasks"]}
+    assert rows and all(r[0] in names and r[1] == "follower" for r in rows)
+    assert sum(int(r[2]) for r in rows) == with_targets
+    assert all(np.isfinite(float(r[3])) and float(r[3]) >= 0 for r in rows)
+
+
 def test_deployment_is_bihil_full_pipeline_with_an_overrides_parameter(prefect_harness):
     mod = _flow_module("pipeline")
     dep = mod.bihil.to_deployment(name=mod.DEPLOYMENT_NAME)
