@@ -296,22 +296,28 @@ def test_ctrl_c_during_convert_stops_reports_and_the_rerun_takes_over(api_env, t
     layout = DatasetLayout(
         task="balls", raw_dir=tmp_path / "raw" / "balls", processed_dir=tmp_path / "processed" / "balls"
     )
-    write_recordings(layout.raw_dir, 6, duration_s=3.0)
+    # The interrupt must land mid-conversion; with 6 recordings it once did not (quiet machine, 2026-12-24).
+    n = 12
+    write_recordings(layout.raw_dir, n, duration_s=3.0)
     log = tmp_path / "convert.log"
     proc = start_stage(api_env, "convert", overrides(tmp_path, "runner.kind=sequential"), log)
     wait_for(lambda: list(layout.joints_dir.glob("*.parquet")), proc, log)
     code, took = interrupt(proc, signal.SIGINT, group=True)
     text = log.read_text()
-    done = re.search(r"Converted (\d+) of 6 recordings", text)
+    done = re.search(rf"Converted (\d+) of {n} recordings", text)
     caught = code == 130 and took < STOP_WITHIN_S and done is not None and group_gone(proc.pid)
     kept = sorted(p.stem for p in layout.joints_dir.glob("*.parquet"))
     # under a final name only complete tables (a write cut off leaves at most a temporary, removed next run)
     complete = all(pq.read_metadata(p).num_rows > 0 for p in layout.processed_dir.rglob("*.parquet"))
     res = run_stage(api_env, "convert", overrides(tmp_path, "runner.kind=sequential"))
     episodes = read_episodes(layout.episodes_path)
-    resumed = res.returncode == 0 and len(episodes) == 6 and f"converted {6 - len(kept)}," in res.stdout
+    resumed = res.returncode == 0 and len(episodes) == n and f"converted {n - len(kept)}," in res.stdout
     lost = not complete or bool(temporaries(layout.processed_dir)) or len(kept) < int(done[1] if done else 0)
-    tally("Ctrl-C during convert", caught and resumed, lost)
+    why = (
+        f"(exit {code} after {took:.1f} s, report {done[0] if done else None!r}, group gone {group_gone(proc.pid)}; "
+        f"rerun exit {res.returncode}, {len(episodes)} episodes, {len(kept)} kept before it)"
+    )
+    tally("Ctrl-C during convert", caught and resumed, lost, why)
 
 
 @pytest.fixture
