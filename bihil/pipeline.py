@@ -63,10 +63,12 @@ class StageSpec:
 class Stage:
     spec: StageSpec
     variant: str | None = None
+    candidate: int = 0  # train_low: which training run of the variant (low.select.candidates)
 
     @property
     def id(self) -> str:
-        return f"{self.spec.name}.{self.variant}" if self.variant else self.spec.name
+        base = f"{self.spec.name}.{self.variant}" if self.variant else self.spec.name
+        return f"{base}.candidate{self.candidate}" if self.candidate else base
 
     @property
     def name(self) -> str:
@@ -103,9 +105,20 @@ def _train_run_dir(cfg: Mapping[str, Any], level: str, variant: str) -> Path:
     return _runs(cfg).train_dir(level, variant)
 
 
+def _candidate_dirs(cfg: Mapping[str, Any], variant: str) -> list[Path]:
+    """Every training run of a low-level variant (`low.select.candidates`)."""
+    return [_runs(cfg).low_candidate_dir(variant, k) for k in range(int(cfg["low"]["select"]["candidates"]))]
+
+
+def _low_dirs(cfg: Mapping[str, Any], variant: str) -> list[Path]:
+    """What reads a low-level variant reads: its training runs, and with several the select_low stage's choice."""
+    dirs = _candidate_dirs(cfg, variant)
+    return [*dirs, _runs(cfg).select_dir(variant)] if len(dirs) > 1 else dirs
+
+
 def _eval_train_dirs(cfg: Mapping[str, Any]) -> list[Path]:
     high, low = training_variants(cfg)
-    dirs = [_train_run_dir(cfg, "high", v) for v in high] + [_train_run_dir(cfg, "low", v) for v in low]
+    dirs = [_train_run_dir(cfg, "high", v) for v in high] + [d for v in low for d in _low_dirs(cfg, v)]
     if int(cfg["aggregate"]["rounds"]) > 0:  # the evaluation reads the aggregated high levels then
         dirs += [_aggregate_dir(cfg, v) for v in high]
     return dirs
@@ -122,7 +135,7 @@ def _aggregate_inputs(cfg: Mapping[str, Any], variant: str) -> list[Path]:
     low = variants.get_system(aggregation_systems(cfg)[variant]).low
     layout = _layout(cfg)
     return [
-        _train_run_dir(cfg, "high", variant), _train_run_dir(cfg, "low", str(low)), layout.episodes_path,
+        _train_run_dir(cfg, "high", variant), *_low_dirs(cfg, str(low)), layout.episodes_path,
         layout.processed_dir / "labels.parquet", layout.dabi_dir, layout.processed_dir / "embeddings",
         _encoders_dir(cfg),
     ]  # fmt: skip
@@ -190,7 +203,17 @@ SPECS: dict[str, StageSpec] = {
                 _layout(c).episodes_path, _layout(c).dabi_dir, _layout(c).frames_dir,
                 _layout(c).processed_dir / "embeddings",
             ],
-            lambda c, v: [_train_run_dir(c, "low", str(v))],
+            lambda c, v: [_runs(c).low_candidate_dir(str(v), int(c["low"]["candidate"]))],
+            _runs_task_dir,
+        ),
+        # Closed-loop choice among a low level's training runs (runs only with low.select.candidates > 1).
+        StageSpec(
+            "select_low", "flows/select_low.py", "select_low_stage",
+            ("low", "train.seed", "eval", "sim", "task", "embed", "seed"),
+            lambda c, v: [
+                *_candidate_dirs(c, str(v)), _encoders_dir(c), _layout(c).processed_dir / "embeddings",
+            ],
+            lambda c, v: [_runs(c).select_dir(str(v))],
             _runs_task_dir,
         ),
         # Rollouts of the trained system and the high level retrained on them (runs only with aggregate.rounds > 0).
@@ -220,7 +243,7 @@ def training_variants(cfg: Mapping[str, Any]) -> tuple[list[str], list[str]]:
 
 def plan(cfg: Mapping[str, Any]) -> list[Stage]:
     """Every stage in pipeline order, training expanded to one stage per variant."""
-    elsewhere = [f"eval.{k}={cfg['eval'][k]}" for k in EVALUATE_ONLY_FIELDS if cfg["eval"].get(k)]
+    elsewhere = [f"eval.{k}={cfg['eval'][k]}" for k in EVALUATE_ONLY_FIELDS if cfg["eval"].get(k) not in (None, "", [])]
     if elsewhere:
         raise PipelineError(
             f"{', '.join(elsewhere)}: the pipeline evaluates the models it trains under paths.runs_dir; to evaluate "
@@ -232,6 +255,9 @@ def plan(cfg: Mapping[str, Any]) -> list[Stage]:
         if name == "train_high":
             out += [Stage(SPECS[name], v) for v in high]
         elif name == "train_low":
+            n = int(cfg["low"]["select"]["candidates"])
+            out += [Stage(SPECS[name], v, k) for v in low for k in range(n)]
+        elif name == "select_low":
             out += [Stage(SPECS[name], v) for v in low]
         elif name == "aggregate":  # every trained high level, so the systems compare like for like
             out += [Stage(SPECS[name], v) for v in high]
@@ -246,6 +272,8 @@ def switched_off(cfg: Mapping[str, Any], stage: Stage) -> str:
         return f"pipeline.stages.{stage.name}=false"
     if stage.name == "aggregate" and int(cfg["aggregate"]["rounds"]) == 0:
         return "aggregate.rounds=0"
+    if stage.name == "select_low" and int(cfg["low"]["select"]["candidates"]) <= 1:
+        return "low.select.candidates=1"
     return ""
 
 
@@ -293,8 +321,13 @@ def stage_config(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any]:
         head, _, rest = key.partition(".")
         if head in out and rest:
             _drop(out[head], rest)
-    if stage.name == "train_low":
+    if stage.name == "train_low":  # a training run is the same whatever the choice among runs does after it
         _drop(out["low"], "variants")
+        _drop(out["low"], "select")
+    if stage.name == "select_low":  # nor is the choice changed by what the evaluation compares or films
+        _drop(out["low"], "variants")
+        for key in ("variants", "trials_per_configuration", "configurations", "seed_stream", "video", "low_candidate"):
+            _drop(out["eval"], key)
     if stage.name == "evaluate":  # the variant lists are what evaluate does; the per-level ones are not
         _drop(out["low"], "variants")
     if stage.name == "aggregate":  # which systems are compared: not what one variant's rounds do
@@ -314,6 +347,8 @@ def variant_config(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any]:
 
         return with_variant(dict(cfg), stage.variant)
     if stage.name == "train_low" and stage.variant:
+        return {**cfg, "low": {**cfg["low"], "variant": stage.variant, "candidate": stage.candidate}}
+    if stage.name == "select_low" and stage.variant:
         return {**cfg, "low": {**cfg["low"], "variant": stage.variant}}
     return dict(cfg)
 
@@ -398,7 +433,7 @@ class Fingerprint:
 
 
 def fingerprint(cfg: Mapping[str, Any], stage: Stage, cache: Mapping[str, list[Any]] | None = None) -> Fingerprint:
-    inputs = digest_paths(stage.spec.inputs(cfg, stage.variant), cache)
+    inputs = digest_paths(stage.spec.inputs(variant_config(cfg, stage), stage.variant), cache)
     code = stage_code(cfg, stage)
     parts = {
         "stage": stage.id,
@@ -455,7 +490,7 @@ def read_record(cfg: Mapping[str, Any], stage: Stage) -> dict[str, Any] | None:
 
 
 def outputs_digest(cfg: Mapping[str, Any], stage: Stage, cache: Mapping[str, list[Any]] | None = None) -> Digest:
-    return digest_paths(stage.spec.outputs(cfg, stage.variant), cache)
+    return digest_paths(stage.spec.outputs(variant_config(cfg, stage), stage.variant), cache)
 
 
 @dataclass
@@ -528,7 +563,7 @@ def prepare_run_dir(cfg: Mapping[str, Any], stage: Stage, fp: Fingerprint) -> st
     from its last checkpoint. Returns what was done, for the log (None: nothing)."""
     if stage.name not in RUN_DIR_STAGE_NAMES:
         return None
-    (run_dir,) = stage.spec.outputs(cfg, stage.variant)
+    (run_dir,) = stage.spec.outputs(variant_config(cfg, stage), stage.variant)
     key = run_dir_key(stage, fp)
     marker = run_dir / RUN_DIR_MARKER
     note = None

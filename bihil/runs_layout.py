@@ -3,6 +3,8 @@
 
     <runs_dir>/<task>/high/<variant>/                      train_high's run dir (checkpoints/, plots/)
     <runs_dir>/<task>/low/<variant>/                       train_low's run dir (checkpoints/, policy.pt)
+    <runs_dir>/<task>/low/<variant>.candidate<k>/          training run k > 0 of the variant (low.select.candidates)
+    <runs_dir>/<task>/select/<variant>/selection.json      which run select_low chose, each run's trials
     <runs_dir>/<task>/aggregate/<variant>/round_<r>/       one aggregation round:
         rollouts/<configuration>_<index>.npz                   a labelled rollout (bihil.aggregate.rollouts)
         high/                                                  the round's high-level run dir, as train_high's
@@ -19,8 +21,10 @@ from typing import Any
 
 from bihil.paths import resolve
 
-HIGH, LOW, AGGREGATE, EVAL, PIPELINE = "high", "low", "aggregate", "eval", "pipeline"
+HIGH, LOW, AGGREGATE, EVAL, PIPELINE, SELECT = "high", "low", "aggregate", "eval", "pipeline", "select"
 TRAINED_FILE = "trained.json"
+SELECTION_FILE = "selection.json"
+CANDIDATE_SUFFIX = ".candidate"
 SUMMARY_FILE = "latest.json"
 
 
@@ -42,6 +46,18 @@ class RunsLayout:
         if level not in (HIGH, LOW):
             raise ValueError(f"runs layout: level {level!r} is not {HIGH!r} or {LOW!r}")
         return self.task_dir / level / variant
+
+    def low_candidate_dir(self, variant: str, candidate: int) -> Path:
+        """Training run `candidate` of a low-level variant: 0 is train_dir(LOW, variant) itself."""
+        if candidate < 0:
+            raise ValueError(f"runs layout: low-level candidate {candidate}: candidates count from 0")
+        return self.train_dir(LOW, variant if candidate == 0 else f"{variant}{CANDIDATE_SUFFIX}{candidate}")
+
+    def select_dir(self, variant: str) -> Path:
+        return self.task_dir / SELECT / variant
+
+    def selection_path(self, variant: str) -> Path:
+        return self.select_dir(variant) / SELECTION_FILE
 
     def aggregate_dir(self, variant: str) -> Path:
         return self.task_dir / AGGREGATE / variant

@@ -36,6 +36,12 @@ def rollout_seed(cfg: Mapping[str, Any], configuration_index: int, index: int) -
     return eval_seed({**cfg, "eval": {**cfg["eval"], "seed_stream": stream}}, configuration_index, index)
 
 
+def select_seed(cfg: Mapping[str, Any], configuration_index: int, index: int) -> int:
+    """A select_low trial's seed: the evaluation's derivation on the stream `low.select.seed_stream`."""
+    stream = int(cfg["low"]["select"]["seed_stream"])
+    return eval_seed({**cfg, "eval": {**cfg["eval"], "seed_stream": stream}}, configuration_index, index)
+
+
 def training_seeds(cfg: Mapping[str, Any]) -> set[int]:
     """The seeds of the recorded demonstrations (`n_episodes` of them)."""
     return {episode_seed(int(cfg["seed"]), i) for i in range(int(cfg["n_episodes"]))}
@@ -46,6 +52,15 @@ def aggregate_seeds(cfg: Mapping[str, Any]) -> set[int]:
     agg = cfg["aggregate"]
     n = int(agg["rounds"]) * int(agg["rollouts_per_configuration"])
     return {rollout_seed(cfg, ci, i) for ci in range(len(cfg["task"]["configurations"])) for i in range(n)}
+
+
+def select_seeds(cfg: Mapping[str, Any]) -> set[int]:
+    """The seeds the select_low stage's trials run on (empty with one candidate: the stage does not run)."""
+    sel = cfg["low"]["select"]
+    if int(sel["candidates"]) <= 1:
+        return set()
+    n = int(sel["trials_per_configuration"])
+    return {select_seed(cfg, ci, i) for ci in range(len(cfg["task"]["configurations"])) for i in range(n)}
 
 
 def check_unused(seed: int, what: str, taken: Iterable[tuple[set[int], str]], fix: str) -> None:

@@ -100,6 +100,18 @@ def high_variant_name(use_keyframes: bool, use_spr: bool) -> str:
     raise AssertionError("unreachable: HIGH_VARIANTS covers every switch combination")
 
 
+def selection_system(low: str) -> str:
+    """The system the select_low stage rolls a low-level variant's training runs out as: the low level under the
+    oracle high level when it takes a high level's input (so the choice is the low level's alone), else the flat
+    system itself."""
+    get_low_variant(low)
+    for kind in (ORACLE_HIGH, None):
+        for s in SYSTEMS.values():
+            if s.kind == "trained" and s.low == low and s.high == kind:
+                return s.name
+    raise ValueError(f"low.variant {low!r}: no system runs it under the oracle high level or alone (bihil/variants.py)")
+
+
 def training_variants(systems: Iterable[str]) -> tuple[list[str], list[str]]:
     """(high-level, low-level) variants that `systems` (`eval.variants`) need, in first-use order: the one list
     of what to compare decides what to train. The oracle high level reads the simulator: it is not trained."""

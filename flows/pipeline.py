@@ -1,6 +1,7 @@
 """The full pipeline as one Prefect flow, `bihil`, served as the deployment `bihil/full-pipeline`:
 
     record -> convert -> annotate -> augment -> embed -> train (high, low: every variant)
+           -> select_low (every low level; with low.select.candidates > 1)
            -> aggregate (every trained high level; with aggregate.rounds > 0) -> evaluate
 
     bash scripts/pipeline.sh [overrides]                   the served path (local server, deployment run)
@@ -130,7 +131,9 @@ def _stage_tags(run: PipelineRun, stage, chk) -> dict[str, str]:
         "profile": run.cfg["profile"],
     }
     if stage.variant:
-        tags.update({"variant": stage.variant, "level": stage.name.removeprefix("train_")})
+        tags.update({"variant": stage.variant, "level": stage.name.removeprefix("train_").removeprefix("select_")})
+    if stage.candidate:
+        tags["candidate"] = str(stage.candidate)
     return tags
 
 

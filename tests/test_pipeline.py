@@ -72,22 +72,30 @@ def test_fingerprints_follow_the_config_sections_each_stage_reads(make_cfg):
     base = make_cfg(*PIPELINE_OVERRIDES)
     fp = {s.id: pl.fingerprint(base, s).value for s in pl.plan(base)}
     assert set(fp) == {"record", "convert", "annotate", "augment", "embed", "train_high.bihil",
-                       "train_low.bihil", "aggregate.bihil", "evaluate"}  # fmt: skip
+                       "train_low.bihil", "select_low.bihil", "aggregate.bihil", "evaluate"}  # fmt: skip
 
     def changed(*overrides: str) -> set[str]:
         cfg = make_cfg(*PIPELINE_OVERRIDES, *overrides)
         return {s.id for s in pl.plan(cfg) if pl.fingerprint(cfg, s).value != fp[s.id]}
 
     # Fingerprints cover a stage's own config; what it reads from earlier stages enters as file content.
-    assert changed("low.lr=0.5") == {"train_low.bihil", "aggregate.bihil", "evaluate"}
+    assert changed("low.lr=0.5") == {"train_low.bihil", "select_low.bihil", "aggregate.bihil", "evaluate"}
     assert changed("high.lr=0.5") == {"train_high.bihil", "aggregate.bihil", "evaluate"}
     assert changed("data.dabi.n_copies=3") == {"augment"}
-    assert changed("sim.camera.jpeg_quality=50") == {"record", "aggregate.bihil", "evaluate"}
+    assert changed("sim.camera.jpeg_quality=50") == {"record", "select_low.bihil", "aggregate.bihil", "evaluate"}
     assert changed("aggregate.rounds=2") == {"aggregate.bihil", "evaluate"}
     assert changed("eval.variants=[bihil,oracle]") == {"evaluate"}  # which systems: not what bihil's rounds do
     # Which trials: more of them, or fresh seeds, do not roll the systems out again; how a trial runs does.
     assert changed("eval.trials_per_configuration=7", "eval.seed_stream=31337") == {"evaluate"}
-    assert changed("eval.time_limit_s=50") == {"aggregate.bihil", "evaluate"}
+    assert changed("eval.time_limit_s=50") == {"select_low.bihil", "aggregate.bihil", "evaluate"}
+    # Choosing among low-level training runs: the first run is what it was (not retrained), the choice's trials
+    # are the choice's alone.
+    assert changed("low.select.trials_per_configuration=3") == {"select_low.bihil", "aggregate.bihil", "evaluate"}
+    two = make_cfg(*PIPELINE_OVERRIDES, "low.select.candidates=2")
+    fp2 = {s.id: pl.fingerprint(two, s).value for s in pl.plan(two)}
+    assert fp2["train_low.bihil"] == fp["train_low.bihil"] != fp2["train_low.bihil.candidate1"]
+    assert pl.switched_off(two, _stage("select_low", "bihil")) == ""
+    assert pl.switched_off(base, _stage("select_low", "bihil")) == "low.select.candidates=1"
     assert changed("train.progress=false", "runner.kind=thread", "mlflow.experiment_prefix=x") == set()
     assert changed("train.resume=false", "pipeline.server.port=4211") == set()
 
@@ -188,8 +196,9 @@ def test_first_run_runs_every_stage_and_tracks_it(first_run):
     assert doc["status"] == "completed"
     assert _status(doc) == {**{s: "ran" for s in ("record", "convert", "annotate", "augment", "embed",
                                                    "train_high.bihil", "train_low.bihil", "evaluate")},
-                            "aggregate.bihil": "disabled"}  # fmt: skip
+                            "select_low.bihil": "disabled", "aggregate.bihil": "disabled"}  # fmt: skip
     assert {s["id"]: s["reason"] for s in doc["stages"]}["aggregate.bihil"] == "aggregate.rounds=0"
+    assert {s["id"]: s["reason"] for s in doc["stages"]}["select_low.bihil"] == "low.select.candidates=1"
     print("first run, wall s per stage:", {s["id"]: round(s["wall_s"], 1) for s in doc["stages"]})
     stages = {s["id"]: s for s in doc["stages"]}
     # The overrides reached the stages: the test profile's two episodes, in this test's tree.
@@ -215,7 +224,7 @@ def test_first_run_runs_every_stage_and_tracks_it(first_run):
     (parent,) = [r for r in runs if r.data.tags.get("pipeline") == "true"]
     assert json.loads(parent.data.params["overrides"]) == first_run["overrides"]
     stage_runs = {r.data.tags["pipeline.stage_id"]: r for r in runs if "pipeline.stage_id" in r.data.tags}
-    assert set(stage_runs) == set(stages) - {"aggregate.bihil"}  # a switched-off stage runs nothing
+    assert set(stage_runs) == set(stages) - {"select_low.bihil", "aggregate.bihil"}  # switched off: nothing runs
     assert all(r.data.tags["mlflow.parentRunId"] == parent.info.run_id for r in stage_runs.values())
     low = [r for r in runs if r.info.run_name == "low-bihil"]
     assert low and by_id[low[0].data.tags["mlflow.parentRunId"]].info.run_name == "stage train_low.bihil"
@@ -231,7 +240,8 @@ def test_rerun_with_nothing_changed_recomputes_nothing(first_run):
     t0 = time.perf_counter()
     doc = _flow_module("pipeline").bihil(first_run["overrides"])
     wall = time.perf_counter() - t0
-    assert _status(doc) == {**{k: "cached" for k in _status(doc)}, "aggregate.bihil": "disabled"}
+    off = {"select_low.bihil": "disabled", "aggregate.bihil": "disabled"}
+    assert _status(doc) == {**{k: "cached" for k in _status(doc)}, **off}
     assert _mtimes(*roots) == before  # not one output file rewritten
     stages = {s["id"]: s for s in doc["stages"]}
     first = {s["id"]: s for s in first_run["doc"]["stages"]}
@@ -330,7 +340,7 @@ def test_aggregate_rolls_the_system_out_retrains_its_high_level_and_evaluation_r
     assert train.data.tags["mlflow.parentRunId"] == agg.info.run_id
     # Nothing changed: nothing reruns.
     again = _flow_module("pipeline").bihil(overrides)
-    assert set(_status(again).values()) == {"cached"}
+    assert set(_status(again).values()) == {"cached", "disabled"}  # select_low: one training run
     # One more round keeps round 1 (its rollouts and model are what round 2 starts from) and adds round 2.
     kept = _mtimes(done)
     more = _flow_module("pipeline").bihil([*overrides, "aggregate.rounds=2"])
@@ -345,6 +355,53 @@ def test_aggregate_rolls_the_system_out_retrains_its_high_level_and_evaluation_r
     assert r2["rollout_rollouts"] == 4  # round 2 trains on both rounds' rollouts
     second = json.loads(Path({s["id"]: s for s in more["stages"]}["evaluate"]["record"]).read_text())
     assert str(done.parent / "round_2" / "high" / "checkpoints" / "last.pt") in second["input_files"]
+
+
+@pytest.mark.slow
+def test_select_low_trains_more_runs_picks_one_in_closed_loop_and_evaluation_loads_it(first_run):
+    """low.select.candidates=2: the low level's first training run stays cached (the choice does not change it),
+    a second one trains with the next training seed, select_low rolls both out on the same trials of its own
+    stream and writes its choice, and the evaluation reads the chosen run."""
+    import mlflow
+
+    from bihil.eval.policies import low_policy_path
+    from bihil.eval.stage import model_sources
+
+    tmp = first_run["tmp"]
+    overrides = [*first_run["overrides"], "low.select.candidates=2", "low.select.trials_per_configuration=1"]
+    doc = _flow_module("pipeline").bihil(overrides)
+    status = _status(doc)
+    assert status["train_low.bihil"] == "cached"
+    assert status["train_low.bihil.candidate1"] == status["select_low.bihil"] == status["evaluate"] == "ran"
+    stages = {s["id"]: s for s in doc["stages"]}
+    runs_task = tmp / "runs" / "balls"
+    assert stages["train_low.bihil.candidate1"]["report"]["run_dir"] == str(runs_task / "low" / "bihil.candidate1")
+    sel = json.loads((runs_task / "select" / "bihil" / "selection.json").read_text())
+    assert sel["system"] == "oracle_high_bihil" and [c["train_seed"] for c in sel["candidates"]] == [0, 1]
+    trials = [[(o["configuration"], o["seed"]) for o in c["outcomes"]] for c in sel["candidates"]]
+    assert trials[0] == trials[1] and [c for c, _ in trials[0]] == ["left", "right"]
+    cfg = to_dict_of(overrides)
+    eval_seeds = {t.seed for t in __import__("bihil.eval.closed_loop", fromlist=["x"]).trial_plan(cfg, "bihil")}
+    assert not {sd for _, sd in trials[0]} & eval_seeds  # the choice is made on states the table does not use
+    chosen = runs_task / "low" / ("bihil" if sel["chosen"] == 0 else "bihil.candidate1") / "policy.pt"
+    assert low_policy_path(cfg, "bihil") == chosen and model_sources(cfg, "bihil")["low_model"] == str(chosen)
+    rec = json.loads(Path(stages["evaluate"]["record"]).read_text())
+    assert str(runs_task / "select" / "bihil" / "selection.json") in rec["input_files"]
+    mlflow.set_tracking_uri(f"sqlite:///{tmp / 'mlflow.db'}")
+    exp = mlflow.get_experiment_by_name("bihil-balls")
+    (run,) = mlflow.search_runs([exp.experiment_id], filter_string="tags.stage = 'select_low'", output_format="list")
+    assert run.data.params["chosen"] == str(sel["chosen"]) and "successes/1" in run.data.metrics
+    (second,) = mlflow.search_runs([exp.experiment_id], filter_string="attributes.run_name = 'low-bihil-candidate1'",
+                                   output_format="list")  # fmt: skip
+    assert second.data.params["train.seed"] == "1" and second.data.tags["candidate"] == "1"  # the next seed
+    again = _flow_module("pipeline").bihil(overrides)
+    assert set(_status(again).values()) == {"cached", "disabled"}
+
+
+def to_dict_of(overrides: list[str]) -> dict:
+    from bihil.config import compose_config, to_dict
+
+    return to_dict(compose_config(overrides))
 
 
 @pytest.mark.slow
@@ -593,10 +650,16 @@ def test_record_maps_over_a_local_dask_cluster(prefect_harness, make_cfg):
 def test_consecutive_training_stages_group_only_with_workers(make_cfg):
     groups = _flow_module("pipeline").stage_groups
     cfg = make_cfg(*PIPELINE_OVERRIDES, "pipeline.train_workers=2")
-    assert [[s.id for s in g] for g in groups(cfg, pl.plan(cfg))][4:7] == [
+    assert [[s.id for s in g] for g in groups(cfg, pl.plan(cfg))][4:8] == [
         ["embed"],
         ["train_high.bihil", "train_low.bihil"],
+        ["select_low.bihil"],
         ["aggregate.bihil"],
+    ]
+    more = make_cfg(*PIPELINE_OVERRIDES, "pipeline.train_workers=2", "low.select.candidates=3")
+    assert [[s.id for s in g] for g in groups(more, pl.plan(more))][5:7] == [
+        ["train_high.bihil", "train_low.bihil", "train_low.bihil.candidate1", "train_low.bihil.candidate2"],
+        ["select_low.bihil"],
     ]
     one = make_cfg(*PIPELINE_OVERRIDES)  # one worker: every stage on its own, in plan order
     assert [len(g) for g in groups(one, pl.plan(one))] == [1] * len(pl.plan(one))

@@ -13,7 +13,15 @@ from typing import Any
 
 # Keys whose value may be any integer: seeds.
 SIGNED = frozenset(
-    {"seed", "train.seed", "eval.seed", "eval.seed_stream", "aggregate.seed_stream", "embed.image.seeded.seed"}
+    {
+        "seed",
+        "train.seed",
+        "eval.seed",
+        "eval.seed_stream",
+        "aggregate.seed_stream",
+        "embed.image.seeded.seed",
+        "low.select.seed_stream",
+    }
 )
 # Keys that must be at least this (everything else that is an integer: at least 0).
 MINIMUMS: dict[str, int] = {
@@ -43,6 +51,8 @@ MINIMUMS: dict[str, int] = {
     "low.sample_stride": 1,
     "low.val_sample_stride": 1,
     "low.val_batch_size": 1,
+    "low.select.candidates": 1,
+    "low.select.trials_per_configuration": 1,
 }
 
 

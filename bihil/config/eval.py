@@ -79,6 +79,10 @@ class EvalConfig:
     # training seeds of the same data): each query asks every model and the chunk is the mean of their leader
     # targets (`LowLevelRunner(members=...)`); each model costs its forward a query. `flows/evaluate.py` only.
     low_ensemble_runs_dirs: list[str] = field(default_factory=list)
+    # Which training run of each low level to load when `low.select.candidates` > 1: None, the one the
+    # select_low stage chose (<runs>/<task>/select/<variant>/selection.json); k, candidate k (each run's own
+    # figures on the same trials). `flows/evaluate.py` only.
+    low_candidate: Optional[int] = None  # noqa: UP045
     video: VideoConfig = field(default_factory=VideoConfig)
 
     def __post_init__(self) -> None:
@@ -89,4 +93,4 @@ class EvalConfig:
 
 # The options above that read models from other runs directories: `flows/evaluate.py` only (the pipeline refuses
 # them, `bihil.pipeline.plan`).
-EVALUATE_ONLY_FIELDS = ("high_runs_dir", "low_runs_dir", "low_ensemble_runs_dirs")
+EVALUATE_ONLY_FIELDS = ("high_runs_dir", "low_runs_dir", "low_ensemble_runs_dirs", "low_candidate")

@@ -25,6 +25,30 @@ from omegaconf import II
 from bihil.config.train import ScheduleConfig
 
 
+@dataclass
+class LowSelectConfig:
+    """Closed-loop choice among training runs of one low-level variant (the `select_low` stage).
+
+    The low level's training seed decides more than the system does and the held-out L1 does not tell the
+    runs apart (docs/results.md: on cups, SPR-conditioned low level under the scripted high level, seeds 0 / 1
+    made 1 / 20 and 18 / 20 first nestings at held-out prior L1 0.420 / 0.421). So the pipeline may train
+    `candidates` runs (training seeds `train.seed`, `train.seed` + 1, ...) and keep the one whose closed loop
+    does best on trials of a stream of its own, `seed_stream`, which the evaluation refuses to share: a
+    hierarchical low level under the scripted high level (it is chosen as a low level), a flat one on its own.
+    Each candidate costs one more training; the rollouts cost little beside it."""
+
+    candidates: int = 1  # training runs per low-level variant; 1: one run, no select_low stage
+    trials_per_configuration: int = 5  # closed-loop trials per task configuration, per candidate
+    seed_stream: int = 65537  # the trials' stream (eval.seed_stream's derivation), never the evaluation's
+
+    def __post_init__(self) -> None:
+        # A structured config built directly (tests, tools); a composed one is checked by bihil/config/counts.py.
+        for key in ("candidates", "trials_per_configuration"):
+            value = getattr(self, key)
+            if isinstance(value, int) and value < 1:
+                raise ValueError(f"low.select.{key}={value}: at least 1")
+
+
 def _low_schedule() -> ScheduleConfig:
     # best.pt follows what the robot runs: the prior (z = 0) prediction's L1 on held-out episodes.
     return ScheduleConfig(val_metric="val/l1_prior")
@@ -35,6 +59,10 @@ class LowLevelConfig:
     # bihil (instruction + SPR) | command_only (instruction: the w/o SPR and w/o KF&SPR ablations) |
     # bi_act (no high-level input) | bi_act_no_force (no torque in or out: the follower runs by position)
     variant: str = "bihil"
+    # Which training run of the variant this is (`select.candidates` > 1): it trains with seed train.seed +
+    # candidate into <runs>/low/<variant>.candidate<k>/ (0: <runs>/low/<variant>/, as without a choice).
+    candidate: int = 0
+    select: LowSelectConfig = field(default_factory=LowSelectConfig)
     # Action chunk: leader (angle, velocity[, torque]) at steps t + action_offset ... + chunk_size - 1.
     chunk_size: int = 100
     action_offset: int = 1  # the paper predicts the *next* leader state

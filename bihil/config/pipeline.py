@@ -5,9 +5,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-# The stages in pipeline order. Training stages expand to one stage per variant (`train_high.<variant>`),
-# `aggregate` to one per trained high-level variant.
-STAGE_NAMES = ("record", "convert", "annotate", "augment", "embed", "train_high", "train_low", "aggregate", "evaluate")
+# The stages in pipeline order. Training stages expand to one stage per variant (`train_high.<variant>`;
+# `train_low.<variant>.candidate<k>` for the further training runs of low.select.candidates), `select_low` to one
+# per low-level variant, `aggregate` to one per trained high-level variant.
+STAGE_NAMES = (
+    "record", "convert", "annotate", "augment", "embed",
+    "train_high", "train_low", "select_low", "aggregate", "evaluate",
+)  # fmt: skip
 
 
 @dataclass
@@ -22,6 +26,7 @@ class StageSwitches:
     embed: bool = True
     train_high: bool = True
     train_low: bool = True
+    select_low: bool = True  # runs only with low.select.candidates > 1
     aggregate: bool = True  # runs only with aggregate.rounds > 0
     evaluate: bool = True
 

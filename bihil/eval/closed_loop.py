@@ -35,7 +35,7 @@ from bihil.eval.policies import (
     TrialSetup,
 )
 from bihil.eval.schedule import CommandInterpolator, HierarchySchedule
-from bihil.seeds import aggregate_seeds, check_unused, eval_seed, training_seeds
+from bihil.seeds import aggregate_seeds, check_unused, eval_seed, select_seeds, training_seeds
 
 END_SUCCESS, END_FAILURE, END_TIME_LIMIT = "success", "failure", "time_limit"
 
@@ -103,8 +103,8 @@ class Rollout:
 
 def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
     """`eval.trials_per_configuration` trials of every configuration (`eval.configurations`, default the
-    task's), on seeds of the eval stream. A seed that a recorded demo or an aggregation rollout used is
-    refused: the trials are states no model was trained on."""
+    task's), on seeds of the eval stream. A seed that a recorded demo, an aggregation rollout or a select_low
+    trial used is refused: the trials are states no model was trained on or chosen by."""
     ev, task = cfg["eval"], cfg["task"]
     confs = list(ev["configurations"] or task["configurations"])
     unknown = [c for c in confs if c not in task["configurations"]]
@@ -114,7 +114,10 @@ def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
     if n < 1:
         raise ValueError(f"eval.trials_per_configuration={n}: must be >= 1")
     film = int(ev["video"]["trial"]) if ev["video"]["enabled"] else -1
-    taken = [(training_seeds(cfg), "a recording"), (aggregate_seeds(cfg), "an aggregation rollout")]
+    taken = [
+        (training_seeds(cfg), "a recording"), (aggregate_seeds(cfg), "an aggregation rollout"),
+        (select_seeds(cfg), "a select_low trial (choosing among low-level training runs)"),
+    ]  # fmt: skip
     plan = []
     for conf in confs:
         ci = list(task["configurations"]).index(conf)

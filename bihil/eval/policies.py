@@ -22,6 +22,7 @@ Kinds (`VARIANTS`):
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -319,10 +320,32 @@ def _runs_at(cfg: Mapping[str, Any], runs_dir: str) -> RunsLayout:
     return RunsLayout(resolve(runs_dir), str(cfg["task"]["name"])) if runs_dir else RunsLayout.from_config(cfg)
 
 
-def _low_policy_file(runs: RunsLayout, variant: str) -> Path:
+def low_candidate(cfg: Mapping[str, Any], runs: RunsLayout, variant: str) -> int:
+    """Which training run of a low-level variant the evaluation loads from `runs`: `eval.low_candidate` when set;
+    with `low.select.candidates` > 1 the one the select_low stage chose (its selection.json); else 0."""
+    chosen = cfg["eval"].get("low_candidate")
+    if chosen is not None:
+        return int(chosen)
+    if int(cfg["low"]["select"]["candidates"]) <= 1:
+        return 0
+    path = runs.selection_path(variant)
+    try:
+        doc = json.loads(path.read_text())
+        return int(doc["chosen"])
+    except FileNotFoundError:
+        raise FileNotFoundError(
+            f"{path}: no choice among the {cfg['low']['select']['candidates']} training runs of low level {variant!r} "
+            "(low.select.candidates); run the select_low stage (the pipeline, or flows/select_low.py), or name one "
+            "with eval.low_candidate=K"
+        ) from None
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: not a select_low result ({err}); run the select_low stage again") from None
+
+
+def _low_policy_file(cfg: Mapping[str, Any], runs: RunsLayout, variant: str) -> Path:
     from bihil.policy.checkpoints import POLICY_FILE
 
-    return runs.train_dir(LOW, variant) / POLICY_FILE
+    return runs.low_candidate_dir(variant, low_candidate(cfg, runs, variant)) / POLICY_FILE
 
 
 def models_layout(cfg: Mapping[str, Any], level: str) -> RunsLayout:
@@ -340,14 +363,14 @@ def high_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
 
 
 def low_policy_path(cfg: Mapping[str, Any], variant: str) -> Path:
-    return _low_policy_file(models_layout(cfg, LOW), variant)
+    return _low_policy_file(cfg, models_layout(cfg, LOW), variant)
 
 
 def low_ensemble_paths(cfg: Mapping[str, Any], variant: str) -> list[Path]:
     """The policy files of `eval.low_ensemble_runs_dirs` for a low-level variant (the run-time ensemble's other
     members; [] without one)."""
     dirs = cfg["eval"].get("low_ensemble_runs_dirs") or []
-    return [_low_policy_file(_runs_at(cfg, str(d)), variant) for d in dirs]
+    return [_low_policy_file(cfg, _runs_at(cfg, str(d)), variant) for d in dirs]
 
 
 def load_high_level(cfg: Mapping[str, Any], variant: str):

@@ -33,7 +33,7 @@ from bihil.policy.low_level import (
     masked_l1,
     save_policy,
 )
-from bihil.runs_layout import LOW, RunsLayout
+from bihil.runs_layout import RunsLayout
 from bihil.tracking import is_main_process
 from bihil.train.loop import FitResult, fit, logged, mark_logged
 from bihil.train.low_level_dataset import LowLevelDataset, load_split
@@ -51,7 +51,8 @@ class LowLevelResult:
 
 
 def default_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
-    return RunsLayout.from_config(cfg).train_dir(LOW, variant)
+    """The variant's run dir; training run `low.candidate` k > 0 has its own (`RunsLayout.low_candidate_dir`)."""
+    return RunsLayout.from_config(cfg).low_candidate_dir(variant, int(cfg["low"].get("candidate", 0)))
 
 
 def build_policy(low: Mapping[str, Any], data: LowLevelDataset) -> LowLevelPolicy:
@@ -137,6 +138,9 @@ def train_low_level(
     low = dict(cfg["low"])
     low["variant"] = variant = variant or low["variant"]
     cfg = {**cfg, "low": low}  # what MLflow records is what was trained
+    candidate = int(low.get("candidate", 0))
+    if candidate:  # another training run of the same variant: its own draw of batches, noise and dropout
+        cfg["train"] = {**cfg["train"], "seed": int(cfg["train"]["seed"]) + candidate}
     v = get_variant(variant)
     typed = low_config(low)  # schema check before any data is read
     layout = DatasetLayout.from_config(cfg)
@@ -161,8 +165,10 @@ def train_low_level(
     if track:
         from bihil.tracking import start_run
 
-        tags = {"stage": STAGE, "policy": "low", "variant": variant, "profile": cfg.get("profile", "")}
-        run_ctx = start_run(cfg, run_name or f"low-{variant}", tags=tags, run_dir=run_dir)
+        tags = {"stage": STAGE, "policy": "low", "variant": variant, "profile": cfg.get("profile", ""),
+                "candidate": str(candidate)}  # fmt: skip
+        name = f"low-{variant}" + (f"-candidate{candidate}" if candidate else "")
+        run_ctx = start_run(cfg, run_name or name, tags=tags, run_dir=run_dir)
     with run_ctx as run:
         if run is not None:
             with contextlib.suppress(mlflow.exceptions.MlflowException):  # same values on resume
