@@ -74,6 +74,25 @@ def test_state_action_and_labels_carry_torques_and_subtasks(exported):
     assert spr.min() == 0.0 and 0.9 < spr.max() <= 1.0 and data["keyframe"].to_numpy().any()
 
 
+def test_a_recordings_failed_tries_are_marked_frame_by_frame(make_cfg):
+    """`excluded_s` (the spans the DABI copies mark and the low level leaves out) travels as the `excluded` column."""
+    from test_dabi import _set_excluded
+
+    cfg = make_cfg()
+    layout = DatasetLayout.from_config(cfg)
+    syn = write_synthetic_dataset(layout.processed_dir, layout.raw_dir, cfg["task"]["subtasks"], n_episodes=2)
+    import_for_config(cfg)
+    _set_excluded(layout, {syn.episodes[1]: [[0.5, 0.8]]})
+    root = export_for_config(cfg)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["features"]["excluded"]["dtype"] == "bool" and check_lerobot_v3(root) == []
+    data = pq.read_table(root / "data" / "chunk-000" / "file-000.parquet")
+    ep, frame = data["episode_index"].to_numpy(), data["frame_index"].to_numpy()
+    want = (ep == 1) & (frame >= 50) & (frame < 80)  # 100 Hz frames: 0.5 s to 0.8 s of the second episode
+    np.testing.assert_array_equal(data["excluded"].to_numpy(zero_copy_only=False), want)
+    assert_structurally_sound(root)
+
+
 def test_episodes_index_into_the_shared_data_and_video_files(exported):
     cfg, layout, syn, root = exported
     eps = pq.read_table(root / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()

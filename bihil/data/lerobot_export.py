@@ -19,7 +19,8 @@ Frames are at the camera rate (LeRobot has one fps per dataset). `observation.st
 torques (RFOB efforts) travel in both; the 1 kHz stream between frames does not fit one fps and stays in
 our own dataset (DABI uses it). Subtask annotations are carried as LeRobot tasks: every frame's
 `task_index` is its subtask's instruction (the language a policy is conditioned on), and the extra
-columns `subtask_index`, `spr`, `spr_bin`, `keyframe` hold our labels.
+columns `subtask_index`, `spr`, `spr_bin`, `keyframe` hold our labels, and `excluded` marks the frames of a
+recording's failed tries (its `excluded_s` spans, as the DABI copies mark them).
 
 LeRobot itself does not install beside this project's CPU torch (it pins another torch with CUDA wheels,
 torchvision and torchcodec), so `check_lerobot_v3` checks an export against the documented v3 layout
@@ -42,7 +43,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from bihil.data.dabi import nearest_joint_index, read_frame_refs
+from bihil.data.dabi import excluded_steps, nearest_joint_index, read_frame_refs
 from bihil.data.episodes import read_episodes
 from bihil.data.labels import read_segments, step_labels
 from bihil.data.layout import CAMERA, FRAME_INDEX, JOINT_QUANTITIES, JPEG, T_NS, DatasetLayout, joint_column
@@ -203,6 +204,10 @@ def export_lerobot(cfg: dict[str, Any], out_dir: Path) -> Path:
             jidx = nearest_joint_index(frame_t_ns, joints[T_NS].to_numpy(), str(layout.joints_path(ep)))
             n = len(frame_index)
             labels = step_labels(frame_t, segments[ep], cfg["data"]["labels"])
+            # A recording's failed tries (`excluded_s`), frame by frame, as the DABI copies mark them.
+            excluded = excluded_steps(
+                frame_t, info.get("excluded_s"), float(info["duration_s"]), f"{layout.episodes_path} (episode {ep})"
+            )
             state, action = _stack(joints, followers, jidx), _stack(joints, leaders, jidx)
             task_index = labels["subtask_index"].astype(np.int64)  # tasks are the subtask instructions
             frames = pq.read_table(fpath, columns=[CAMERA, FRAME_INDEX, JPEG])
@@ -230,12 +235,14 @@ def export_lerobot(cfg: dict[str, Any], out_dir: Path) -> Path:
                 "spr": pa.array(labels["spr"], pa.float32()),
                 "spr_bin": pa.array(labels["spr_bin"], pa.int64()),
                 "keyframe": pa.array(labels["keyframe"], pa.bool_()),
+                "excluded": pa.array(excluded, pa.bool_()),
             }  # fmt: skip
             data_parts.append(pa.table(cols))
             for key in ("timestamp", "frame_index", "episode_index", "index", "task_index",
                         "subtask_index", "spr", "spr_bin"):  # fmt: skip
                 stats[key] = _stats(cols[key].to_numpy().astype(np.float64))
             stats["keyframe"] = _stats(labels["keyframe"].astype(np.float64))
+            stats["excluded"] = _stats(excluded.astype(np.float64))
             ep_tasks = [instructions[i] for i in dict.fromkeys(task_index.tolist())]
             row: dict[str, Any] = {
                 "episode_index": ep_i, "tasks": ep_tasks, "length": n,
@@ -296,7 +303,7 @@ def export_lerobot(cfg: dict[str, Any], out_dir: Path) -> Path:
             "episode_index": feat("int64", [1]), "index": feat("int64", [1]),
             "task_index": feat("int64", [1]),
             "subtask_index": feat("int64", [1]), "spr": feat("float32", [1]), "spr_bin": feat("int64", [1]),
-            "keyframe": feat("bool", [1]),
+            "keyframe": feat("bool", [1]), "excluded": feat("bool", [1]),
         }  # fmt: skip
         info = {
             "codebase_version": CODEBASE_VERSION,
