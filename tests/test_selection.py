@@ -47,6 +47,9 @@ def test_the_ranking_is_successes_then_subtasks_then_the_first_run(make_cfg):
     # no success anywhere: the most subtasks; a tie: the first run
     assert choose(cfg, "bihil", {0: runs((2, False), (2, False)), 1: runs((3, False), (2, False)),
                                  2: runs((1, False), (1, False))})["chosen"] == 1  # fmt: skip
+    elsewhere = make_cfg("low.select.candidates=3", "eval.low_runs_dir=/elsewhere/runs")
+    rows = choose(elsewhere, "bihil", {k: runs((1, False), (1, False)) for k in range(3)})["candidates"]
+    assert rows[2]["run_dir"] == f"/elsewhere/runs/{cfg['task']['name']}/low/bihil.candidate2"  # where they were read
     same = runs((2, False), (2, False))
     assert choose(cfg, "bihil", {0: same, 1: same, 2: same})["chosen"] == 0
     names = [s["name"] for s in cfg["task"]["subtasks"]]

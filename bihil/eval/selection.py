@@ -20,7 +20,8 @@ from typing import Any
 
 from bihil.atomic import atomic_write_text
 from bihil.eval.closed_loop import TrialSpec, trial_plan
-from bihil.runs_layout import RunsLayout
+from bihil.eval.policies import models_layout
+from bihil.runs_layout import LOW, RunsLayout
 from bihil.seeds import aggregate_seeds, check_unused, select_seed, training_seeds
 from bihil.variants import get_system, selection_system
 
@@ -79,7 +80,7 @@ def choose(cfg: Mapping[str, Any], variant: str, results: Mapping[int, Sequence[
     plans = {k: sorted((s["configuration"], s["trial"], s["seed"]) for s in r) for k, r in results.items()}
     if any(p != plans[0] for p in plans.values()) or not plans[0]:
         raise ValueError(f"select_low {variant}: the candidates did not run the same (non-empty) trials")
-    runs = RunsLayout.from_config(cfg)
+    runs = models_layout(cfg, LOW)  # where the runs were read from (`eval.low_runs_dir`, else paths.runs_dir)
     seed = int(cfg["train"]["seed"])
     rows = [
         {"candidate": k, "train_seed": seed + k, "run_dir": str(runs.low_candidate_dir(variant, k)), **_figures(r)}
