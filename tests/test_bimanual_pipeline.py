@@ -38,7 +38,7 @@ def test_pegs_runs_every_stage_and_drives_both_followers(prefect_harness, tmp_pa
     assert doc["status"] == "completed"
     assert _status(doc) == {**{s: "ran" for s in ("record", "convert", "annotate", "augment", "embed",
                                                    "train_high.bihil", "train_low.bihil", "evaluate")},
-                            "aggregate.bihil": "disabled"}  # fmt: skip
+                            "select_low.bihil": "disabled", "aggregate.bihil": "disabled"}  # fmt: skip
     print("pegs, wall s per stage:", {s["id"]: round(s["wall_s"], 1) for s in doc["stages"]})
 
     # A recording opens with the mcap library in Foxglove's schemas: every arm's joint states, four cameras.

@@ -69,14 +69,14 @@ def _names(ids) -> set[str]:
 
 
 DATA = {"record", "convert", "annotate", "augment", "embed"}
-TRAIN_AND_AFTER = {"train_high", "train_low", "aggregate", "evaluate"}
+TRAIN_AND_AFTER = {"train_high", "train_low", "select_low", "aggregate", "evaluate"}
 
 
 def test_an_edit_to_a_module_a_stage_imports_reruns_it_and_names_the_file(edited):
     # The bug this replaced: the evaluation's hand-kept list left out modules it imports, so an edit to one
     # of them left a stale table cached.
     for rel in ("bihil/eval/closed_loop.py", "bihil/sim/balls.py"):  # balls: the task's sim_module, by name
-        assert _names(edited[rel]) == {"evaluate", "aggregate"}, rel
+        assert _names(edited[rel]) == {"evaluate", "aggregate", "select_low"}, rel  # select_low: closed-loop trials
         assert edited[rel]["evaluate"] == f"code changed: {rel}"
     # The aggregation rounds import the rollouts; the evaluation does not (it reads the rounds' models, as
     # inputs: a round that trains another model reruns it through its input digest).

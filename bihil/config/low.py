@@ -35,7 +35,9 @@ class LowSelectConfig:
     `candidates` runs (training seeds `train.seed`, `train.seed` + 1, ...) and keep the one whose closed loop
     does best on trials of a stream of its own, `seed_stream`, which the evaluation refuses to share: a
     hierarchical low level under the scripted high level (it is chosen as a low level), a flat one on its own.
-    Each candidate costs one more training; the rollouts cost little beside it."""
+    Each candidate costs one more training; the rollouts cost little beside it. Balls, five runs of Bi-HIL's low
+    level on 40 fresh trials: 70 / 65 / 48 / 42 / 28 %; the best of three by 10 trials here: 60.5 % on average over
+    the ten triples (2026-12-24). One run by default: two would not fit the seven systems into the hour."""
 
     candidates: int = 1  # training runs per low-level variant; 1: one run, no select_low stage
     trials_per_configuration: int = 5  # closed-loop trials per task configuration, per candidate
