@@ -30,16 +30,19 @@ def eval_seed(cfg: Mapping[str, Any], configuration_index: int, trial: int) -> i
     return int(ss.generate_state(1)[0])
 
 
+def _seed_on_stream(cfg: Mapping[str, Any], stream: Any, configuration_index: int, index: int) -> int:
+    """The evaluation's derivation (`eval_seed`) on another stream."""
+    return eval_seed({**cfg, "eval": {**cfg["eval"], "seed_stream": int(stream)}}, configuration_index, index)
+
+
 def rollout_seed(cfg: Mapping[str, Any], configuration_index: int, index: int) -> int:
     """An aggregation rollout's seed: the evaluation's derivation on the stream `aggregate.seed_stream`."""
-    stream = int(cfg["aggregate"]["seed_stream"])
-    return eval_seed({**cfg, "eval": {**cfg["eval"], "seed_stream": stream}}, configuration_index, index)
+    return _seed_on_stream(cfg, cfg["aggregate"]["seed_stream"], configuration_index, index)
 
 
 def select_seed(cfg: Mapping[str, Any], configuration_index: int, index: int) -> int:
     """A select_low trial's seed: the evaluation's derivation on the stream `low.select.seed_stream`."""
-    stream = int(cfg["low"]["select"]["seed_stream"])
-    return eval_seed({**cfg, "eval": {**cfg["eval"], "seed_stream": stream}}, configuration_index, index)
+    return _seed_on_stream(cfg, cfg["low"]["select"]["seed_stream"], configuration_index, index)
 
 
 def training_seeds(cfg: Mapping[str, Any]) -> set[int]:

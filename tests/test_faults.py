@@ -305,7 +305,8 @@ def test_ctrl_c_during_convert_stops_reports_and_the_rerun_takes_over(api_env, t
     code, took = interrupt(proc, signal.SIGINT, group=True)
     text = log.read_text()
     done = re.search(rf"Converted (\d+) of {n} recordings", text)
-    caught = code == 130 and took < STOP_WITHIN_S and done is not None and group_gone(proc.pid)
+    gone = group_gone(proc.pid)
+    caught = code == 130 and took < STOP_WITHIN_S and done is not None and gone
     kept = sorted(p.stem for p in layout.joints_dir.glob("*.parquet"))
     # under a final name only complete tables (a write cut off leaves at most a temporary, removed next run)
     complete = all(pq.read_metadata(p).num_rows > 0 for p in layout.processed_dir.rglob("*.parquet"))
@@ -314,7 +315,7 @@ def test_ctrl_c_during_convert_stops_reports_and_the_rerun_takes_over(api_env, t
     resumed = res.returncode == 0 and len(episodes) == n and f"converted {n - len(kept)}," in res.stdout
     lost = not complete or bool(temporaries(layout.processed_dir)) or len(kept) < int(done[1] if done else 0)
     why = (
-        f"(exit {code} after {took:.1f} s, report {done[0] if done else None!r}, group gone {group_gone(proc.pid)}; "
+        f"(exit {code} after {took:.1f} s, report {done[0] if done else None!r}, group gone {gone}; "
         f"rerun exit {res.returncode}, {len(episodes)} episodes, {len(kept)} kept before it)"
     )
     tally("Ctrl-C during convert", caught and resumed, lost, why)

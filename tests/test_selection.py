@@ -27,8 +27,8 @@ def test_every_low_variant_is_chosen_as_itself_under_the_oracle_high_level_or_al
 
 def _summary(conf, trial, seed, done, success=False, n_sub=12):
     end = "success" if success else "time_limit"
-    return {"configuration": conf, "trial": trial, "seed": seed, "n_completed": done, "n_subtasks": n_sub,
-            "success": success, "end": end}  # fmt: skip
+    return {"variant": "oracle_high_bihil", "configuration": conf, "trial": trial, "seed": seed,
+            "n_completed": done, "n_subtasks": n_sub, "success": success, "end": end}  # fmt: skip
 
 
 def test_the_ranking_is_successes_then_subtasks_then_the_first_run(make_cfg):

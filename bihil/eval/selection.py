@@ -21,6 +21,7 @@ from typing import Any
 from bihil.atomic import atomic_write_text
 from bihil.eval.closed_loop import TrialSpec, trial_plan
 from bihil.eval.policies import models_layout
+from bihil.eval.report import ALL, result_table
 from bihil.runs_layout import LOW, RunsLayout
 from bihil.seeds import aggregate_seeds, check_unused, select_seed, training_seeds
 from bihil.variants import get_system, selection_system
@@ -55,16 +56,15 @@ def candidate_config(cfg: Mapping[str, Any], candidate: int) -> dict[str, Any]:
     return {**cfg, "eval": ev}
 
 
-def _figures(summaries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    n = len(summaries)
-    n_sub = int(summaries[0]["n_subtasks"]) if n else 0
-    done = [int(s["n_completed"]) for s in summaries]
+def _figures(cfg: Mapping[str, Any], summaries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One run's trials as the evaluation's table pools them (bihil.eval.report.result_table), and each trial."""
+    (variant,) = {s["variant"] for s in summaries}
+    row = result_table(summaries, [s["name"] for s in cfg["task"]["subtasks"]]).row(variant, ALL)
     return {
-        "trials": n,
-        "successes": sum(bool(s["success"]) for s in summaries),
-        "mean_completed": round(sum(done) / n, 4) if n else 0.0,
-        # share of trials that completed subtask 1, 2, ... (as the evaluation's table)
-        "completed_pct": [round(100.0 * sum(d > i for d in done) / n, 1) for i in range(n_sub)] if n else [],
+        "trials": row.n_trials,
+        "successes": row.successes,
+        "mean_completed": round(row.mean_completed, 4),
+        "completed_pct": [round(p, 1) for p in row.completed_pct],  # share of trials past subtask 1, 2, ...
         "outcomes": [
             {k: s[k] for k in ("configuration", "trial", "seed", "n_completed", "success", "end")} for s in summaries
         ],
@@ -83,7 +83,7 @@ def choose(cfg: Mapping[str, Any], variant: str, results: Mapping[int, Sequence[
     runs = models_layout(cfg, LOW)  # where the runs were read from (`eval.low_runs_dir`, else paths.runs_dir)
     seed = int(cfg["train"]["seed"])
     rows = [
-        {"candidate": k, "train_seed": seed + k, "run_dir": str(runs.low_candidate_dir(variant, k)), **_figures(r)}
+        {"candidate": k, "train_seed": seed + k, "run_dir": str(runs.low_candidate_dir(variant, k)), **_figures(cfg, r)}
         for k, r in sorted(results.items())
     ]
     best = max(rows, key=lambda r: (r["successes"], r["mean_completed"], -r["candidate"]))
