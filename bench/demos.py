@@ -21,7 +21,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 def main(episodes: range, overrides: list[str]) -> None:
     from bihil.config import compose_config, to_dict
-    from bihil.record.recorder import episode_plan
+    from bihil.record.recorder import demo_config, episode_plan
     from bihil.sim.episode import run_episode
 
     cfg = to_dict(compose_config(["profile=quick", *overrides]))
@@ -31,7 +31,7 @@ def main(episodes: range, overrides: list[str]) -> None:
     for i in episodes:
         ep_id, configuration, seed = episode_plan(cfg, i)
         cpu0 = time.process_time()
-        r = run_episode(cfg, ep_id, configuration, seed, render=False)
+        r = run_episode(demo_config(cfg), ep_id, configuration, seed, render=False)
         first_missed = names[len(r.completed)] if len(r.completed) < len(names) else None
         complete += r.success
         if first_missed:

@@ -26,7 +26,7 @@ def run(out: Path, first: int, count: int, overrides: list[str]) -> None:
     import numpy as np
 
     from bihil.config import compose_config, to_dict
-    from bihil.record.recorder import episode_plan
+    from bihil.record.recorder import demo_config, episode_plan
     from bihil.sim import episode, pegs
     from bihil.sim.episode import run_episode
     from bihil.sim.unilateral import UnilateralController
@@ -67,7 +67,7 @@ def run(out: Path, first: int, count: int, overrides: list[str]) -> None:
         ep_id, conf, seed = episode_plan(cfg, index)
         peaks.clear()
         t0 = time.perf_counter()
-        r = run_episode(cfg, ep_id, conf, seed, render=False)
+        r = run_episode(demo_config(cfg), ep_id, conf, seed, render=False)
         row = {
             "index": index,
             "seed": seed,

@@ -111,8 +111,20 @@ class SimConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     position_jitter_m: float = 0.01  # seeded randomisation of object positions
+    # The demonstrations' jitter instead (null: position_jitter_m), for the recording only; the evaluation, the
+    # aggregation's rollouts and select_low keep position_jitter_m, the task's. A person recording can spread
+    # the objects wider than the task does, so that where the object stands costs the low level's mean reach
+    # more than it gains (with +-10 mm the learned pegs and cups grasps did not follow the object: slopes
+    # 0.03 / 0.00 and 0.05 / 0.07, docs/results.md 2026-12-22 and 2026-12-24 night).
+    demo_position_jitter_m: float | None = None
     render_backend: str = "egl"  # MUJOCO_GL for offscreen rendering: egl | osmesa
     # Rasteriser threads of Mesa's software GL (LP_NUM_THREADS) when there is no GPU; 0 renders in the
     # calling thread: faster for these small frames (bench/record.py: 5.9x vs 4.8x real time) and one
     # core per recording process. Has no effect on a GPU's EGL.
     software_gl_threads: int = 0
+
+    def __post_init__(self) -> None:
+        for key in ("position_jitter_m", "demo_position_jitter_m"):
+            value = getattr(self, key)
+            if isinstance(value, (int, float)) and value < 0:  # an interpolation string is checked once resolved
+                raise ValueError(f"sim.{key}={value}: a jitter is at least 0 (0: every object where the scene puts it)")

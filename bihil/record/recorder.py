@@ -59,12 +59,23 @@ def _sim_source_digest() -> str:
     return h.hexdigest()[:16]
 
 
+def demo_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The config a demonstration is simulated with: `sim.demo_position_jitter_m`, where set, as the objects'
+    jitter (`sim.position_jitter_m`); the closed loop's worlds keep the task's."""
+    jitter = cfg["sim"].get("demo_position_jitter_m")
+    if jitter is None:
+        return cfg
+    return {**cfg, "sim": {**cfg["sim"], "position_jitter_m": float(jitter)}}
+
+
 def recording_key(cfg: dict[str, Any], configuration: str, seed: int) -> str:
-    """What determines a recording: the task, simulator config and code, configuration, seed and software
-    version. An existing file with the same key is the same recording, so it is not recorded again."""
+    """What determines a recording: the task, simulator config (as the demonstration is simulated) and code,
+    configuration, seed and software version. An existing file with the same key is the same recording, so it is
+    not recorded again; without a demonstrations' jitter the key is the one it was before that option existed."""
+    sim = {k: v for k, v in demo_config(cfg)["sim"].items() if k != "demo_position_jitter_m"}
     payload = {
         "task": cfg["task"],
-        "sim": cfg["sim"],
+        "sim": sim,
         "configuration": configuration,
         "seed": seed,
         "version": version("bihil"),
@@ -160,7 +171,7 @@ def record_episode(cfg: dict[str, Any], index: int) -> EpisodeSummary:
             retried=len(meta.get("operator_retried", [])),
             fumbled=len(meta.get("operator_fumbled", [])),
         )
-    result = run_episode(cfg, ep_id, configuration, seed)
+    result = run_episode(demo_config(cfg), ep_id, configuration, seed)
     rec = to_recording(cfg, result, key)
     # The annotation first: the MCAP file is what marks the episode as recorded.
     spans = [(s.start_s, s.end_s, s.instruction) for s in result.spans]
