@@ -122,6 +122,41 @@ def test_a_killed_recording_leaves_no_file_under_its_final_name(make_cfg, monkey
     assert not [p for p in out.iterdir() if p.suffix == ".tmp"]
 
 
+def test_demonstrations_take_their_own_jitter_and_the_closed_loop_the_tasks(make_cfg):
+    """`sim.demo_position_jitter_m` spreads the recorded objects wider (the same draws, scaled); the closed loop's
+    world keeps the task's `sim.position_jitter_m`; the recording key moves with the option and only with it."""
+    from bihil.record.reader import read_metadata
+    from bihil.record.recorder import demo_config, recording_key
+    from bihil.sim.episode import SimWorld
+
+    def balls(cfg: dict) -> np.ndarray:
+        facts = SimWorld(cfg, "left", 7, render=False).scene.facts["balls_xy"]
+        return np.array([facts[c] for c in sorted(facts)])
+
+    task = _short(make_cfg)
+    wide = _short(make_cfg, "sim.demo_position_jitter_m=0.03")
+    assert demo_config(task) is task
+    with pytest.raises(ValueError, match="sim.demo_position_jitter_m=-0.01"):
+        demo_config(_short(make_cfg, "sim.demo_position_jitter_m=-0.01"))
+    without_option = {**task, "sim": {k: v for k, v in task["sim"].items() if k != "demo_position_jitter_m"}}
+    assert recording_key(task, "left", 7) == recording_key(without_option, "left", 7)
+    assert recording_key(wide, "left", 7) != recording_key(task, "left", 7)
+    assert recording_key(wide, "left", 7) == recording_key(_short(make_cfg, "sim.position_jitter_m=0.03"), "left", 7)
+
+    nominal = balls(make_cfg("sim.position_jitter_m=0"))
+    offset = balls(task) - nominal
+    assert np.abs(offset).max() > 1e-3  # the task's own jitter moves the balls
+    np.testing.assert_allclose(balls(demo_config(wide)) - nominal, 3 * offset, atol=2e-5)  # 0.03 / 0.01
+    np.testing.assert_array_equal(balls(wide), balls(task))  # the closed loop's world: the task's jitter
+
+    wide = {**wide, "seed": 0}
+    summary = record_episode(wide, 0)
+    recorded = read_metadata(Path(summary.path))["scene"]["balls_xy"]
+    _, configuration, seed = episode_plan(wide, 0)
+    expected = SimWorld(demo_config(wide), configuration, seed, render=False).scene.facts["balls_xy"]
+    assert recorded == expected and recorded != SimWorld(wide, configuration, seed, render=False).scene.facts["balls_xy"]
+
+
 def test_configurations_alternate_and_seeds_differ(make_cfg):
     cfg = make_cfg()
     plans = [episode_plan(cfg, i) for i in range(4)]

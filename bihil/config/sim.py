@@ -122,9 +122,3 @@ class SimConfig:
     # calling thread: faster for these small frames (bench/record.py: 5.9x vs 4.8x real time) and one
     # core per recording process. Has no effect on a GPU's EGL.
     software_gl_threads: int = 0
-
-    def __post_init__(self) -> None:
-        for key in ("position_jitter_m", "demo_position_jitter_m"):
-            value = getattr(self, key)
-            if isinstance(value, (int, float)) and value < 0:  # an interpolation string is checked once resolved
-                raise ValueError(f"sim.{key}={value}: a jitter is at least 0 (0: every object where the scene puts it)")

@@ -65,6 +65,8 @@ def demo_config(cfg: dict[str, Any]) -> dict[str, Any]:
     jitter = cfg["sim"].get("demo_position_jitter_m")
     if jitter is None:
         return cfg
+    if float(jitter) < 0:
+        raise ValueError(f"sim.demo_position_jitter_m={jitter}: a jitter is at least 0 (null: the task's jitter)")
     return {**cfg, "sim": {**cfg["sim"], "position_jitter_m": float(jitter)}}
 
 
