@@ -203,6 +203,31 @@ def test_kl_and_masked_l1():
     assert masked_l1(pred, target, None).item() > 10
 
 
+def test_loss_weights_per_quantity_scale_each_channel_to_a_mean_of_one(make_cfg):
+    from bihil.policy.low_level import channel_loss_weights, low_config
+
+    spec = _spec("bihil")  # 5 joints, angle / velocity / torque
+    j = spec.n_joints
+    model = LowLevelPolicy(make_cfg("low.loss_weights.position=4", "low.loss_weights.effort=0")["low"], spec)
+    w = model.loss_weight
+    assert w.shape == (spec.action_dim,) and w.mean().item() == pytest.approx(1.0)
+    assert torch.allclose(w[:j], torch.full((j,), 2.4)) and torch.allclose(w[j : 2 * j], torch.full((j,), 0.6))
+    assert torch.all(w[2 * j :] == 0) and "loss_weight" not in model.state_dict()  # a training choice, not a weight
+    assert torch.all(LowLevelPolicy(make_cfg()["low"], spec).loss_weight == 1)  # the default: every channel alike
+    # An error only in the torque channels costs nothing with their weight at 0, and its share unweighted.
+    pred, target = torch.zeros(2, 4, spec.action_dim), torch.zeros(2, 4, spec.action_dim)
+    target[..., 2 * j :] = 3.0
+    assert masked_l1(pred, target, None, w).item() == 0.0
+    assert masked_l1(pred, target, None).item() == pytest.approx(1.0)
+    no_force = dict(make_cfg("low.loss_weights.effort=0")["low"], variant="bi_act_no_force")
+    assert torch.all(LowLevelPolicy(no_force, _spec("bi_act_no_force")).loss_weight == 1)  # it has no torque
+    only_effort = low_config(dict(no_force, loss_weights={"position": 0, "velocity": 0, "effort": 1}))
+    with pytest.raises(ValueError, match="weight 0"):
+        channel_loss_weights(only_effort, _spec("bi_act_no_force"))
+    with pytest.raises(ValueError, match="at least 0"):
+        low_config(dict(no_force, loss_weights={"position": -1}))
+
+
 def test_every_decoder_layer_is_used(make_cfg):
     low = dict(make_cfg()["low"], dec_layers=3)
     spec = _spec("bihil")
@@ -521,7 +546,11 @@ def test_tiny_training_lowers_loss_and_round_trips(make_cfg, synthetic, tmp_path
     hist = [h["train/loss"] for h in res.fit.history]
     assert hist[-1] < 0.7 * hist[0], hist
     assert res.fit.step == cfg["low"]["schedule"]["steps"]
-    assert {"val/l1_prior", "val/mae_position", "val/mae_effort"} <= set(res.fit.val_metrics)
+    vm = res.fit.val_metrics
+    assert {"val/l1_prior", "val/mae_position", "val/mae_effort"} <= set(vm)
+    # each quantity's share of the prior L1 (equal channel counts: their mean is the whole)
+    parts = [vm[f"val/l1_prior_{q}"] for q in ("position", "velocity", "effort")]
+    assert sum(parts) / 3 == pytest.approx(vm["val/l1_prior"], rel=1e-5)
     # Normalisation statistics travel with the model; the saved policy reproduces the trained one.
     loaded = load_policy(res.policy_path)
     assert torch.allclose(loaded.state_mean, res.policy.state_mean) and loaded.state_std.min() > 0

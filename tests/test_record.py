@@ -154,7 +154,9 @@ def test_demonstrations_take_their_own_jitter_and_the_closed_loop_the_tasks(make
     recorded = read_metadata(Path(summary.path))["scene"]["balls_xy"]
     _, configuration, seed = episode_plan(wide, 0)
     expected = SimWorld(demo_config(wide), configuration, seed, render=False).scene.facts["balls_xy"]
-    assert recorded == expected and recorded != SimWorld(wide, configuration, seed, render=False).scene.facts["balls_xy"]
+    assert (
+        recorded == expected and recorded != SimWorld(wide, configuration, seed, render=False).scene.facts["balls_xy"]
+    )
 
 
 def test_configurations_alternate_and_seeds_differ(make_cfg):

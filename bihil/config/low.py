@@ -51,6 +51,24 @@ class LowSelectConfig:
                 raise ValueError(f"low.select.{key}={value}: at least 1")
 
 
+@dataclass
+class QuantityLossWeights:
+    """How much each quantity's channels count in the low level's L1 (normalised units; scaled so that the
+    channels' mean weight is 1, which keeps the KL term's balance at beta). All 1: every channel alike (the
+    paper's L1). The angles are a third of the channels and, in normalised units, the smallest error (balls:
+    the torques' sample-to-sample noise alone is 0.1-0.24 of their spread against the angles' 0.005-0.03,
+    docs/results.md), so a mean reach that ignores where the object stands costs the angles little of the loss."""
+
+    position: float = 1.0  # the leader's angles (and the gripper's opening)
+    velocity: float = 1.0
+    effort: float = 1.0  # the leader's torque (variants without force have none)
+
+    def __post_init__(self) -> None:
+        values = {"position": self.position, "velocity": self.velocity, "effort": self.effort}
+        if any(isinstance(v, (int, float)) and v < 0 for v in values.values()):
+            raise ValueError(f"low.loss_weights {values}: a weight is at least 0")
+
+
 def _low_schedule() -> ScheduleConfig:
     # best.pt follows what the robot runs: the prior (z = 0) prediction's L1 on held-out episodes.
     return ScheduleConfig(val_metric="val/l1_prior")
@@ -116,6 +134,7 @@ class LowLevelConfig:
     encoder_id: str = ""  # instruction-embedding cache; empty: the embed section's text encoder
     # Loss and optimisation (paper: Adam, lr 1e-5, beta 10).
     beta: float = 10.0
+    loss_weights: QuantityLossWeights = field(default_factory=QuantityLossWeights)
     lr: float = 1.0e-5
     weight_decay: float = 0.0
     # Training only: Gaussian noise (in normalised units) on the follower state the model sees, so it cannot

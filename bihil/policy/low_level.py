@@ -103,21 +103,38 @@ def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=1).mean()
 
 
-def masked_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | None) -> torch.Tensor:
-    """Mean |pred - target| over the chunk steps that exist (padding past an episode's end excluded)."""
+def masked_l1(
+    pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | None, weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Mean |pred - target| over the chunk steps that exist (padding past an episode's end excluded); with
+    `weights` (A,), each channel's error times its weight (a mean weight of 1 keeps the scale)."""
     err = (pred - target).abs()
+    if weights is not None:
+        err = err * weights
     if is_pad is None:
         return err.mean()
     valid = (~is_pad).unsqueeze(-1).to(err.dtype)
     return (err * valid).sum() / (valid.sum() * err.shape[-1]).clamp_min(1.0)
 
 
-def cvae_loss(out: LowLevelOutput, is_pad: torch.Tensor | None, beta: float) -> tuple[torch.Tensor, dict]:
+def cvae_loss(
+    out: LowLevelOutput, is_pad: torch.Tensor | None, beta: float, weights: torch.Tensor | None = None
+) -> tuple[torch.Tensor, dict]:
+    """L1 (channels weighted by `weights`, the model's `loss_weight`, where given) + beta KL; the parts as logged."""
     if out.target is None or out.mu is None or out.logvar is None:
         raise ValueError("cvae_loss: the model was called without a target chunk")
-    l1 = masked_l1(out.actions, out.target, is_pad)
+    l1 = masked_l1(out.actions, out.target, is_pad, weights)
     kl = kl_divergence(out.mu, out.logvar)
     return l1 + beta * kl, {"l1": l1.detach(), "kl": kl.detach()}
+
+
+def channel_loss_weights(cfg: LowLevelConfig, spec: PolicySpec) -> torch.Tensor:
+    """(A,) the L1 weight of every action channel from `low.loss_weights`, scaled to a mean of 1."""
+    per = asdict(cfg.loss_weights)
+    w = torch.tensor([float(per[q]) for q in spec.quantities for _ in range(spec.n_joints)])
+    if not w.sum() > 0:
+        raise ValueError(f"low.loss_weights {per}: every channel of {list(spec.quantities)} has weight 0")
+    return w / w.mean()
 
 
 def _encoder(cfg: LowLevelConfig, layers: int) -> nn.TransformerEncoder:
@@ -205,6 +222,8 @@ class LowLevelPolicy(nn.Module):
         self.cvae_encoder = _encoder(cfg, cfg.cvae_enc_layers)
         self.latent_head = nn.Linear(d, 2 * cfg.latent_dim)
 
+        # Not saved with the weights: a training choice, read from the config (a policy file predates it).
+        self.register_buffer("loss_weight", channel_loss_weights(cfg, spec), persistent=False)
         self.register_buffer("state_mean", torch.zeros(s_dim))
         self.register_buffer("state_std", torch.ones(s_dim))
         self.register_buffer("action_mean", torch.zeros(a_dim))

@@ -80,15 +80,16 @@ def batch_inputs(batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor | 
 def make_loss_fn(beta: float):
     def loss_fn(model: torch.nn.Module, batch: dict[str, torch.Tensor]):
         out = model(**batch_inputs(batch), actions=batch["actions"], is_pad=batch["is_pad"])
-        return cvae_loss(out, batch["is_pad"], beta)
+        return cvae_loss(out, batch["is_pad"], beta, model.loss_weight)
 
     return loss_fn
 
 
 def make_val_fn(val: LowLevelDataset, low: Mapping[str, Any]):
-    """Held-out metrics on a fixed, evenly spread subset: the training loss (posterior z = mu), the prior
-    (z = 0, what runs on the robot) L1 in normalised units, and the prior's error per quantity in
-    physical units (rad, rad/s, N m)."""
+    """Held-out metrics on a fixed, evenly spread subset: the training loss (posterior z = mu, channels weighted
+    as in training), the prior (z = 0, what runs on the robot) L1 in normalised units, every channel alike
+    (`low.loss_weights` do not move it, so runs with other weights compare), the same per quantity, and the
+    prior's error per quantity in physical units (rad, rad/s, N m)."""
     n = min(len(val), int(low["val_max_samples"]))
     indices = np.linspace(0, len(val) - 1, n).round().astype(int) if n else np.zeros(0, int)
     bs = int(low["val_batch_size"])
@@ -102,7 +103,7 @@ def make_val_fn(val: LowLevelDataset, low: Mapping[str, Any]):
             items = [val[int(i)] for i in indices[start : start + bs]]
             batch = {k: torch.stack([it[k] for it in items]).to(device) for k in items[0]}
             post = model(**batch_inputs(batch), actions=batch["actions"], is_pad=batch["is_pad"])
-            loss, parts = cvae_loss(post, batch["is_pad"], beta)
+            loss, parts = cvae_loss(post, batch["is_pad"], beta, model.loss_weight)
             prior = model(**batch_inputs(batch))
             target = model.normalize_actions(batch["actions"], batch["state"])
             w = len(items)
@@ -113,6 +114,8 @@ def make_val_fn(val: LowLevelDataset, low: Mapping[str, Any]):
             for q, name in enumerate(model.spec.quantities):
                 sl = slice(q * j, (q + 1) * j)
                 metrics[f"val/mae_{name}"] = masked_l1(phys[..., sl], batch["actions"][..., sl], batch["is_pad"])
+                # the prior's L1 of this quantity alone, normalised (its share of val/l1_prior, unweighted)
+                metrics[f"val/l1_prior_{name}"] = masked_l1(prior.actions[..., sl], target[..., sl], batch["is_pad"])
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * w
             count += w
