@@ -78,7 +78,8 @@ def test_every_task_composes_with_every_profile(task, profile):
 
 def test_a_task_profile_file_wins_over_the_profile_and_the_command_line_over_both():
     """conf/task_profile/pegs_quick.yaml: a one-configuration task gets 20 trials (and pegs 42 demonstrations) under
-    the quick profile; balls keeps the profile's values; an override on the command line still wins."""
+    the quick profile; balls keeps the profile's values but its own low-level loss weights; an override on the command
+    line still wins."""
     from pathlib import Path
 
     import bihil
@@ -97,5 +98,10 @@ def test_a_task_profile_file_wins_over_the_profile_and_the_command_line_over_bot
     assert cups["sim"]["operator"]["wobble_idle_rad"] == 0.02 and pegs["sim"]["operator"]["wobble_idle_rad"] == 0.0
     assert balls["low"]["backbone_output_stride"] == 32 and balls["eval"]["stall_s"] == 0.0
     assert not balls["low"]["relative_position"] and not cups["low"]["relative_position"]
+    # conf/task_profile/balls_quick.yaml: the angles weighted in balls' low-level loss, nowhere else
+    assert balls["low"]["loss_weights"] == {"position": 4.0, "velocity": 1.0, "effort": 1.0}
+    alike = {"position": 1.0, "velocity": 1.0, "effort": 1.0}
+    assert cups["low"]["loss_weights"] == pegs["low"]["loss_weights"] == alike
+    assert to_dict(compose_config(["task=balls", "profile=test"]))["low"]["loss_weights"]["position"] == 1.0
     assert to_dict(compose_config(["task=pegs", "aggregate.rounds=1"]))["aggregate"]["rounds"] == 1
     assert to_dict(compose_config(["task=pegs", "n_episodes=30"]))["n_episodes"] == 30
