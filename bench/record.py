@@ -23,11 +23,12 @@ def main(overrides: list[str]) -> None:
     import mujoco
 
     from bihil.config import compose_config, to_dict
-    from bihil.record.recorder import record_episode
+    from bihil.record.recorder import demo_config, record_episode
     from bihil.sim.episode import SimWorld, episode_seed, run_episode
 
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = to_dict(compose_config(["profile=quick", f"paths.raw_dir={tmp}", *overrides]))
+        # the demonstration's world for every part below, as record_episode simulates it (demo_config is idempotent)
+        cfg = demo_config(to_dict(compose_config(["profile=quick", f"paths.raw_dir={tmp}", *overrides])))
         t0 = time.perf_counter()
         summary = record_episode(cfg, 0)  # simulate + render + JPEG + MCAP
         rec_wall = time.perf_counter() - t0
