@@ -98,10 +98,10 @@ def test_a_task_profile_file_wins_over_the_profile_and_the_command_line_over_bot
     assert cups["sim"]["operator"]["wobble_idle_rad"] == 0.02 and pegs["sim"]["operator"]["wobble_idle_rad"] == 0.0
     assert balls["low"]["backbone_output_stride"] == 32 and balls["eval"]["stall_s"] == 0.0
     assert not balls["low"]["relative_position"] and not cups["low"]["relative_position"]
-    # conf/task_profile/balls_quick.yaml: the angles weighted in balls' low-level loss, nowhere else
-    assert balls["low"]["loss_weights"] == {"position": 4.0, "velocity": 1.0, "effort": 1.0}
-    alike = {"position": 1.0, "velocity": 1.0, "effort": 1.0}
-    assert cups["low"]["loss_weights"] == pegs["low"]["loss_weights"] == alike
+    # conf/task_profile/{balls,cups}_quick.yaml: the angles weighted in the low-level loss; pegs keeps them alike
+    weighted = {"position": 4.0, "velocity": 1.0, "effort": 1.0}
+    assert balls["low"]["loss_weights"] == cups["low"]["loss_weights"] == weighted
+    assert pegs["low"]["loss_weights"] == {"position": 1.0, "velocity": 1.0, "effort": 1.0}
     assert to_dict(compose_config(["task=balls", "profile=test"]))["low"]["loss_weights"]["position"] == 1.0
     assert to_dict(compose_config(["task=pegs", "aggregate.rounds=1"]))["aggregate"]["rounds"] == 1
     assert to_dict(compose_config(["task=pegs", "n_episodes=30"]))["n_episodes"] == 30

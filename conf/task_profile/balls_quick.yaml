@@ -7,5 +7,6 @@ low:
   # Bi-HIL's low level, training seeds 0 / 1 / 2 on the same 22 demonstrations under one high level, the 40 trials
   # of each of two streams no run had used (20261229, 20261224): 177 / 240 (74 %) against 143 / 240 (60 %) with every
   # channel alike; the white ball's pick, where most trials stopped, failed in 2 trials of seed 0 on 20261224 instead
-  # of 14 (docs/results.md, 2026-12-24 from 12:08). Measured on balls only: cups and pegs keep every channel alike.
+  # of 14 (docs/results.md, 2026-12-24 from 12:08). cups weights them too (conf/task_profile/cups_quick.yaml); pegs keeps
+  # every channel alike.
   loss_weights: {position: 4.0}

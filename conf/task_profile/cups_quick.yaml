@@ -12,6 +12,12 @@ low:
   # Absolute angles (`low.relative_position` off, as balls and pegs): offsets kept the idle arm home and closed the
   # first grasp in 6 of 6 oracle-high trials, but on the demonstrations' average cup, and nested none in 10; with
   # absolute angles and the idle hand's drift below, 4 of 10 (docs/results.md, 2026-12-24).
+  # The angles count 4x in the loss, as balls' (conf/task_profile/balls_quick.yaml). Bi-HIL's low level on the
+  # pipeline's 42 demonstrations under its one high level, the evaluation's trials 0-19 (development seeds), training
+  # seeds 0 / 1: first nesting 16 / 15 of 20 against 1 / 18 with every channel alike, the subtasks completed 1.25 /
+  # 0.85 a trial against 0.05 / 1.25 (docs/results.md, 2026-12-24 from 15:01). The first nesting no longer hangs on
+  # the draw of the training run; the second still does (5 / 1 against 0 / 5).
+  loss_weights: {position: 4.0}
 sim:
   operator:
     # The hand drifts while it holds a leader still with the gripper open (sim.operator.wobble_idle_rad): the arm
