@@ -192,6 +192,8 @@ SPECS: dict[str, StageSpec] = {
             lambda c, v: [
                 _layout(c).episodes_path, _layout(c).processed_dir / "labels.parquet", _layout(c).dabi_dir,
                 _layout(c).processed_dir / "embeddings",
+                # the follower's state at the frames' times (high.state_quantities)
+                *([_layout(c).joints_dir, _layout(c).frames_dir] if c["high"].get("state_quantities") else []),
             ],
             lambda c, v: [_train_run_dir(c, "high", str(v))],
             _runs_task_dir,

@@ -92,6 +92,20 @@ def test_a_stalled_rollout_is_cut_and_a_short_one_dropped():
     assert to_series({**arrays, "meta": meta}, stall_factor=2.0, min_frames=5, frame_rate_hz=10.0).n_frames == 8
 
 
+def test_a_rollout_keeps_the_follower_state_a_state_high_level_trains_on(tmp_path):
+    arrays, meta = _rollout([0.1, 0.2, 0.3, 0.4])
+    pos = np.arange(20, dtype=np.float32).reshape(4, 5)
+    write_rollout(tmp_path / "r.npz", {**arrays, "follower_position": pos, "follower_effort": -pos}, meta)
+    back = load_rollout(tmp_path / "r.npz")
+    np.testing.assert_array_equal(back["follower_effort"], -pos)
+    high = {"state_quantities": ["effort", "position"], "state_joints": [4]}
+    ep = to_series(back, stall_factor=1.5, min_frames=2, frame_rate_hz=10.0, high=high)
+    np.testing.assert_array_equal(ep.state, np.stack([-pos[:, 4], pos[:, 4]], 1))
+    assert to_series(back, stall_factor=1.5, min_frames=2, frame_rate_hz=10.0).state is None  # images only
+    with pytest.raises(ValueError, match="holds no follower state"):
+        to_series({**arrays, "meta": meta}, stall_factor=1.5, min_frames=2, frame_rate_hz=10.0, high=high)
+
+
 def test_rollout_file_round_trip_and_bad_files_name_the_file(tmp_path):
     arrays, meta = _rollout([0.1, 0.2, 0.3])
     path = tmp_path / "r" / "left_003.npz"
@@ -175,5 +189,23 @@ def test_the_frame_recorder_keeps_every_strided_frame_and_changes_no_decision(ma
     assert {n for _, n, _ in recorder.seen} == {0} and recorder.seen[0][2].shape == (2, encoder.dim)
     first = recorder.seen[0][2]  # one embedding per camera: the two views differ
     assert np.all(np.isfinite(first)) and not np.allclose(first[0], first[1])
+    # ... and the follower's state at each kept frame, as the robot's observation holds it
+    assert len(recorder.follower) == 21 and all(f["position"].shape == (5,) for f in recorder.follower)
+    assert set(recorder.follower[0]) == {"position", "velocity", "effort"}
     with pytest.raises(ValueError, match="no trained high level"):
         FrameRecorder(HierarchicalPolicy("bi_act", LowLevelRunner(tiny_low_policy(cfg, "bi_act"))), 10)
+
+    # A high level with a state input is handed the follower's state at every tick of the closed loop.
+    high_cfg = {**cfg["high"], "state_quantities": ["position", "effort"], "state_joints": [4]}
+    torch.manual_seed(0)
+    n = len(cfg["task"]["subtasks"])
+    model = HighLevelPolicy.from_config(high_cfg, emb_dim=encoder.dim, n_cameras=2, n_subtasks=n, state_dim=2)
+    stepper = HighLevelStepper(model.eval(), high_cfg, float(cfg["sim"]["camera"]["rate_hz"]))
+    policy = HierarchicalPolicy(
+        "bihil", LowLevelRunner(tiny_low_policy(cfg, "bihil")), stepper, encoder, list(instr), instr,
+        list(cfg["task"]["cameras"]),
+    )  # fmt: skip
+    run_rollout(cfg, policy, trial)
+    seen = policy.high.stepper._seen_state
+    assert len(seen) == len(policy.high.stepper._frames) >= 2  # one state per high tick (1 Hz over 2.1 s)
+    assert all(v.shape == (2,) and np.all(np.isfinite(v)) for v in seen.values())

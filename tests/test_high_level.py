@@ -415,6 +415,13 @@ def test_loader_reads_labels_splits_and_the_embedding_cache(make_cfg, tmp_path):
     t = np.arange(100) * 2 / 100.0
     assert list(ep.subtask) == list(np.searchsorted(bounds[1:-1], t, side="right"))
     assert len(ep.subtask_ends) == 2
+    assert ep.state is None  # images only unless high.state_quantities asks
+    # The follower's state at each kept frame: series frame i is camera frame 2 i at 0.02 i s, joint sample 20 i,
+    # and the synthetic follower's joint 0 counts the samples (x 1 in position, x 3 in effort).
+    with_state = make_cfg("high.encoder_id=fake", "high.state_quantities=[position,effort]", "high.state_joints=[0]")
+    state = load_dataset_episodes(with_state)[1][0].state
+    assert state.shape == (100, 2)
+    assert np.array_equal(state, np.stack([20.0 * np.arange(100), 60.0 * np.arange(100)], 1))
     # A missing cache names the file.
     frame_cache_path(layout.processed_dir, "fake", syn.episodes[2]).unlink()
     with pytest.raises(FileNotFoundError, match=syn.episodes[2]):
@@ -434,3 +441,116 @@ def test_ordered_command_decoding_stays_or_moves_to_the_next_subtask():
     assert decode_command(probs, 1, "ordered") == 1  # next (0.05) loses to current (0.2)
     assert decode_command(probs, 3, "ordered") == 3  # never goes back
     assert decode_command(np.array([0.1, 0.9]), 1, "ordered") == 1  # the last subtask stays
+
+
+# --- the follower's state as an input (high.state_quantities) ---
+
+
+def test_follower_state_lays_out_quantities_then_the_chosen_joints():
+    from bihil.policy.high_level import follower_state
+
+    fol = {"position": np.arange(10.0), "velocity": np.arange(10.0) + 100, "effort": np.arange(10.0) + 200}
+    high = {"state_quantities": ["effort", "position"], "state_joints": [4, 9]}
+    assert follower_state(fol, high).tolist() == [204, 209, 4, 9]
+    rows = {q: np.stack([v, v + 1]) for q, v in fol.items()}  # an episode's rows: the same layout row by row
+    assert follower_state(rows, high).tolist() == [[204, 209, 4, 9], [205, 210, 5, 10]]
+    assert follower_state(fol, {"state_quantities": ["position"], "state_joints": None}).tolist() == list(range(10))
+    with pytest.raises(ValueError, match="state_quantities"):
+        follower_state(fol, {"state_quantities": ["torque"], "state_joints": None})
+    with pytest.raises(ValueError, match="state_joints"):
+        follower_state(fol, {"state_quantities": ["position"], "state_joints": [10]})
+    with pytest.raises(ValueError, match="no follower 'effort'"):
+        follower_state({"position": np.zeros(3)}, {"state_quantities": ["effort"], "state_joints": None})
+
+
+def _state_policy(make_cfg, state_dim=2):
+    high = _high(make_cfg, "high.state_quantities=[position]")
+    torch.manual_seed(0)
+    return HighLevelPolicy.from_config(high, emb_dim=8, n_cameras=2, n_subtasks=6, state_dim=state_dim).eval(), high
+
+
+def test_the_state_reaches_the_heads_and_its_statistics_travel_with_the_weights(make_cfg):
+    model, high = _state_policy(make_cfg)
+    model.set_state_stats(np.array([1.0, 2.0]), np.array([0.5, 4.0]))
+    w = torch.randn(1, model.window, 2, 8)
+    s = torch.zeros(1, model.window, 2)
+    a = model(w, state=s)["cmd_logits"]
+    assert not torch.allclose(a, model(w, state=s + 3.0)["cmd_logits"])
+    # z-scored inside: a state at the training mean is the zero input whatever the units
+    z = model.state_proj((torch.tensor([1.0, 2.0]) - model.state_mean) / model.state_std)
+    assert torch.allclose(z, model.state_proj.bias)
+    with pytest.raises(ValueError, match="state None"):
+        model(w)
+    again = HighLevelPolicy(**model.hparams)
+    again.load_state_dict(model.state_dict())
+    assert torch.equal(again.state_std, model.state_std)
+    assert torch.allclose(again.eval()(w, state=s)["cmd_logits"], a)
+    with pytest.raises(ValueError, match="takes none"):
+        _policy(high)(w, state=s)
+    # the MLflow export takes the state last
+    exp = export_module(model)
+    inputs = exp.example_inputs()
+    assert inputs[-1].shape == (2, model.window, 2) and exp(*inputs).shape[0] == 2
+
+
+def test_the_stepper_windows_the_state_as_it_windows_the_frames(make_cfg):
+    model, high = _state_policy(make_cfg)
+    stepper = HighLevelStepper(model, high, frame_rate_hz=1.0)
+    rng = np.random.default_rng(0)
+    embs, states = rng.normal(size=(3, 2, 8)).astype(np.float32), rng.normal(size=(3, 2)).astype(np.float32)
+    for f in range(3):
+        out = stepper.step(f, embs[f], states[f])
+    frames = out.window_frames
+    mem, mask = memory_tensor_for(stepper, out, embs)
+    direct = model(torch.from_numpy(embs[frames])[None], mem, mask, torch.from_numpy(states[frames])[None])
+    assert np.allclose(out.subtask_probs, torch.softmax(direct["cmd_logits"][0], -1).detach().numpy(), atol=1e-5)
+    assert stepper.state_of({"position": np.array([5.0, 6.0, 7.0])}).tolist() == [5.0, 6.0, 7.0]
+    stepper.reset()
+    with pytest.raises(ValueError, match="takes a state"):
+        stepper.step(0, embs[0])
+    with pytest.raises(ValueError, match="tick state"):
+        stepper.step(0, embs[0], np.zeros(3, np.float32))
+
+
+def memory_tensor_for(stepper, out, embs):
+    from bihil.policy.high_level import memory_tensor
+
+    m, k = memory_tensor(dict(enumerate(embs)), out.memory_in, stepper.k_max, embs.shape[1:])
+    return torch.from_numpy(m)[None], torch.from_numpy(k)[None]
+
+
+def _state_episodes(n, seed, frame_rate_hz=5.0, n_frames=40):
+    """Episodes whose images say nothing (the same noise for both subtasks) and whose subtask switches at a
+    random time: only the follower's state (a ramp through 1 at the switch) tells which subtask runs."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for i in range(n):
+        switch = int(rng.integers(10, 30))
+        emb = rng.normal(size=(n_frames, 2, 8)).astype(np.float32)
+        subtask = (np.arange(n_frames) >= switch).astype(np.int64)
+        spr = np.zeros(n_frames, np.float32)
+        state = np.stack([np.arange(n_frames) / switch, rng.normal(size=n_frames)], 1).astype(np.float32) * 40.0
+        eps.append(EpisodeSeries(f"ep{i}", emb, subtask, spr, frame_rate_hz, "left", state))
+    return eps
+
+
+def test_a_subtask_only_the_state_shows_is_learned_with_the_state_and_not_without(make_cfg, tmp_path):
+    from bihil.train.high_level import train_high_level
+
+    train, val = _state_episodes(12, 0), _state_episodes(4, 1)
+    base = ["high.rate_hz=5.0", "high.use_keyframes=false", "high.use_spr=false", "high.schedule.steps=150"]
+    subtasks = ["a", "b"]
+    acc = {}
+    for name, extra in (("state", ["high.state_quantities=[position]"]), ("images", [])):
+        cfg = make_cfg(*base, *extra)
+        eps = (train, val) if extra else ([_no_state(e) for e in train], [_no_state(e) for e in val])
+        res = train_high_level(cfg, *eps, subtask_names=subtasks, run_dir=tmp_path / name, track=False, plot=False)
+        acc[name] = res.metrics["cmd_acc"]
+    print("held-out command accuracy:", acc)
+    assert acc["state"] > 0.9 > acc["images"] + 0.1, acc
+    with pytest.raises(ValueError, match="follower state"):
+        HighLevelWindowDataset([_no_state(train[0])], make_cfg(*base, "high.state_quantities=[position]")["high"])
+
+
+def _no_state(ep: EpisodeSeries) -> EpisodeSeries:
+    return EpisodeSeries(ep.episode_id, ep.embeddings, ep.subtask, ep.spr, ep.frame_rate_hz, ep.configuration)

@@ -97,7 +97,8 @@ def _fake_high():
     stepper = SimpleNamespace(
         model=SimpleNamespace(use_spr=True),
         reset=lambda: None,
-        step=lambda frame, emb: SimpleNamespace(
+        state_of=lambda follower: None,  # an images-only high level
+        step=lambda frame, emb, state=None: SimpleNamespace(
             subtask_index=0, spr=0.5, keyframe_probs=None, window_frames=[], memory_out=[]
         ),
     )

@@ -35,11 +35,15 @@ from bihil.eval.policies import (
     embed_frames,
     the_setup,
 )
+from bihil.policy.high_level import follower_state, uses_state
 from bihil.seeds import check_unused, rollout_seed, training_seeds
 from bihil.train.high_level_dataset import EpisodeSeries
 
 # Arrays of a rollout file, each indexed by kept frame (every embed.frame_stride-th camera frame).
 ARRAYS = ("t", "n_completed", "embeddings", "subtask", "spr", "t_in")
+# The follower's state at each kept frame, one array per recorded quantity (frames, joints): for a high level
+# with `high.state_quantities`. Files written before these existed lack them (and serve images-only levels).
+FOLLOWER_PREFIX = "follower_"
 FORMAT = 1
 
 
@@ -93,10 +97,11 @@ class FrameRecorder(EvalPolicy):
         self.policy, self.encoder, self.stride = policy, high.encoder, int(stride)
         self.force = policy.force
         self.seen: list[tuple[float, int, np.ndarray]] = []
+        self.follower: list[dict[str, np.ndarray]] = []  # the robot's follower state at each kept frame
 
     def reset(self, setup: TrialSetup | None) -> None:
         the_setup(setup, "aggregate frame recorder")
-        self.seen = []
+        self.seen, self.follower = [], []
         self.policy.reset(None)
 
     def high_tick(self, obs: PrivilegedObservation):
@@ -126,6 +131,8 @@ class FrameRecorder(EvalPolicy):
             embs = embed_frames(recorders[0].encoder, [obs[i].robot.frames for i in keep])
             for i, emb in zip(keep, embs, strict=True):
                 recorders[i].seen.append((obs[i].robot.t, obs[i].n_completed, emb))
+                fol = obs[i].robot.follower
+                recorders[i].follower.append({q: np.array(v, np.float32).reshape(-1) for q, v in fol.items()})
         inner = [r.policy for r in recorders]
         return type(inner[0]).low_ticks(inner, [o.robot for o in obs])
 
@@ -198,20 +205,24 @@ def _write_collected(cfg: Mapping[str, Any], job: RolloutJob, r, recorder: Frame
     }
     arrays = {"t": times, "n_completed": done, "subtask": subtask, "spr": spr, "t_in": t_in,
               "embeddings": np.stack([e for _, _, e in recorder.seen]).astype(np.float32)}  # fmt: skip
+    for q in recorder.follower[0] if recorder.follower else ():
+        arrays[FOLLOWER_PREFIX + q] = np.stack([f[q] for f in recorder.follower])
     write_rollout(path, arrays, summary)
     return {**summary, "path": str(path)}
 
 
 def write_rollout(path: str | Path, arrays: Mapping[str, np.ndarray], summary: Mapping[str, Any]) -> None:
-    """One rollout file (.npz): the `ARRAYS` and the summary as JSON; written under a temporary name first."""
+    """One rollout file (.npz): the `ARRAYS` (and any `follower_<quantity>` arrays) and the summary as JSON;
+    written under a temporary name first."""
     from bihil.atomic import atomic_path
 
     missing = [k for k in ARRAYS if k not in arrays]
     if missing:
         raise ValueError(f"{path}: rollout arrays {missing} missing")
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        keep = [*ARRAYS, *(k for k in arrays if k.startswith(FOLLOWER_PREFIX))]
         np.savez(
-            f, **{k: np.asarray(arrays[k]) for k in ARRAYS}, meta=np.array(json.dumps({"format": FORMAT, **summary}))
+            f, **{k: np.asarray(arrays[k]) for k in keep}, meta=np.array(json.dumps({"format": FORMAT, **summary}))
         )
 
 
@@ -233,7 +244,7 @@ def load_rollout(path: str | Path) -> dict[str, Any]:
     if meta.get("format") != FORMAT:
         raise ValueError(f"{path}: rollout format {meta.get('format')}, expected {FORMAT}")
     n = len(data["t"])
-    bad = [k for k in ARRAYS if len(data[k]) != n]
+    bad = [k for k in (*ARRAYS, *(k for k in data if k.startswith(FOLLOWER_PREFIX))) if len(data[k]) != n]
     if n == 0 or bad:
         raise ValueError(f"{path}: {n} frames, but {bad or 'none'} of other lengths")
     if data["embeddings"].ndim != 3:
@@ -242,21 +253,39 @@ def load_rollout(path: str | Path) -> dict[str, Any]:
 
 
 def to_series(
-    rollout: Mapping[str, Any], stall_factor: float, min_frames: int, frame_rate_hz: float
+    rollout: Mapping[str, Any],
+    stall_factor: float,
+    min_frames: int,
+    frame_rate_hz: float,
+    high: Mapping[str, Any] | None = None,
 ) -> EpisodeSeries | None:
     """The rollout up to the first frame whose time in its subtask passes `stall_factor` times the
     demonstration's duration of that subtask (the arm is stuck from there on), as a high-level training
-    episode; None when fewer than `min_frames` frames are left."""
+    episode; None when fewer than `min_frames` frames are left. With `high.state_quantities` the episode
+    carries the follower's state too."""
     over = np.flatnonzero(np.asarray(rollout["t_in"]) > stall_factor)
     n = int(over[0]) if len(over) else len(rollout["t"])
     if n < min_frames:
         return None
     meta = rollout["meta"]
+    name = f"rollout_r{meta['round_index']}_{meta['configuration']}_{meta['index']:03d}"
+    state = None
+    if high is not None and uses_state(high):
+        have = {
+            k[len(FOLLOWER_PREFIX) :]: np.asarray(v)[:n] for k, v in rollout.items() if k.startswith(FOLLOWER_PREFIX)
+        }
+        if not have:
+            raise ValueError(
+                f"aggregate: rollout {name} holds no follower state (collected before it was recorded), which "
+                "high.state_quantities needs; delete the round's rollouts to collect them again"
+            )
+        state = follower_state(have, high, f"aggregate: rollout {name}")
     return EpisodeSeries(
-        f"rollout_r{meta['round_index']}_{meta['configuration']}_{meta['index']:03d}",
+        name,
         np.asarray(rollout["embeddings"][:n], np.float32),
         np.asarray(rollout["subtask"][:n], np.int64),
         np.asarray(rollout["spr"][:n], np.float32),
         float(frame_rate_hz),
         str(meta["configuration"]),
+        state,
     )

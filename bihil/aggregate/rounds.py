@@ -83,7 +83,7 @@ def rollout_series(cfg: Mapping[str, Any], variant: str, system: str, upto: int,
                 raise FileNotFoundError(f"{path}: rollout of round {r} missing; collect it first")
             rollout = load_rollout(path)
             # Fewer frames than two windows hold too little context to learn the command from.
-            ep = to_series(rollout, float(agg["stall_factor"]), 2 * window, frame_rate_hz)
+            ep = to_series(rollout, float(agg["stall_factor"]), 2 * window, frame_rate_hz, cfg["high"])
             stats["rollouts"] += 1
             if ep is None:
                 stats["too_short"] += 1

@@ -27,6 +27,15 @@ class HighLevelConfig:
     window: int = 5
     rate_hz: float = 1.0
     k_max: int = 8
+    # The follower's own state as an input beside the images (not in the paper, whose high level sees images
+    # only): these quantities (`position` | `velocity` | `effort`, as recorded) of the joints `state_joints`
+    # (indices into the followers' joints, every follower in the recording's order; null: all of them), one token
+    # per window frame, z-scored by the training episodes' mean / std (std at least `state_std_floor`). What a
+    # real robot has; meant for the grasp: a gripper shut on nothing closes further, and pushes less, than one
+    # shut on a ball. Empty: images only.
+    state_quantities: list[str] = field(default_factory=list)
+    state_joints: Optional[list[int]] = None  # noqa: UP045
+    state_std_floor: float = 1.0e-3
     # Ablations (paper's "Model Comparison" table): keyframe memory + keyframe head, SPR head.
     use_keyframes: bool = True
     use_spr: bool = True

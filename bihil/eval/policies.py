@@ -406,7 +406,18 @@ def load_high_level(cfg: Mapping[str, Any], variant: str):
         raise ValueError(f"{path}: trained on subtasks {saved or n_subtasks}, the task has {names}")
     if n_cameras != len(task["cameras"]):
         raise ValueError(f"{path}: trained on {n_cameras} cameras, the task has {list(task['cameras'])}")
-    model = HighLevelPolicy.from_config(high, emb_dim=emb_dim, n_cameras=n_cameras, n_subtasks=n_subtasks)
+    state_dim = int(sd["state_proj.weight"].shape[1]) if "state_proj.weight" in sd else 0
+    trained = state.get("extra", {}).get("high", {})
+    spec = (list(high.get("state_quantities") or []), high.get("state_joints"))
+    was = (list(trained.get("state_quantities") or []), trained.get("state_joints"))
+    if bool(state_dim) != bool(spec[0]) or (trained and was != spec):
+        raise ValueError(
+            f"{path}: trained with high.state_quantities={was[0]} high.state_joints={was[1]}, the config has "
+            f"{spec[0]} / {spec[1]}; evaluate with the training's settings"
+        )
+    model = HighLevelPolicy.from_config(
+        high, emb_dim=emb_dim, n_cameras=n_cameras, n_subtasks=n_subtasks, state_dim=state_dim
+    )
     try:
         model.load_state_dict(sd)
     except RuntimeError as err:
@@ -482,7 +493,7 @@ class TrainedHighLevel:
     def tick(self, obs: RobotObservation) -> HighState:
         obs = robot_only(obs, "trained high level")
         emb = self.encoder.embed_jpegs(obs.frames.jpegs())  # (cameras, D), cameras in task order
-        return self._state(self.stepper.step(obs.frame_index, emb))
+        return self._state(self.stepper.step(obs.frame_index, emb, self.stepper.state_of(obs.follower)))
 
     @staticmethod
     def _state(out) -> HighState:
@@ -499,7 +510,11 @@ class TrainedHighLevel:
 
         obs = [robot_only(o, "trained high level") for o in obs]
         emb = embed_frames(highs[0].encoder, [o.frames for o in obs])
-        outs = HighLevelStepper.step_batch([h.stepper for h in highs], [o.frame_index for o in obs], emb)
+        steppers = [h.stepper for h in highs]
+        states = [s.state_of(o.follower) for s, o in zip(steppers, obs, strict=True)]
+        outs = HighLevelStepper.step_batch(
+            steppers, [o.frame_index for o in obs], emb, None if states[0] is None else states
+        )
         return [TrainedHighLevel._state(out) for out in outs]
 
 

@@ -24,7 +24,9 @@ from bihil.policy.high_level import (
     HighLevelPolicy,
     LossWeights,
     export_module,
+    follower_state,
     high_level_loss,
+    uses_state,
     variant_name,
     with_variant,
 )
@@ -53,7 +55,20 @@ def default_run_dir(cfg: Mapping[str, Any], variant: str) -> Path:
 
 def build_model(high: Mapping[str, Any], example: EpisodeSeries, n_subtasks: int) -> HighLevelPolicy:
     n_cameras, emb_dim = example.embeddings.shape[1:]
-    return HighLevelPolicy.from_config(high, emb_dim=emb_dim, n_cameras=n_cameras, n_subtasks=n_subtasks)
+    state_dim = 0
+    if uses_state(high):
+        if example.state is None:
+            raise ValueError(f"high_level: high.state_quantities, but episode {example.episode_id} has no state")
+        state_dim = int(example.state.shape[1])
+    return HighLevelPolicy.from_config(
+        high, emb_dim=emb_dim, n_cameras=n_cameras, n_subtasks=n_subtasks, state_dim=state_dim
+    )
+
+
+def state_stats(episodes: Sequence[EpisodeSeries], std_floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean / std (at least `std_floor`) of the training episodes' follower state."""
+    flat = np.concatenate([ep.state for ep in episodes if ep.state is not None])
+    return flat.mean(0), np.maximum(flat.std(0), float(std_floor))
 
 
 def embedding_scale(episodes: Sequence[EpisodeSeries]) -> torch.Tensor:
@@ -74,7 +89,7 @@ def make_loss_fn(weights: LossWeights, noise_std: torch.Tensor | None = None):
             window = window + torch.randn_like(window) * std
             if memory is not None:
                 memory = memory + torch.randn_like(memory) * std
-        out = model(window, memory, batch.get("memory_mask"))
+        out = model(window, memory, batch.get("memory_mask"), batch.get("state"))
         total, parts = high_level_loss(out, batch, weights)
         parts.pop("loss")  # fit logs the total as train/loss
         return total, parts
@@ -153,6 +168,8 @@ def train_high_level(
     torch.manual_seed(int(cfg["seed"]))  # the initial weights; fit seeds the rest
     data = HighLevelWindowDataset(train_episodes, high, noise=True)
     model = build_model(high, train_episodes[0], len(names))
+    if model.state_dim:
+        model.set_state_stats(*state_stats(train_episodes, high["state_std_floor"]))
     pos_weight = float(high["kf_pos_weight"]) if high["kf_pos_weight"] is not None else data.kf_pos_weight()
     weights = LossWeights.from_config(high, pos_weight)
     noise_std = embedding_scale(train_episodes) * float(high["emb_noise"]) if high["emb_noise"] > 0 else None
@@ -238,12 +255,18 @@ def load_episode_series(
     labels: Any,
     camera_rate_hz: float,
     configuration: str = "",
+    high: Mapping[str, Any] | None = None,
+    arms: Sequence[str] = ("leader", "follower"),
+    layout: Any = None,
 ) -> EpisodeSeries:
     """One recorded episode: cached frame embeddings of `cameras` (config order) with its labels.
 
     `labels` holds the episode's rows of `labels.parquet` (`step`, `subtask_index`, `spr`; a step is a frame
     index at the camera rate). The frames kept are those every camera has an embedding of; they must be
-    every k-th frame from 0 (`embed.frame_stride` = k), and the series then runs at camera_rate / k."""
+    every k-th frame from 0 (`embed.frame_stride` = k), and the series then runs at camera_rate / k. With
+    `high.state_quantities`, the followers' state (of `arms`, the recording's) at each kept frame is loaded
+    too: the last joint sample at or before the frame's time (`joints/` and `frames/` of `layout`, the
+    dataset's `DatasetLayout`)."""
     from bihil.embed.cache import load_frame_embeddings
 
     where = f"{processed_task_dir}: episode {episode_id}"
@@ -269,6 +292,11 @@ def load_episode_series(
     for cam in cameras:
         idx, e = emb[cam]
         per_cam.append(np.asarray(e)[np.searchsorted(np.asarray(idx), frames)])
+    state = None
+    if high is not None and uses_state(high):
+        if layout is None:
+            raise ValueError(f"{where}: high.state_quantities needs the dataset's layout to read the joints")
+        state = frame_follower_state(layout, episode_id, cameras[0], frames, arms, high)
     return EpisodeSeries(
         episode_id=episode_id,
         embeddings=np.stack(per_cam, axis=1).astype(np.float32),
@@ -276,7 +304,44 @@ def load_episode_series(
         spr=labels["spr"].to_numpy()[order][frames].astype(np.float32),
         frame_rate_hz=float(camera_rate_hz) / k,
         configuration=configuration,
+        state=state,
     )
+
+
+def frame_follower_state(
+    layout: Any,
+    episode_id: str,
+    camera: str,
+    frames: np.ndarray,
+    arms: Sequence[str],
+    high: Mapping[str, Any],
+) -> np.ndarray:
+    """(len(frames), S): `follower_state` at each of `camera`'s `frames`, from the last joint sample at or
+    before the frame's time stamp (what the robot's state estimate held when the frame was taken)."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from bihil.data.layout import CAMERA, FRAME_INDEX, T_NS, follower_leader_arms, joint_column
+    from bihil.train.low_level_dataset import joint_arrays
+
+    jpath, fpath = layout.joints_path(episode_id), layout.frames_path(episode_id)
+    followers = follower_leader_arms(list(arms), str(jpath))[0]
+    quantities = list(high["state_quantities"])
+    columns = [T_NS, *(joint_column(a, q) for q in quantities for a in followers)]
+    try:
+        joints = pq.read_table(jpath, columns=columns)
+        ftab = pq.read_table(fpath, columns=[CAMERA, FRAME_INDEX, T_NS])
+    except (OSError, KeyError, ValueError) as err:  # a missing file or column
+        raise ValueError(f"{jpath} / {fpath}: the follower state for high.state_quantities ({err})") from err
+    ftab = ftab.filter(pc.equal(ftab[CAMERA].cast("string"), camera))
+    fidx, ft = ftab[FRAME_INDEX].to_numpy(), ftab[T_NS].to_numpy()
+    pos = np.searchsorted(fidx, frames) if np.all(np.diff(fidx) > 0) else None
+    if pos is None or np.any(pos >= len(fidx)) or np.any(fidx[np.minimum(pos, len(fidx) - 1)] != frames):
+        raise ValueError(f"{fpath}: camera {camera!r} lacks some of the embedded frames (or is out of order)")
+    jt = joints[T_NS].to_numpy()
+    rows = np.clip(np.searchsorted(jt, ft[pos], side="right") - 1, 0, len(jt) - 1)
+    per_q = joint_arrays(joints, followers, quantities, str(jpath))
+    return follower_state({q: v[rows] for q, v in per_q.items()}, high, str(jpath))
 
 
 def load_dataset_episodes(
@@ -315,6 +380,7 @@ def load_dataset_episodes(
             series = load_episode_series(
                 layout.processed_dir, encoder_id, ep, list(cfg["task"]["cameras"]), rows,
                 float(info["camera_rate_hz"]), str(info.get("configuration", "")),
+                cfg["high"], info.get("arms") or ("leader", "follower"), layout,
             )  # fmt: skip
             out[name].append(series)
     return out["train"], out["val"]

@@ -34,6 +34,9 @@ class EpisodeSeries:
     spr: np.ndarray  # (n_frames,) float32 in [0, 1]
     frame_rate_hz: float
     configuration: str = ""
+    # (n_frames, S) float32: the follower's state at each frame as `follower_state` lays it out (None: not
+    # loaded; a policy with `high.state_quantities` needs it).
+    state: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.embeddings)
@@ -48,6 +51,10 @@ class EpisodeSeries:
             raise ValueError(f"{where}: non-finite values in the frame embeddings")
         if not np.all(np.isfinite(self.spr)) or self.spr.min() < 0 or self.spr.max() > 1:
             raise ValueError(f"{where}: SPR labels must be finite and lie in [0, 1]")
+        if self.state is not None:
+            self.state = np.asarray(self.state, dtype=np.float32)
+            if self.state.ndim != 2 or len(self.state) != n or not np.all(np.isfinite(self.state)):
+                raise ValueError(f"{where}: state must be finite (n_frames={n}, S), got {self.state.shape}")
         if np.any(np.diff(self.subtask) < 0):
             raise ValueError(f"{where}: subtask index goes backwards (labels must follow the task's order)")
 
@@ -137,8 +144,9 @@ class HighLevelWindowDataset(Dataset):
     """(episode, current frame) samples for every frame of every episode given.
 
     Each item: `window` (N, C, D), `memory` (K_max, C, D) + `memory_mask` (K_max,), `subtask` (), `spr` (),
-    `kf_target` (N,). With `noise` the memory input is perturbed (training); without, it is the labelled
-    one (for teacher-forced evaluation). Random draws use torch's RNG, which the training loop seeds."""
+    `kf_target` (N,), and `state` (N, S) with `high.state_quantities`. With `noise` the memory input is
+    perturbed (training); without, it is the labelled one (for teacher-forced evaluation). Random draws use
+    torch's RNG, which the training loop seeds."""
 
     def __init__(self, episodes: Sequence[EpisodeSeries], high: Mapping[str, Any], noise: bool = True):
         if not episodes:
@@ -148,6 +156,15 @@ class HighLevelWindowDataset(Dataset):
         if len(rates) != 1 or len(shapes) != 1:
             raise ValueError(f"high_level dataset: episodes differ in frame rate {rates} or embedding shape {shapes}")
         self.episodes = list(episodes)
+        self.use_state = bool(high.get("state_quantities"))
+        if self.use_state:
+            lacking = [ep.episode_id for ep in self.episodes if ep.state is None]
+            dims = {ep.state.shape[1] for ep in self.episodes if ep.state is not None}
+            if lacking or len(dims) != 1:
+                raise ValueError(
+                    f"high_level dataset: high.state_quantities needs every episode's follower state of one size; "
+                    f"episodes {lacking[:3]} have none, sizes {sorted(dims)}"
+                )
         self.frame_shape: tuple[int, int] = tuple(shapes.pop())  # type: ignore[assignment]
         self.frame_rate_hz = rates.pop()
         self.window = int(high["window"])
@@ -189,6 +206,8 @@ class HighLevelWindowDataset(Dataset):
             "spr": torch.tensor(float(ep.spr[s]), dtype=torch.float32),
             "kf_target": torch.from_numpy(self._kf[e][frames]),
         }
+        if self.use_state:
+            item["state"] = torch.from_numpy(ep.state[frames])
         if self.use_keyframes:
             rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
             kfs = label_memory(self._ends[e], s, self.stride, self.k_max, self.keep, self.noise, rng)

@@ -61,8 +61,12 @@ def rollout_episode(
     stepper = HighLevelStepper(model, high, episode.frame_rate_hz, device)
     frames = np.arange(phase, episode.n_frames, stride)
     pred, spr = [], []
+    if model.state_dim and episode.state is None:
+        raise ValueError(
+            f"high_level rollout: episode {episode.episode_id} has no follower state; the policy takes one"
+        )
     for f in frames:
-        out = stepper.step(int(f), episode.embeddings[f])
+        out = stepper.step(int(f), episode.embeddings[f], episode.state[f] if model.state_dim else None)
         pred.append(out.subtask_index)
         spr.append(out.spr)
     memory = stepper.memory

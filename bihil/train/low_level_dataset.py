@@ -84,23 +84,31 @@ class FrameStore:
         return {**self.__dict__, "_episodes": {}}
 
 
+def joint_arrays(table: pa.Table, arms: Sequence[str], quantities: Sequence[str], where: str) -> dict[str, np.ndarray]:
+    """{quantity: (rows, joints)}: each quantity the joints of `arms` in order (a `RobotObservation.follower`'s
+    layout, row by row)."""
+    out = {}
+    for q in quantities:
+        cols = []
+        for arm in arms:
+            name = joint_column(arm, q)
+            if name not in table.column_names:
+                raise LowLevelDataError(f"{where}: table has no column {name!r}")
+            col = table[name].combine_chunks()
+            n_joint = col.type.list_size if pa.types.is_fixed_size_list(col.type) else None
+            flat = pc.list_flatten(col).to_numpy(zero_copy_only=False).astype(np.float32)
+            n_joint = n_joint or len(flat) // max(len(col), 1)
+            cols.append(flat.reshape(len(col), n_joint))
+        out[q] = np.concatenate(cols, axis=1)
+        if not np.all(np.isfinite(out[q])):
+            bad = np.argwhere(~np.isfinite(out[q]))[0]
+            raise LowLevelDataError(f"{where}: non-finite {'/'.join(arms)} {q} at row {int(bad[0])}")
+    return out
+
+
 def _matrix(table: pa.Table, arms: Sequence[str], quantities: Sequence[str], where: str) -> np.ndarray:
     """(rows, joints x quantities): quantity by quantity, each the joints of `arms` in order."""
-    cols = []
-    for q, arm in ((q, a) for q in quantities for a in arms):
-        name = joint_column(arm, q)
-        if name not in table.column_names:
-            raise LowLevelDataError(f"{where}: DABI table has no column {name!r}")
-        col = table[name].combine_chunks()
-        n_joint = col.type.list_size if pa.types.is_fixed_size_list(col.type) else None
-        flat = pc.list_flatten(col).to_numpy(zero_copy_only=False).astype(np.float32)
-        n_joint = n_joint or len(flat) // max(len(col), 1)
-        cols.append(flat.reshape(len(col), n_joint))
-    m = np.concatenate(cols, axis=1)
-    if not np.all(np.isfinite(m)):
-        bad = np.argwhere(~np.isfinite(m))[0]
-        raise LowLevelDataError(f"{where}: non-finite {'/'.join(arms)} state at row {int(bad[0])}")
-    return m
+    return np.concatenate(list(joint_arrays(table, arms, quantities, where).values()), axis=1)
 
 
 @dataclass
