@@ -380,6 +380,21 @@ def test_hierarchy_runs_high_level_memory_and_low_level_on_live_frames(make_cfg)
     with pytest.raises(ValueError, match="trained on subtasks"):
         save_checkpoint(ckpt, high, torch.optim.Adam(high.parameters()), 1, 0.5, {"subtask_names": names[::-1]})
         load_high_level(cfg, "bihil")
+    # A high level trained with the follower's state loads with the same state settings, and only with them.
+    with_state = {**cfg["high"], "state_quantities": ["position"], "state_joints": [4]}
+    stateful = HighLevelPolicy.from_config(
+        with_state, emb_dim=encoder.dim, n_cameras=2, n_subtasks=len(names), state_dim=1
+    )
+    extra = {"subtask_names": names, "high": with_state}
+    save_checkpoint(ckpt, stateful, torch.optim.Adam(stateful.parameters()), 1, 0.5, extra)
+    state_cfg = {**cfg, "high": with_state}
+    assert load_high_level(state_cfg, "bihil")[0].state_dim == 1
+    for wrong in (cfg, {**cfg, "high": {**with_state, "state_joints": [3]}}):
+        with pytest.raises(
+            ValueError, match="best.pt: trained with high.state_quantities=.'position'. high.state_joints=.4."
+        ):
+            load_high_level(wrong, "bihil")
+    save_checkpoint(ckpt, high, torch.optim.Adam(high.parameters()), 1, 0.5, {"subtask_names": names})
 
     instr = {
         s["instruction"]: np.random.default_rng(i).normal(size=8).astype(np.float32)
