@@ -32,7 +32,10 @@ class HighLevelConfig:
     # (indices into the followers' joints, every follower in the recording's order; null: all of them), one token
     # per window frame, z-scored by the training episodes' mean / std (std at least `state_std_floor`). What a
     # real robot has; meant for the grasp: a gripper shut on nothing closes further, and pushes less, than one
-    # shut on a ball. Empty: images only.
+    # shut on a ball. Empty: images only. balls, the gripper's angle and torque (`[position, effort]`, joints `[4]`),
+    # trained on recordings with fumbled picks, 40 trials of stream 20261231: 26 / 40 over the default's low level
+    # against 28 / 40 for the images-only default; it sees a miss and commands the pick again, but that low level
+    # does not re-pick from where the miss leaves the arm (docs/results.md, 2026-12-24 from 18:03).
     state_quantities: list[str] = field(default_factory=list)
     state_joints: Optional[list[int]] = None  # noqa: UP045
     state_std_floor: float = 1.0e-3
