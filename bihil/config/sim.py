@@ -94,7 +94,9 @@ class OperatorConfig:
     # 0 / 40 on stream 20261224 against 19 / 40 without, 38 of the 40 stopping at the first pick (docs/results.md,
     # 2026-12-24): the low level learns the fumble too and shuts its fingers ~26 mm above the ball. Since then the
     # fumbled tries are the recording's `excluded_s` and no low-level target: 14 / 40 on the same trials, the white
-    # ball's pick holding but the green one's failing (docs/results.md, 2026-12-24 day).
+    # ball's pick holding but the green one's failing (docs/results.md, 2026-12-24 day). A fresh recording, three
+    # training seeds, stream 20261231: 3 / 6 / 5 of 40 against 28 for the clean default, the green pick missed in
+    # 16-19 of 40 (docs/results.md, 2026-12-24 from 18:03).
     fumble_prob: float = 0.0
     fumble_rise_m: float = 0.03
     # A person lines up what they hold over where it goes: a task whose subtasks can plan as they start
