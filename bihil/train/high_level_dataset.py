@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from bihil.policy.high_level import memory_tensor
+from bihil.policy.high_level import memory_tensor, uses_state
 from bihil.policy.keyframe_memory import limit_keyframes
 
 
@@ -156,7 +156,7 @@ class HighLevelWindowDataset(Dataset):
         if len(rates) != 1 or len(shapes) != 1:
             raise ValueError(f"high_level dataset: episodes differ in frame rate {rates} or embedding shape {shapes}")
         self.episodes = list(episodes)
-        self.use_state = bool(high.get("state_quantities"))
+        self.use_state = uses_state(high)
         if self.use_state:
             lacking = [ep.episode_id for ep in self.episodes if ep.state is None]
             dims = {ep.state.shape[1] for ep in self.episodes if ep.state is not None}
