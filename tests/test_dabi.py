@@ -23,7 +23,7 @@ from bihil.data.dabi import (
     read_dabi,
     read_meta,
 )
-from bihil.data.labels import frame_times, read_segments, step_labels
+from bihil.data.labels import frame_times, read_segments, step_labels, write_labels
 from bihil.data.layout import DatasetLayout
 from bihil.data.splits import read_splits, split_episode_ids, split_episodes, write_splits
 
@@ -151,6 +151,27 @@ def test_excluded_spans_mark_their_steps_in_every_copy(built):
     _set_excluded(layout, {ep: [[0.5, 0.8], [2.0, 9.0]]})  # past the episode's 3 s
     with pytest.raises(DabiError, match=rf"{layout.episodes_path} \(episode {ep}\): excluded_s\[1\] = \[2\.0, 9\.0\]"):
         build_dabi(cfg)
+
+
+def test_a_failed_try_restarts_the_spr_in_the_copies_and_the_label_table(built):
+    """With `spr_restart_at_retry` the DABI copies and `labels.parquet` both take the retry's clock from the
+    end of the failed try (`excluded_s`), the same labels as `step_labels` with the spans."""
+    cfg, layout, syn = built
+    ep = syn.episodes[1]
+    seg = read_segments(layout.annotations_path)[ep]
+    a, b = seg.start_s[0], (seg.start_s[0] + seg.end_s[0]) / 2  # a try over the first half of the first subtask
+    _set_excluded(layout, {ep: [[float(a), float(b)]]})
+    cfg = {**cfg, "data": {**cfg["data"], "labels": {**cfg["data"]["labels"], "spr_restart_at_retry": True}}}
+    build_dabi(cfg)
+    write_labels(cfg)
+    _, ft = frame_times(layout.frames_path(ep), syn.cameras[0])
+    want = step_labels(ft, seg, cfg["data"]["labels"], [[a, b]])
+    retry = int(np.searchsorted(ft, b))
+    assert want["spr"][retry] < 0.05 and want["spr"][retry - 1] > 0.95  # the try's clock ran out, the retry's starts
+    copy0 = pq.read_table(dabi_path(layout, ep)).filter(pc.field("offset_index") == 0)
+    np.testing.assert_array_equal(copy0["spr"].to_numpy(), want["spr"])
+    table = pq.read_table(layout.processed_dir / "labels.parquet").filter(pc.field("episode_id") == ep)
+    np.testing.assert_array_equal(table.sort_by("step")["spr"].to_numpy(), want["spr"])
 
 
 def test_augmented_table_is_not_ten_times_the_source(built):

@@ -15,7 +15,7 @@ from bihil.data.labels import (
     step_labels,
 )
 
-CFG = {"n_spr_bins": 10, "keyframe_tolerance_steps": 2, "keyframe_at_final_end": True}
+CFG = {"n_spr_bins": 10, "keyframe_tolerance_steps": 2, "keyframe_at_final_end": True, "spr_restart_at_retry": False}
 
 
 def three_segments() -> Segments:
@@ -108,3 +108,35 @@ def test_segments_refuse_unsorted_or_reversed_input():
 def test_step_labels_need_increasing_times():
     with pytest.raises(ValueError, match="increasing"):
         step_labels(np.array([0.0, 0.0]), three_segments(), CFG)
+
+
+def test_a_failed_try_ends_its_own_clock_and_the_retry_starts_again_at_zero():
+    t = np.arange(300) / 100.0
+    fumble = [[1.5, 2.1]]  # a try inside subtask 2 (1.5-3.0 s), fumbled, retried from 2.1 s
+    lab = step_labels(t, three_segments(), {**CFG, "spr_restart_at_retry": True}, fumble)
+    try_, retry = np.flatnonzero((t >= 1.5) & (t < 2.1)), np.flatnonzero(t >= 2.1)
+    np.testing.assert_allclose(lab["spr"][try_], (t[try_] - 1.5) / 0.6, atol=1e-6)
+    np.testing.assert_allclose(lab["spr"][retry], (t[retry] - 2.1) / 0.9, atol=1e-6)
+    assert lab["spr"][retry[0]] == 0.0 and lab["spr_bin"][retry[0]] == 0
+    # the subtask, the other segments and the keyframes (the subtask's end, not the try's) do not change
+    plain = step_labels(t, three_segments(), CFG, fumble)
+    assert lab["subtask_index"].tolist() == plain["subtask_index"].tolist()
+    assert lab["keyframe"].tolist() == plain["keyframe"].tolist()
+    np.testing.assert_array_equal(lab["spr"][t < 1.5], plain["spr"][t < 1.5])
+    # off, one clock spans the try and the retry (the retry's first step carries 0.4)
+    assert plain["spr"][retry[0]] == pytest.approx(0.4)
+
+
+def test_tries_at_a_segments_edge_or_two_in_one_segment():
+    t = np.arange(300) / 100.0
+    on = {**CFG, "spr_restart_at_retry": True}
+    # a try that ends with its segment (no retry inside it) leaves the clock alone
+    edge = step_labels(t, three_segments(), on, [[0.2, 1.0]])
+    np.testing.assert_array_equal(edge["spr"], step_labels(t, three_segments(), CFG)["spr"])
+    # two tries in one segment: three clocks, each from 0 to 1
+    two = step_labels(t, three_segments(), on, [(1.5, 2.0), (2.0, 2.5)])
+    for a, b in ((1.5, 2.0), (2.0, 2.5), (2.5, 3.0)):
+        rows = np.flatnonzero((t >= a - 1e-9) & (t < b - 1e-9))
+        np.testing.assert_allclose(two["spr"][rows], (t[rows] - a) / (b - a), atol=1e-5)
+    with pytest.raises(ValueError, match="pairs"):
+        step_labels(t, three_segments(), on, [[1.0]])

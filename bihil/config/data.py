@@ -41,6 +41,9 @@ class LabelsConfig:
     # (2 steps = +-20 ms at 100 Hz: 5 positive frames per boundary).
     keyframe_tolerance_steps: int = 2
     keyframe_at_final_end: bool = True  # the last subtask's end (the task done) is a keyframe too
+    # A failed try (a recording's `excluded_s` span) ends its own SPR clock and its retry starts again at 0.
+    # Recordings without failed tries (the default's) are labelled the same either way.
+    spr_restart_at_retry: bool = False
 
 
 @dataclass

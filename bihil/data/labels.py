@@ -9,6 +9,11 @@ The active segment at time t is the last one that started at or before t. Times 
 count as the first subtask at p = 0 and times after a segment's end (the tail, or a gap within the import
 tolerance) hold p = 1: p is clipped to [0, 1], so it never leaves the paper's range.
 
+A recording's failed tries (its `excluded_s` spans, e.g. the scripted operator's fumbles) cut the clock: with
+`spr_restart_at_retry` the try inside a segment runs its own clock from the segment's start to the try's end,
+and the retry that follows starts again at p = 0, as a first try would. Without it one clock spans the try and
+the retry, so the retry's approach carries the SPR at which a clean try already shuts its fingers.
+
 Bins are uniform: level = floor(p * n_bins), with p = 1 in the top level (n_bins - 1).
 
 Keyframe targets: the step nearest each subtask's end, and the steps within +-`keyframe_tolerance_steps`
@@ -102,13 +107,35 @@ def keyframe_targets(n_steps: int, boundary: np.ndarray, tolerance_steps: int) -
     return mask
 
 
-def step_labels(t: np.ndarray, segments: Segments, labels_cfg: dict[str, Any]) -> dict[str, np.ndarray]:
-    """Labels of the steps at times `t` (s, increasing): the columns in LABEL_COLUMNS."""
+def clock_spans(t: np.ndarray, seg: np.ndarray, segments: Segments, restarts: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(start, end) of the SPR clock at each step: its segment's, cut at each restart time strictly inside it."""
+    start, end = segments.start_s[seg].copy(), segments.end_s[seg].copy()
+    for r in np.sort(np.asarray(restarts, dtype=np.float64)):
+        inside = (start < r) & (r < end)
+        before, after = inside & (t < r), inside & (t >= r)
+        end[before], start[after] = r, r
+    return start, end
+
+
+def retry_starts(excluded_s: Any) -> np.ndarray:
+    """The end of each failed try (`excluded_s` spans [start_s, end_s]): where its retry's clock starts."""
+    spans = [s for s in excluded_s or [] if isinstance(s, list | tuple) and len(s) == 2]
+    if len(spans) != len(excluded_s or []):
+        raise ValueError(f"excluded_s = {excluded_s!r}: expected a list of [start_s, end_s] pairs")
+    return np.array([float(b) for _, b in spans], dtype=np.float64)
+
+
+def step_labels(
+    t: np.ndarray, segments: Segments, labels_cfg: dict[str, Any], excluded_s: Any = None
+) -> dict[str, np.ndarray]:
+    """Labels of the steps at times `t` (s, increasing): the columns in LABEL_COLUMNS. `excluded_s`: the
+    episode's failed tries (None: none), which restart the SPR clock when `spr_restart_at_retry` is on."""
     t = np.asarray(t, dtype=np.float64)
     if t.ndim != 1 or len(t) == 0 or np.any(np.diff(t) <= 0):
         raise ValueError("step times must be a non-empty increasing 1-D array")
     seg = active_segment(t, segments)
-    p = spr(t, segments.start_s[seg], segments.end_s[seg])
+    restarts = retry_starts(excluded_s) if labels_cfg["spr_restart_at_retry"] else np.zeros(0)
+    p = spr(t, *clock_spans(t, seg, segments, restarts))
     ends = segments.end_s if labels_cfg["keyframe_at_final_end"] else segments.end_s[:-1]
     kf = keyframe_targets(len(t), boundary_steps(t, ends), int(labels_cfg["keyframe_tolerance_steps"]))
     return {
@@ -177,7 +204,8 @@ def write_labels(cfg: dict[str, Any]) -> Path:
         if ep not in segments:
             raise ValueError(f"{layout.annotations_path}: episode {ep} has no annotations")
         step, t = frame_times(layout.frames_path(ep), reference_camera(info, layout.frames_path(ep)))
-        tables.append(label_table(ep, step, t, step_labels(t, segments[ep], cfg["data"]["labels"])))
+        labels = step_labels(t, segments[ep], cfg["data"]["labels"], info.get("excluded_s"))
+        tables.append(label_table(ep, step, t, labels))
     out = labels_path(layout)
     table = pa.concat_tables(tables, promote_options="permissive").combine_chunks()
     with atomic_path(out) as tmp:

@@ -103,7 +103,10 @@ def write_synthetic(
         k = len(INSTRUCTIONS)
         bounds = np.linspace(0, duration_s, k + 1)
         segments = Segments(bounds[:-1], bounds[1:], np.arange(k), list(INSTRUCTIONS))
-        labels_cfg = {"n_spr_bins": n_spr_bins, "keyframe_tolerance_steps": 1, "keyframe_at_final_end": True}
+        labels_cfg = {
+            "n_spr_bins": n_spr_bins, "keyframe_tolerance_steps": 1, "keyframe_at_final_end": True,
+            "spr_restart_at_retry": False,
+        }
         labels = step_labels(f_t_ns / 1e9, segments, labels_cfg)
         info = {
             "episode_id": ep,
