@@ -15,6 +15,7 @@ from typing import Any
 import mlflow
 from mlflow.exceptions import MlflowException
 
+from bihil.atomic import folder_lock
 from bihil.config.runtime import NEUTRAL_KEYS
 from bihil.paths import resolve
 
@@ -64,13 +65,17 @@ def setup(cfg: Mapping[str, Any], task: str | None = None) -> str:
     mlflow.set_tracking_uri(uri)
     name = experiment_name(cfg, task)
     root = artifact_root(uri)
-    if root is not None and mlflow.get_experiment_by_name(name) is None:
-        # MLflow would put a new experiment's artifacts under ./mlruns of whatever the cwd is: keep them
-        # beside the database instead, so one store is one folder.
-        with contextlib.suppress(MlflowException):  # another process created it first
-            mlflow.create_experiment(name, artifact_location=(root / name).as_uri())
-    exp = mlflow.set_experiment(name)
-    return exp.experiment_id
+    if root is None:
+        return mlflow.set_experiment(name).experiment_id
+    # The first touch of a new sqlite file creates MLflow's tables; two processes doing it at once (two trainings
+    # started together on one store) lose with "table ... already exists". One at a time, under a lock beside it.
+    with folder_lock(root.parent, "mlflow-setup"):
+        if mlflow.get_experiment_by_name(name) is None:
+            # MLflow would put a new experiment's artifacts under ./mlruns of whatever the cwd is: keep them
+            # beside the database instead, so one store is one folder.
+            with contextlib.suppress(MlflowException):  # another process created it first
+                mlflow.create_experiment(name, artifact_location=(root / name).as_uri())
+        return mlflow.set_experiment(name).experiment_id
 
 
 def artifact_root(uri: str) -> Path | None:

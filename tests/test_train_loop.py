@@ -7,6 +7,7 @@ import math
 import os
 import socket
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -218,6 +219,31 @@ def test_tracking_uri_is_absolute(make_cfg):
     assert tracking_uri({"mlflow": {"tracking_uri": "sqlite:///x/m.db"}}) == f"sqlite:///{PROJECT_ROOT}/x/m.db"
     assert tracking_uri(cfg) == cfg["mlflow"]["tracking_uri"]
     assert experiment_name(cfg) == "bihil-balls"
+
+
+def _setup_worker(uri: str, barrier: Any, out: Any) -> None:
+    from bihil.tracking import setup
+
+    barrier.wait()  # every process touches the new store at once
+    out.put(setup({"mlflow": {"tracking_uri": uri, "experiment_prefix": "bihil"}, "task": {"name": "balls"}}))
+
+
+def test_processes_that_open_a_new_sqlite_store_together_share_it(tmp_path):
+    """Two trainings started together on one new sqlite store: MLflow creates its tables on the first touch and
+    one of two unlocked processes fails with "table ... already exists"; `setup` takes them one at a time."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    uri, n = f"sqlite:///{tmp_path / 'mlflow.db'}", 3
+    barrier, out = ctx.Barrier(n), ctx.Queue()
+    procs = [ctx.Process(target=_setup_worker, args=(uri, barrier, out)) for _ in range(n)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+    assert [p.exitcode for p in procs] == [0] * n
+    ids = {out.get(timeout=5) for _ in range(n)}
+    assert len(ids) == 1  # one experiment, made once
 
 
 def _free_port() -> int:
