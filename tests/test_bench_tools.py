@@ -89,3 +89,57 @@ def test_grasp_miss_writes_every_close_of_the_trials_and_prints_them_per_subtask
     n_sub = sum(e["subtask"] == sub for e in trial["events"])
     printed = capsys.readouterr().out
     assert f"oracle, 1 trials of {FIRST_CLOSE_S} s" in printed and f"  {sub}: {n_sub}," in printed
+
+
+class _FakePegs:
+    """What `InsertProbe` reads of a pegs world: the referee's count, one peg's depth below its hole's rim, the
+    hole site, the peg body and a follower TCP site (x, y in metres)."""
+
+    def __init__(self, depth_at, hole=(0.10, 0.20), peg=(0.103, 0.199), tcp=(0.101, 0.20)):
+        from types import SimpleNamespace
+
+        self.depth_at, self.k = depth_at, 0
+        self.dt = 0.01
+        self.tracker = SimpleNamespace(completed=["pick_round"])
+        site_xpos = np.array([[*hole, 0.01], [*tcp, 0.1]])
+        self.data = SimpleNamespace(site_xpos=site_xpos, xpos=np.array([[*peg, 0.04]]))
+        state = SimpleNamespace(site={"round": 0}, body={"round": 0}, depth=lambda name, data: self.depth_at(self.k))
+        self.module = SimpleNamespace(peg_state=lambda model, scene: state)
+        self.model = SimpleNamespace(site=lambda name: SimpleNamespace(id=1 if name == "right_f_tcp" else -1))
+        self.scene = SimpleNamespace(
+            facts={"pegs": {"round": {"pair": "right"}}}, pairs={"right": SimpleNamespace(follower="right_f_")}
+        )
+
+
+def test_insert_miss_writes_where_a_carried_peg_meets_the_board_once_per_insertion():
+    im = _script("insert_miss")
+    cfg = {"task": {"subtasks": [{"name": "pick_round"}, {"name": "insert_round"}]}}
+    # the peg stands below the rim (on the table), is carried 30 mm above it, comes down and goes in
+    depths = [0.01, 0.0, -0.03, -0.03, -0.01, -0.001, 0.005, 0.02]
+    world = _FakePegs(lambda k: depths[k])
+    probe = im.InsertProbe(cfg)
+    for k in range(len(depths)):
+        world.k = k
+        probe(k, world)
+    (e,) = probe.events  # not at k = 0 or 1 (not yet carried), once at k = 5, not again
+    assert e["t"] == pytest.approx(0.05) and e["subtask"] == "insert_round" and e["pair"] == "right"
+    assert e["miss_mm"] == pytest.approx(np.hypot(3.0, 1.0))
+    np.testing.assert_allclose(e["in_hand_mm"], [2.0, -1.0], atol=1e-9)
+    # a peg that is never carried above the board gives nothing
+    still = im.InsertProbe(cfg)
+    world = _FakePegs(lambda k: 0.01)
+    for k in range(5):
+        still(k, world)
+    assert still.events == []
+
+
+def test_insert_miss_slopes_tell_a_hand_that_follows_the_hole_from_one_that_goes_to_one_spot():
+    im = _script("insert_miss")
+    holes = [[100.0 + d, 200.0 - d] for d in (-8.0, -3.0, 0.0, 4.0, 9.0)]
+    follows = [{"hole_mm": h, "peg_mm": [h[0] + 0.5, h[1]]} for h in holes]
+    one_spot = [{"hole_mm": h, "peg_mm": [100.5, 200.0]} for h in holes]
+    assert im.slopes(follows, "hole_mm", "peg_mm").endswith("1.00") and ", 1.00;" in im.slopes(
+        follows, "hole_mm", "peg_mm"
+    )
+    assert im.slopes(one_spot, "hole_mm", "peg_mm").count(", 0.00") == 2
+    assert im.slopes(follows[:2], "hole_mm", "peg_mm") == "too few"
