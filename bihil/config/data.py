@@ -42,8 +42,10 @@ class LabelsConfig:
     keyframe_tolerance_steps: int = 2
     keyframe_at_final_end: bool = True  # the last subtask's end (the task done) is a keyframe too
     # A failed try (a recording's `excluded_s` span) ends its own SPR clock and its retry starts again at 0.
-    # Recordings without failed tries (the default's) are labelled the same either way.
-    spr_restart_at_retry: bool = False
+    # Recordings without failed tries (the default's) are labelled the same either way. Measured 2026-12-24 from
+    # 20:46 (docs/results.md) on balls recordings with fumbled picks, both levels trained on the labels, 40 trials
+    # of stream 20261231: 24 / 40 with the restart, 3 / 40 without (6 and 5 for two more training seeds).
+    spr_restart_at_retry: bool = True
 
 
 @dataclass
