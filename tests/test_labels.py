@@ -138,5 +138,5 @@ def test_tries_at_a_segments_edge_or_two_in_one_segment():
     for a, b in ((1.5, 2.0), (2.0, 2.5), (2.5, 3.0)):
         rows = np.flatnonzero((t >= a - 1e-9) & (t < b - 1e-9))
         np.testing.assert_allclose(two["spr"][rows], (t[rows] - a) / (b - a), atol=1e-5)
-    with pytest.raises(ValueError, match="pairs"):
-        step_labels(t, three_segments(), on, [[1.0]])
+    with pytest.raises(ValueError, match=r"episodes.parquet \(episode e1\): excluded_s = \[\[1.0\]\]: .* pairs"):
+        step_labels(t, three_segments(), on, [[1.0]], "episodes.parquet (episode e1)")

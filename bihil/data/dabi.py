@@ -247,7 +247,13 @@ def build_dabi(cfg: dict[str, Any]) -> Path:
         cameras = list(info["cameras"])
         half_period_ns = NS_PER_S / float(info["joint_rate_hz"]) / 2
         frame_index, frame_t_ns, frame_t = read_frame_refs(layout.frames_path(ep), cameras, half_period_ns)
-        labels = step_labels(frame_t, segments[ep], cfg["data"]["labels"], info.get("excluded_s"))
+        labels = step_labels(
+            frame_t,
+            segments[ep],
+            cfg["data"]["labels"],
+            info.get("excluded_s"),
+            f"{layout.episodes_path} (episode {ep})",
+        )
         joints = pq.read_table(layout.joints_path(ep))
         table = augment_episode(
             info,

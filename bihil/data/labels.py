@@ -117,24 +117,26 @@ def clock_spans(t: np.ndarray, seg: np.ndarray, segments: Segments, restarts: np
     return start, end
 
 
-def retry_starts(excluded_s: Any) -> np.ndarray:
-    """The end of each failed try (`excluded_s` spans [start_s, end_s]): where its retry's clock starts."""
+def retry_starts(excluded_s: Any, where: str = "") -> np.ndarray:
+    """The end of each failed try (`excluded_s` spans [start_s, end_s]): where its retry's clock starts. A
+    malformed list is an error naming `where` (the episode table and episode)."""
     spans = [s for s in excluded_s or [] if isinstance(s, list | tuple) and len(s) == 2]
     if len(spans) != len(excluded_s or []):
-        raise ValueError(f"excluded_s = {excluded_s!r}: expected a list of [start_s, end_s] pairs")
+        raise ValueError(f"{where or 'labels'}: excluded_s = {excluded_s!r}: expected a list of [start_s, end_s] pairs")
     return np.array([float(b) for _, b in spans], dtype=np.float64)
 
 
 def step_labels(
-    t: np.ndarray, segments: Segments, labels_cfg: dict[str, Any], excluded_s: Any = None
+    t: np.ndarray, segments: Segments, labels_cfg: dict[str, Any], excluded_s: Any = None, where: str = ""
 ) -> dict[str, np.ndarray]:
     """Labels of the steps at times `t` (s, increasing): the columns in LABEL_COLUMNS. `excluded_s`: the
-    episode's failed tries (None: none), which restart the SPR clock when `spr_restart_at_retry` is on."""
+    episode's failed tries (None: none), which restart the SPR clock when `spr_restart_at_retry` is on; `where`
+    names the episode in errors."""
     t = np.asarray(t, dtype=np.float64)
     if t.ndim != 1 or len(t) == 0 or np.any(np.diff(t) <= 0):
         raise ValueError("step times must be a non-empty increasing 1-D array")
     seg = active_segment(t, segments)
-    restarts = retry_starts(excluded_s) if labels_cfg["spr_restart_at_retry"] else np.zeros(0)
+    restarts = retry_starts(excluded_s, where) if labels_cfg["spr_restart_at_retry"] else np.zeros(0)
     p = spr(t, *clock_spans(t, seg, segments, restarts))
     ends = segments.end_s if labels_cfg["keyframe_at_final_end"] else segments.end_s[:-1]
     kf = keyframe_targets(len(t), boundary_steps(t, ends), int(labels_cfg["keyframe_tolerance_steps"]))
@@ -204,7 +206,8 @@ def write_labels(cfg: dict[str, Any]) -> Path:
         if ep not in segments:
             raise ValueError(f"{layout.annotations_path}: episode {ep} has no annotations")
         step, t = frame_times(layout.frames_path(ep), reference_camera(info, layout.frames_path(ep)))
-        labels = step_labels(t, segments[ep], cfg["data"]["labels"], info.get("excluded_s"))
+        where = f"{layout.episodes_path} (episode {ep})"
+        labels = step_labels(t, segments[ep], cfg["data"]["labels"], info.get("excluded_s"), where)
         tables.append(label_table(ep, step, t, labels))
     out = labels_path(layout)
     table = pa.concat_tables(tables, promote_options="permissive").combine_chunks()

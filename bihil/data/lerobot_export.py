@@ -203,7 +203,13 @@ def export_lerobot(cfg: dict[str, Any], out_dir: Path) -> Path:
             joints = pq.read_table(layout.joints_path(ep))
             jidx = nearest_joint_index(frame_t_ns, joints[T_NS].to_numpy(), str(layout.joints_path(ep)))
             n = len(frame_index)
-            labels = step_labels(frame_t, segments[ep], cfg["data"]["labels"], info.get("excluded_s"))
+            labels = step_labels(
+                frame_t,
+                segments[ep],
+                cfg["data"]["labels"],
+                info.get("excluded_s"),
+                f"{layout.episodes_path} (episode {ep})",
+            )
             # A recording's failed tries (`excluded_s`), frame by frame, as the DABI copies mark them.
             excluded = excluded_steps(
                 frame_t, info.get("excluded_s"), float(info["duration_s"]), f"{layout.episodes_path} (episode {ep})"
