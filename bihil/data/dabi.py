@@ -130,6 +130,16 @@ def excluded_steps(t: np.ndarray, spans: Any, duration_s: float, where: str) -> 
     return out
 
 
+def episode_labels(
+    frame_t: np.ndarray, segments: Segments, labels_cfg: dict[str, Any], info: dict[str, Any], episodes_path: Path
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """One episode's step labels and its `excluded` steps (its failed tries), errors naming the episode table."""
+    where = f"{episodes_path} (episode {info['episode_id']})"
+    spans = info.get("excluded_s")
+    labels = step_labels(frame_t, segments, labels_cfg, spans, where)
+    return labels, excluded_steps(frame_t, spans, float(info["duration_s"]), where)
+
+
 def augment_episode(
     episode: dict[str, Any],
     joints: pa.Table,
@@ -247,13 +257,7 @@ def build_dabi(cfg: dict[str, Any]) -> Path:
         cameras = list(info["cameras"])
         half_period_ns = NS_PER_S / float(info["joint_rate_hz"]) / 2
         frame_index, frame_t_ns, frame_t = read_frame_refs(layout.frames_path(ep), cameras, half_period_ns)
-        labels = step_labels(
-            frame_t,
-            segments[ep],
-            cfg["data"]["labels"],
-            info.get("excluded_s"),
-            f"{layout.episodes_path} (episode {ep})",
-        )
+        labels, excluded = episode_labels(frame_t, segments[ep], cfg["data"]["labels"], info, layout.episodes_path)
         joints = pq.read_table(layout.joints_path(ep))
         table = augment_episode(
             info,
@@ -264,9 +268,7 @@ def build_dabi(cfg: dict[str, Any]) -> Path:
             labels,
             n_copies,
             where=str(layout.joints_path(ep)),
-            excluded=excluded_steps(
-                frame_t, info.get("excluded_s"), float(info["duration_s"]), f"{layout.episodes_path} (episode {ep})"
-            ),
+            excluded=excluded,
         )
         with atomic_path(out) as tmp:
             pq.write_table(table, tmp, compression=dcfg["compression"], row_group_size=int(dcfg["row_group_size"]))

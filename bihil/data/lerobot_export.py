@@ -43,9 +43,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from bihil.data.dabi import excluded_steps, nearest_joint_index, read_frame_refs
+from bihil.data.dabi import episode_labels, nearest_joint_index, read_frame_refs
 from bihil.data.episodes import read_episodes
-from bihil.data.labels import read_segments, step_labels
+from bihil.data.labels import read_segments
 from bihil.data.layout import CAMERA, FRAME_INDEX, JOINT_QUANTITIES, JPEG, T_NS, DatasetLayout, joint_column
 from bihil.paths import resolve
 
@@ -203,17 +203,8 @@ def export_lerobot(cfg: dict[str, Any], out_dir: Path) -> Path:
             joints = pq.read_table(layout.joints_path(ep))
             jidx = nearest_joint_index(frame_t_ns, joints[T_NS].to_numpy(), str(layout.joints_path(ep)))
             n = len(frame_index)
-            labels = step_labels(
-                frame_t,
-                segments[ep],
-                cfg["data"]["labels"],
-                info.get("excluded_s"),
-                f"{layout.episodes_path} (episode {ep})",
-            )
             # A recording's failed tries (`excluded_s`), frame by frame, as the DABI copies mark them.
-            excluded = excluded_steps(
-                frame_t, info.get("excluded_s"), float(info["duration_s"]), f"{layout.episodes_path} (episode {ep})"
-            )
+            labels, excluded = episode_labels(frame_t, segments[ep], cfg["data"]["labels"], info, layout.episodes_path)
             state, action = _stack(joints, followers, jidx), _stack(joints, leaders, jidx)
             task_index = labels["subtask_index"].astype(np.int64)  # tasks are the subtask instructions
             frames = pq.read_table(fpath, columns=[CAMERA, FRAME_INDEX, JPEG])
