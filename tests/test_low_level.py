@@ -33,6 +33,7 @@ from bihil.policy.low_level import (
     kl_divergence,
     load_policy,
     masked_l1,
+    save_policy,
 )
 from bihil.train.low_level_dataset import LowLevelDataError, load_split
 
@@ -655,6 +656,53 @@ def test_space_to_depth_sees_the_full_image_at_the_half_size_cost(tmp_path):
     src.eval(), net.eval()
     want = src.features(pool(full, 2))
     assert torch.allclose(net(full), want, atol=1e-4)
+
+
+def test_coordinate_channels_tell_the_stem_where_and_start_silent_on_loaded_weights(tmp_path):
+    net = EfficientNet(BackboneSpec(0.5, 0.25, space_to_depth=2, coord_channels=True)).eval()
+    assert net.features[0][0].weight.shape[1] == 12 + 2
+    x = torch.rand(2, 3, 96, 128)
+    folded = net.fold(x)
+    assert folded.shape == (2, 14, 48, 64)
+    assert torch.equal(folded[:, :12], torch.nn.functional.pixel_unshuffle(x, 2))
+    assert folded[0, 12, 0, 0] == -1 and folded[0, 12, 0, -1] == 1 and folded[0, 13, -1, 0] == 1
+    assert torch.equal(folded[:, 12, 5], folded[:, 12, 30]) and torch.equal(folded[:, 13, :, 3], folded[:, 13, :, 40])
+    # Without them a uniform image gives the same features wherever one looks, away from the padded edge; with
+    # them the features differ from cell to cell.
+    flat = torch.full((1, 3, 96, 128), 0.5)
+    plain = EfficientNet(BackboneSpec(0.5, 0.25, space_to_depth=2)).eval()
+    inner = plain.features[0](plain.fold(flat))[0, :, 1:-1, 1:-1]
+    assert torch.allclose(inner[:, 0, 0], inner[:, -1, -1], atol=1e-5)
+    out = net.features[0](net.fold(flat))[0, :, 1:-1, 1:-1]
+    assert (out[:, 0, 0] - out[:, -1, -1]).abs().max() > 1e-3
+    # torchvision's weights load with zero weight on the coordinates: the same features as without them.
+    src = EfficientNet()
+    for p in src.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    path = tmp_path / "b0.pt"
+    torch.save(src.state_dict(), path)
+    coord = EfficientNet(BackboneSpec(space_to_depth=2, coord_channels=True))
+    load_backbone_weights(coord, path)
+    folded_only = EfficientNet(BackboneSpec(space_to_depth=2))
+    load_backbone_weights(folded_only, path)
+    coord.eval(), folded_only.eval()
+    assert torch.allclose(coord(x[:1]), folded_only(x[:1]), atol=1e-5)
+
+
+def test_coordinate_channels_reach_the_policy_and_survive_its_file(make_cfg, tmp_path):
+    low = dict(make_cfg()["low"], variant="bihil", backbone_coord_channels=True)
+    spec = _spec("bihil")
+    model = LowLevelPolicy(low, spec).eval()
+    plain = LowLevelPolicy(dict(low, backbone_coord_channels=False), spec)
+    stem_inputs = [m.backbone.backbone.features[0][0].weight.shape[1] for m in (model, plain)]
+    assert stem_inputs[0] == stem_inputs[1] + 2
+    batch = _batch(spec)
+    assert model(**batch).actions.shape == plain(**batch).actions.shape
+    query = {k: batch[k] for k in ("images", "state", "instruction", "spr_level")}
+    path = save_policy(tmp_path / "low.pt", model)
+    again = load_policy(path).eval()
+    assert again.backbone.backbone.coord_channels
+    assert torch.allclose(again.predict(**query), model.predict(**query), atol=1e-6)
 
 
 def test_fold_batchnorm_is_exact():

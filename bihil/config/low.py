@@ -116,6 +116,10 @@ class LowLevelConfig:
     # 2: the image (image_height x image_width) folded 2x2 into channels before the stem, so the backbone
     # runs at the cost of an image half the size but its stem sees every pixel (bihil/policy/efficientnet.py).
     backbone_space_to_depth: int = 1
+    # True: each image gets two coordinate channels (x, y in [-1, 1]) at the stem's input (CoordConv), so the
+    # coarse feature map (3x4 cells a camera at 96x128, stride 16, fold 2) can carry where in its cell an
+    # object stands. Off by default (not measured in closed loop yet).
+    backbone_coord_channels: bool = False
     # > 0: this many spatial-softmax keypoints a camera (bihil/policy/keypoints.py), read off the last MBConv
     # stage whose output has `keypoint_stride` over the folded image (4: 12x16 cells of a 48x64 fold), their
     # expected (x, y) one more token a camera beside the feature map's. 0: none. Pegs, 16 keypoints (2026-12-22,

@@ -31,6 +31,7 @@ B0_STAGES: tuple[tuple[int, int, int, int, int, int], ...] = (
 )
 RGB = 3
 STEM_WEIGHT = "features.0.0.weight"
+COORD_CHANNELS = 2  # x, y
 HEAD_EXPANSION = 4  # torchvision: the head conv has 4x the last stage's channels (1280 for B0)
 SE_REDUCTION = 4  # squeeze channels = block input channels // 4 (torchvision MBConv)
 CHANNEL_DIVISOR = 8  # torchvision's _make_divisible
@@ -134,6 +135,10 @@ class BackboneSpec:
     # cost of one half the size. Only the stem's weight changes shape (3 * factor^2 input channels);
     # `load_backbone_weights` spreads torchvision's stem over the block (the same as area-averaging first).
     space_to_depth: int = 1
+    # True: two channels more at the stem's input, each pixel's x and y in [-1, 1] over the (folded) image
+    # (CoordConv, Liu et al. 2018), so a feature can say where in its cell an object is, not only that it is in
+    # it. Only the stem's weight changes shape; `load_backbone_weights` gives the two channels zero weight.
+    coord_channels: bool = False
 
     def __post_init__(self) -> None:
         if self.output_stride not in OUTPUT_STRIDES:
@@ -143,7 +148,7 @@ class BackboneSpec:
 
     @property
     def in_channels(self) -> int:
-        return RGB * self.space_to_depth**2
+        return RGB * self.space_to_depth**2 + (COORD_CHANNELS if self.coord_channels else 0)
 
     def stage_strides(self) -> list[int]:
         """Stride of each MBConv stage's first block, B0_STAGES order."""
@@ -165,6 +170,7 @@ class EfficientNet(nn.Module):
         ]  # fmt: skip
         total = sum(s[-1] for s in stages)
         self.space_to_depth = spec.space_to_depth
+        self.coord_channels = spec.coord_channels
         layers: list[nn.Module] = [ConvNormAct(spec.in_channels, stages[0][3], 3, stride=2)]
         block_id = 0
         self.block_channels: list[int] = []
@@ -191,19 +197,28 @@ class EfficientNet(nn.Module):
         return [m for stage in self.features[1 : 1 + len(B0_STAGES)] for m in stage]  # type: ignore[union-attr]
 
     def fold(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, 3, H, W) -> the stem's input: space-to-depth when asked (H, W multiples of the factor)."""
+        """(N, 3, H, W) -> the stem's input: space-to-depth when asked (H, W multiples of the factor), then the
+        coordinate channels when asked."""
         s = self.space_to_depth
-        if s == 1:
-            return x
-        if x.shape[-2] % s or x.shape[-1] % s:
-            raise ValueError(f"backbone space_to_depth {s}: image {tuple(x.shape[-2:])} is not a multiple of it")
-        return F.pixel_unshuffle(x, s)
+        if s > 1:
+            if x.shape[-2] % s or x.shape[-1] % s:
+                raise ValueError(f"backbone space_to_depth {s}: image {tuple(x.shape[-2:])} is not a multiple of it")
+            x = F.pixel_unshuffle(x, s)
+        return with_coordinates(x) if self.coord_channels else x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.features(self.fold(x))
         if hasattr(self, "classifier"):
             return self.classifier(torch.flatten(self.avgpool(x), 1))
         return x
+
+
+def with_coordinates(x: torch.Tensor) -> torch.Tensor:
+    """(N, C, H, W) -> (N, C + 2, H, W): channel C is each pixel's x, C + 1 its y, both -1 ... 1 edge to edge."""
+    n, _, h, w = x.shape
+    ys = torch.linspace(-1.0, 1.0, h, dtype=x.dtype, device=x.device).view(1, 1, h, 1).expand(n, 1, h, w)
+    xs = torch.linspace(-1.0, 1.0, w, dtype=x.dtype, device=x.device).view(1, 1, 1, w).expand(n, 1, h, w)
+    return torch.cat([x, xs, ys], dim=1)
 
 
 class FilmEfficientNet(nn.Module):
@@ -262,6 +277,10 @@ def load_backbone_weights(backbone: EfficientNet, path: str | Path) -> list[str]
         # pixel_unshuffle puts colour c's 2x2 block at channels c*s^2 ... c*s^2 + s^2 - 1: the same weight on
         # each, over s^2, is the torchvision stem on the area-averaged image.
         feats[STEM_WEIGHT] = feats[STEM_WEIGHT].repeat_interleave(s * s, dim=1) / (s * s)
+    if backbone.coord_channels and STEM_WEIGHT in feats and feats[STEM_WEIGHT].shape[1] == RGB * s * s:
+        # The coordinates get zero weight: the loaded network computes what it computed without them.
+        w = feats[STEM_WEIGHT]
+        feats[STEM_WEIGHT] = torch.cat([w, w.new_zeros(w.shape[0], COORD_CHANNELS, *w.shape[2:])], dim=1)
     bad = [
         f"{k}: {tuple(v.shape)} vs {tuple(own[k].shape)}"
         for k, v in feats.items()

@@ -174,6 +174,7 @@ class LowLevelPolicy(nn.Module):
         bspec = BackboneSpec(
             cfg.backbone_width_mult, cfg.backbone_depth_mult, cfg.backbone_stochastic_depth,
             output_stride=cfg.backbone_output_stride, space_to_depth=cfg.backbone_space_to_depth,
+            coord_channels=cfg.backbone_coord_channels,
         )  # fmt: skip
         film_dim = spec.instruction_dim if (self.variant.instruction and cfg.film) else 0
         self.backbone = FilmEfficientNet(bspec, film_dim)
