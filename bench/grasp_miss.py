@@ -29,17 +29,14 @@ def main(argv: list[str]) -> None:
     import numpy as np
 
     from bihil.config import compose_config, to_dict
-    from bihil.eval.closed_loop import run_rollouts, trial_plan
+    from bihil.eval.closed_loop import run_rollouts, trial_range
     from bihil.eval.grasp_probe import GraspProbe, follow_slopes
     from bihil.eval.stage import policies_for
 
     out, system, n, seconds, *overrides = argv
     cfg = to_dict(compose_config(overrides))
     cfg["eval"]["time_limit_s"] = float(seconds)
-    first, stop = (int(v) for v in n.split(":")) if ":" in n else (0, int(n))
-    per_conf = -(-stop // len(cfg["task"]["configurations"]))
-    cfg["eval"]["trials_per_configuration"] = max(int(cfg["eval"]["trials_per_configuration"]), per_conf)
-    trials = trial_plan(cfg, system)[first:stop]
+    trials = trial_range(cfg, system, n)
     rows = []
     for trial in trials:
         probe = GraspProbe(cfg)

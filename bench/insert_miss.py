@@ -88,7 +88,7 @@ def main(argv: list[str]) -> None:
     import numpy as np
 
     from bihil.config import compose_config, to_dict
-    from bihil.eval.closed_loop import run_rollouts, trial_plan
+    from bihil.eval.closed_loop import run_rollouts, trial_range
     from bihil.eval.stage import policies_for
 
     out, system, n, seconds, *overrides = argv
@@ -96,11 +96,8 @@ def main(argv: list[str]) -> None:
     if not hasattr(__import__(cfg["task"]["sim_module"], fromlist=["peg_state"]), "peg_state"):
         sys.exit(f"bench/insert_miss.py: task {cfg['task']['name']} has no pegs (its sim module has no peg_state)")
     cfg["eval"]["time_limit_s"] = float(seconds)
-    first, stop = (int(v) for v in n.split(":")) if ":" in n else (0, int(n))
-    per_conf = -(-stop // len(cfg["task"]["configurations"]))
-    cfg["eval"]["trials_per_configuration"] = max(int(cfg["eval"]["trials_per_configuration"]), per_conf)
     rows = []
-    for trial in trial_plan(cfg, system)[first:stop]:
+    for trial in trial_range(cfg, system, n):
         probe = InsertProbe(cfg)
         (r,) = run_rollouts(cfg, policies_for(cfg, system, 1), [trial], watchers=[probe])
         rows.append({"trial": trial.trial, "seed": trial.seed, "completed": r.completed, "events": probe.events})

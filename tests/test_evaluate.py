@@ -10,7 +10,7 @@ import pytest
 import torch
 from tiny_models import tiny_low_policy
 
-from bihil.eval.closed_loop import TrialSpec, run_rollout, trial_plan
+from bihil.eval.closed_loop import TrialSpec, run_rollout, trial_plan, trial_range
 from bihil.eval.policies import EvalPolicy, HighState, LeaderCommand
 from bihil.eval.report import ALL, outcomes_csv, read_outcomes_csv, result_table, wilson_interval
 from bihil.eval.schedule import CommandInterpolator, HierarchySchedule, steps_per_tick
@@ -167,6 +167,18 @@ def test_eval_seeds_are_reproducible_distinct_and_never_training_seeds(make_cfg)
     assert eval_seed(other, 0, 0) != eval_seed(cfg, 0, 0)
     with pytest.raises(ValueError, match="eval.configurations"):
         trial_plan(make_cfg("eval.configurations=[middle]"), "hold")
+
+
+def test_a_trial_range_is_a_slice_of_the_plan_and_widens_it_to_hold_it(make_cfg):
+    cfg = make_cfg("eval.trials_per_configuration=3")
+    assert trial_range(cfg, "hold", "2") == trial_plan(cfg, "hold")[:2]
+    assert cfg["eval"]["trials_per_configuration"] == 3  # already held
+    got = trial_range(cfg, "hold", "4:9")
+    assert cfg["eval"]["trials_per_configuration"] == 5  # 9 trials over two configurations
+    assert got == trial_plan(cfg, "hold")[4:9] and len(got) == 5
+    for bad in ("x", "3:1", "-1:2"):
+        with pytest.raises(ValueError, match="trials"):
+            trial_range(make_cfg(), "hold", bad)
 
 
 # --- report ---

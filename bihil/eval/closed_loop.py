@@ -128,6 +128,20 @@ def trial_plan(cfg: Mapping[str, Any], variant: str) -> list[TrialSpec]:
     return plan
 
 
+def trial_range(cfg: dict[str, Any], variant: str, spec: str) -> list[TrialSpec]:
+    """The trials `spec` names of the trial plan: "N" the first N, "A:B" trials A .. B-1 (e.g. ones a table does
+    not use), in the plan's order. `eval.trials_per_configuration` in `cfg` grows to the least that holds them."""
+    try:
+        first, stop = (int(v) for v in spec.split(":")) if ":" in spec else (0, int(spec))
+    except ValueError:
+        raise ValueError(f"trials {spec!r}: expected N (the first N) or A:B (trials A .. B-1)") from None
+    if not 0 <= first < stop:
+        raise ValueError(f"trials {spec!r}: expected 0 <= A < B")
+    per_conf = -(-stop // len(cfg["eval"]["configurations"] or cfg["task"]["configurations"]))
+    cfg["eval"]["trials_per_configuration"] = max(int(cfg["eval"]["trials_per_configuration"]), per_conf)
+    return trial_plan(cfg, variant)[first:stop]
+
+
 # --- rollouts ---
 
 FrameSink = Callable[[np.ndarray], None]
