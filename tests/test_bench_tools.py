@@ -143,3 +143,28 @@ def test_insert_miss_slopes_tell_a_hand_that_follows_the_hole_from_one_that_goes
     )
     assert im.slopes(one_spot, "hole_mm", "peg_mm").count(", 0.00") == 2
     assert im.slopes(follows[:2], "hole_mm", "peg_mm") == "too few"
+
+
+def test_low_swap_finds_the_one_camera_a_predictor_reads():
+    """bench/low_swap.py's slopes on a stand-in predictor that reads camera 1's mean brightness, the target's only
+    cause: swapping camera 1 carries the whole difference over, the other camera and the state none."""
+    import torch
+
+    sw = _script("low_swap")
+    g = torch.Generator().manual_seed(0)
+    items = []
+    for _ in range(6):
+        images = torch.randint(0, 256, (2, 3, 4, 4), dtype=torch.uint8, generator=g)
+        state = torch.randn(3, generator=g)
+        target = images[1].float().mean() / 255.0
+        items.append({"images": images, "state": state, "actions": target.repeat(5, 2), "is_pad": torch.zeros(5)})
+
+    def predict(batch):  # (B, chunk 5, 2 channels): channel 0 reads camera 1, channel 1 (not compared) the state
+        cam = batch["images"][:, 1].float().mean(dim=(1, 2, 3)) / 255.0
+        return torch.stack([cam, batch["state"][:, 0]], dim=1)[:, None].repeat(1, 5, 1).numpy()
+
+    res = sw.swap_slopes(predict, items, ["top", "wrist"], np.array([0]))
+    assert res["camera wrist"] == pytest.approx(1.0) and res["every camera"] == pytest.approx(1.0)
+    assert res["camera top"] == pytest.approx(0.0) and res["follower state"] == pytest.approx(0.0)
+    assert res["everything"] == pytest.approx(1.0) and res["_pairs"] == 30
+    assert sw.slope(np.zeros(3), np.zeros(3)) != sw.slope(np.zeros(3), np.zeros(3))  # nan: nothing to follow

@@ -118,7 +118,9 @@ class LowLevelConfig:
     backbone_space_to_depth: int = 1
     # True: each image gets two coordinate channels (x, y in [-1, 1]) at the stem's input (CoordConv), so the
     # coarse feature map (3x4 cells a camera at 96x128, stride 16, fold 2) can carry where in its cell an
-    # object stands. Off by default (not measured in closed loop yet).
+    # object stands. Off: measured 2026-12-25 (docs/results.md), training seed 0 against the same run without:
+    # pegs' insertion misses its hole by a median 12.7 mm (11.1 without), the peg follows the hole no better;
+    # cups' first nesting 7 / 20 (16 / 20 without). Where the low level goes is not limited by this.
     backbone_coord_channels: bool = False
     # > 0: this many spatial-softmax keypoints a camera (bihil/policy/keypoints.py), read off the last MBConv
     # stage whose output has `keypoint_stride` over the folded image (4: 12x16 cells of a 48x64 fold), their
