@@ -394,6 +394,23 @@ def test_operator_wobble_drives_free_open_moves_only_and_fades(make_cfg):
     assert second.any() and off[second].max() < 0.005
 
 
+def test_operator_carry_wobble_drives_only_the_closed_grip_move_and_fades(make_cfg):
+    """sim.operator.wobble_carry_rad: the carry (the closed-grip move) wobbles, the open move does not (wobble_rad
+    0); the offset fades before the carry's end; a negative spread is refused by name."""
+    plain, q0 = _two_move_operator(make_cfg, 0.0)
+    carry, _ = _two_move_operator(make_cfg, 0.0, wobble_carry_rad=0.02)
+    off, phases = _offsets_from(make_cfg, carry, plain, q0, 10_000)
+    t = np.arange(len(off)) * 0.001
+    first = np.array([s == 0 for s, _ in phases])
+    second = np.array([s == 1 and ph == "move" for s, ph in phases])
+    assert off[first].max() < 1e-12
+    start, end = t[second][0], t[second][-1]
+    assert 0.01 < off[second & (t < start + 0.6 * 4.0)].max() < 0.15
+    assert off[second & (t > end - 0.05)].max() < 0.01
+    with pytest.raises(ValueError, match="wobble_carry_rad"):
+        _two_move_operator(make_cfg, 0.0, wobble_carry_rad=-0.01)
+
+
 def _hand_by_hand_operator(make_cfg, **op):
     """Two hands, "l" and "r": subtask a names only "l" (one 2 s move), subtask b only "r"; 1 s pauses."""
     from bihil.sim.operator import ScriptedOperator

@@ -81,6 +81,12 @@ class OperatorConfig:
     # demonstrations show it drifting and coming back. Off by default, 0.02 for cups (conf/task_profile/
     # cups_quick.yaml): without it a trained cups low level let its idle arm drift off home (docs/results.md).
     wobble_idle_rad: float = 0.0
+    # The same offset [rad] driven during the first 60 % of a free move with the gripper closed (a carry), fading
+    # as above (0: off, the default: the hand carries steadily). Without it no demonstration shows a carried peg
+    # or cup off its path: the hand is on it at every phase, so what the gripper camera shows at a phase is
+    # the same in every demonstration, and nothing there ties a carry's end to what that camera sees
+    # (bench/low_swap.py, docs/results.md 2026-12-25).
+    wobble_carry_rad: float = 0.0
     # A person who sees that a subtask did not work (the drawer still shut after the pull, the ball still on the
     # table) tries it again: this many more times per subtask, the subtask's moves from the start, while every
     # earlier subtask is done (0: never; the demonstration goes on as if it had worked). A subtask that works

@@ -75,10 +75,11 @@ class Hand:
         self.wobble_rad = float(op_cfg.get("wobble_rad", 0.0))
         self.wobble_tau = float(op_cfg.get("wobble_tau_s", 0.3))
         self.wobble_idle_rad = float(op_cfg.get("wobble_idle_rad", 0.0))
-        if self.wobble_rad < 0 or self.wobble_tau <= 0 or self.wobble_idle_rad < 0:
+        self.wobble_carry_rad = float(op_cfg.get("wobble_carry_rad", 0.0))
+        if self.wobble_rad < 0 or self.wobble_tau <= 0 or self.wobble_idle_rad < 0 or self.wobble_carry_rad < 0:
             raise ValueError(
-                f"sim.operator: wobble_rad {self.wobble_rad} and wobble_idle_rad {self.wobble_idle_rad} must be "
-                f">= 0 and wobble_tau_s {self.wobble_tau} > 0"
+                f"sim.operator: wobble_rad {self.wobble_rad}, wobble_idle_rad {self.wobble_idle_rad} and "
+                f"wobble_carry_rad {self.wobble_carry_rad} must be >= 0 and wobble_tau_s {self.wobble_tau} > 0"
             )
         self.wobble = np.zeros(self.n)  # the hand's current offset from the plan [rad]
         # Where the hand "means" to be: the plan's last target, starting from the leader's pose.
@@ -189,7 +190,7 @@ class Hand:
             q_ref, dq_ref = self._q_path[i], self._dq_path[i]
         else:
             q_ref, dq_ref = self._q_path[-1], 0.0
-        if self.wobble_rad > 0 or self.wobble_idle_rad > 0:
+        if self.wobble_rad > 0 or self.wobble_idle_rad > 0 or self.wobble_carry_rad > 0:
             q_ref = q_ref + self._step_wobble(t)
         tau = np.empty(n + 1)
         tau[:n] = self.k[:n] * (q_ref - theta[:n]) + self.d[:n] * (dq_ref - w[:n])
@@ -204,13 +205,17 @@ class Hand:
         the gripper open (the hand homes in on the waypoint at the end, as a person does, and carries an object
         steadily), decaying otherwise; with `wobble_idle_rad`, driven at that spread while the hand holds its leader
         still with the gripper open and has no part in the coming subtask (a hand resting on an arm; a hand about
-        to move holds still: drifting there too cost the cups oracle a trial, docs/results.md 2026-12-24)."""
+        to move holds still: drifting there too cost the cups oracle a trial, docs/results.md 2026-12-24); with
+        `wobble_carry_rad`, driven at that spread during the first part of a free move with the gripper closed (a
+        carry), so the demonstrations also show a carried object drifting off its path and brought back."""
         a = self.dt / self.wobble_tau
         self.wobble *= 1.0 - a
         early = t - self._t_phase < WOBBLE_DRIVEN_FRACTION * (self._phase_end - self._t_phase)
-        free = self._phase == "move" and self._moving and not self._contact and self._grip != GRIP_CLOSE
-        if free and early and self.wobble_rad > 0:
+        free = self._phase == "move" and self._moving and not self._contact
+        if free and early and self._grip != GRIP_CLOSE and self.wobble_rad > 0:
             self.wobble += self.wobble_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(self.n)
+        elif free and early and self._grip == GRIP_CLOSE and self.wobble_carry_rad > 0:
+            self.wobble += self.wobble_carry_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(self.n)
         elif self._phase == "hold" and self._idle and self._grip != GRIP_CLOSE and self.wobble_idle_rad > 0:
             self.wobble += self.wobble_idle_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(self.n)
         return self.wobble
