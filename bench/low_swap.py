@@ -55,6 +55,9 @@ def swap_slopes(predict, items: list[dict], cameras: list[str], angle_cols: np.n
                 batch[k][:, cam] = base[k][jj, cam]
         d_pred = predict(batch)[:, -1, angle_cols] - p0[ii]
         out[name] = slope(d_pred, d_target)
+    images = base["images"].float() / 255.0
+    for k, c in enumerate(cameras):  # how different the camera's frames of two episodes are at this phase
+        out[f"_image_change {c}"] = float((images[jj, k] - images[ii, k]).abs().mean())
     out["_rms_target_rad"] = float(np.sqrt((d_target**2).mean()))
     out["_pairs"] = int(len(ii))
     return out
@@ -108,8 +111,10 @@ def main(argv: list[str]) -> None:
             items = [ds[k] for k in picked.values()]
             res = swap_slopes(predict, items, list(ds.frames.cameras), angle_cols)
             cols = ", ".join(f"{k} {v:.2f}" for k, v in res.items() if not k.startswith("_"))
+            change = ", ".join(f"{k.split()[1]} {v:.3f}" for k, v in res.items() if k.startswith("_image_change"))
             print(f"  {split} level {level}: {len(items)} episodes, {res['_pairs']} pairs, demonstrated change "
-                  f"{res['_rms_target_rad']:.4f} rad RMS; {cols}", flush=True)  # fmt: skip
+                  f"{res['_rms_target_rad']:.4f} rad RMS; {cols}; mean |pixel change| between the two episodes' "
+                  f"frames (0-1): {change}", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

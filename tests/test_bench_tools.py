@@ -167,4 +167,7 @@ def test_low_swap_finds_the_one_camera_a_predictor_reads():
     assert res["camera wrist"] == pytest.approx(1.0) and res["every camera"] == pytest.approx(1.0)
     assert res["camera top"] == pytest.approx(0.0) and res["follower state"] == pytest.approx(0.0)
     assert res["everything"] == pytest.approx(1.0) and res["_pairs"] == 30
+    assert 0.2 < res["_image_change wrist"] < 0.5 and 0.2 < res["_image_change top"] < 0.5  # uniform pixels: ~1/3
+    same = [dict(it, images=items[0]["images"]) for it in items]
+    assert sw.swap_slopes(predict, same, ["top", "wrist"], np.array([0]))["_image_change wrist"] == 0.0
     assert sw.slope(np.zeros(3), np.zeros(3)) != sw.slope(np.zeros(3), np.zeros(3))  # nan: nothing to follow
