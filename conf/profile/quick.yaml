@@ -54,7 +54,9 @@ low:  # CPU-sized low-level CVAE (bench/low_level.py; sizes and why: bihil/confi
   # Noise on the follower state the model sees in training (normalised units), so it leans on the images.
   # Command-only low level, oracle high level, ensembling, 10 trials: 3 successes and furthest subtask mean
   # 5.4, against 0 and 1.8 / 1.9 for two training seeds without; under the trained w/o SPR high level 4/20
-  # successes against 2/20 (docs/results.md, 2026-12-15). One training run with the noise so far.
+  # successes against 2/20 (docs/results.md, 2026-12-15). One training run with the noise so far. 0.02 on pegs
+  # and cups (2026-12-25, one run each against the same seed at 0.1): pegs' insertion misses by a median 8.1 mm
+  # instead of 11.1 (none within the 2 mm chamfer either way), cups' first nesting 10 / 20 instead of 16.
   state_noise_std: 0.1
   # The SPR level moved by up to 2 levels in training. Without it the Bi-HIL low level read its phase from the
   # SPR: in one trial the arm stopped short of a knob, the high level's estimate stayed at the demos' "grip
