@@ -341,8 +341,11 @@ def test_a_demo_with_the_default_wobbling_hand_succeeds(make_cfg, configuration)
     assert r.success and len(r.completed) == 12
 
 
-def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int = 0, missed=None, **op):
-    """An operator whose plan is one 4 s free move with the gripper open, then one with it closed."""
+def _two_move_operator(
+    make_cfg, wobble_rad: float, seed: int = 3, retries: int = 0, missed=None, steady: bool = False, **op
+):
+    """An operator whose plan is one 4 s free move with the gripper open, then one with it closed (`steady`: the
+    closed-grip move is a careful one, Waypoint.steady)."""
     from bihil.sim.operator import ScriptedOperator
     from bihil.sim.robot import OmxArm
     from bihil.sim.task import GRIP_CLOSE, GRIP_OPEN, SubtaskPlan, Waypoint
@@ -352,7 +355,7 @@ def _two_move_operator(make_cfg, wobble_rad: float, seed: int = 3, retries: int 
     x, y, z, p = arm.home_tcp
     plan = [
         SubtaskPlan("a", "a", {"": [Waypoint((x + 0.05, y, z, p), GRIP_OPEN, 4.0)]}),
-        SubtaskPlan("b", "b", {"": [Waypoint((x, y, z, p), GRIP_CLOSE, 4.0)]}),
+        SubtaskPlan("b", "b", {"": [Waypoint((x, y, z, p), GRIP_CLOSE, 4.0, steady=steady)]}),
     ]
     op_cfg = dict(make_cfg()["sim"]["operator"], wobble_rad=wobble_rad, pause_s=[0.1, 0.1], retries=retries)
     op_cfg.update(op)
@@ -409,6 +412,19 @@ def test_operator_carry_wobble_drives_only_the_closed_grip_move_and_fades(make_c
     assert off[second & (t > end - 0.05)].max() < 0.01
     with pytest.raises(ValueError, match="wobble_carry_rad"):
         _two_move_operator(make_cfg, 0.0, wobble_carry_rad=-0.01)
+
+
+def test_operator_steady_move_drives_no_wobble(make_cfg):
+    """Waypoint.steady: the careful closed-grip move drives no carry wobble (the hand's offset stays the plain
+    operator's), while the same move without the flag wobbles at the configured spread."""
+    plain, q0 = _two_move_operator(make_cfg, 0.0)
+    wobbly, _ = _two_move_operator(make_cfg, 0.0, wobble_carry_rad=0.02)
+    steady, _ = _two_move_operator(make_cfg, 0.0, wobble_carry_rad=0.02, steady=True)
+    off_wobbly, phases = _offsets_from(make_cfg, wobbly, plain, q0, 10_000)
+    off_steady, _ = _offsets_from(make_cfg, steady, _two_move_operator(make_cfg, 0.0)[0], q0, 10_000)
+    carry = np.array([s == 1 and ph == "move" for s, ph in phases])
+    assert carry.any() and off_wobbly[carry].max() > 0.01
+    assert off_steady.max() < 1e-12
 
 
 def _hand_by_hand_operator(make_cfg, **op):

@@ -545,7 +545,7 @@ class _Planner:
             self.wp(pair, xy, z + s.approach_up, GRIP_OPEN, s.t_reach),
             self.wp(pair, xy, z, GRIP_OPEN, s.t_descend),
             self.wp(pair, xy, z, GRIP_CLOSE, s.t_grip, noise=False, contact=True, dwell=0.2),
-            self.wp(pair, xy, self.tcp_z(lift_to), GRIP_CLOSE, s.t_lift, noise=False),
+            self.wp(pair, xy, self.tcp_z(lift_to), GRIP_CLOSE, s.t_lift, noise=False, steady=True),
         ]
 
     def release_base(self, pair: str, into_rim: float) -> float:
@@ -568,7 +568,7 @@ class _Planner:
         rel = self.tcp_z(self.release_base(pair, into_rim))
         return [
             self.wp(pair, xy, self.tcp_z(carry_base), GRIP_CLOSE, s.t_carry),
-            self.wp(pair, xy, rel, GRIP_CLOSE, s.t_lower),
+            self.wp(pair, xy, rel, GRIP_CLOSE, s.t_lower, steady=True),
             self.wp(pair, xy, rel, GRIP_CLOSE, s.t_steady, noise=False, contact=True, dwell=s.t_steady),
             self.wp(pair, xy, rel, GRIP_OPEN, s.t_release, noise=False, contact=True, dwell=0.15),
             self.wp(pair, xy, rel + s.retreat_up, GRIP_OPEN, s.t_retreat, noise=False),
@@ -627,7 +627,7 @@ def make_plan(
     steps["merge_stacks"] = {
         "left": [hold_left],
         "right": [
-            pl.wp("right", goal, rel, GRIP_CLOSE, s.t_lower, noise=False),
+            pl.wp("right", goal, rel, GRIP_CLOSE, s.t_lower, noise=False, steady=True),
             pl.wp("right", goal, rel, GRIP_OPEN, s.t_release, noise=False, contact=True, dwell=0.3),
             pl.wp("right", goal, rel + s.retreat_up, GRIP_OPEN, s.t_retreat, noise=False),
             pl.ready("right", s.t_park),

@@ -95,6 +95,7 @@ class Hand:
         self._grip = "open"
         self._contact = False
         self._moving = False
+        self._steady = False
         self._dwell = 0.0
         self.finished = True
         # At a `look` waypoint: (its index, whether the hand has waited long enough) -> the waypoints from it on,
@@ -137,6 +138,7 @@ class Hand:
         self._t_phase = t
         self._phase_end = t + wp.duration
         self._dwell = wp.dwell
+        self._steady = wp.steady
 
     def _next(self, t: float) -> None:
         self._wp += 1
@@ -211,7 +213,7 @@ class Hand:
         a = self.dt / self.wobble_tau
         self.wobble *= 1.0 - a
         early = t - self._t_phase < WOBBLE_DRIVEN_FRACTION * (self._phase_end - self._t_phase)
-        free = self._phase == "move" and self._moving and not self._contact
+        free = self._phase == "move" and self._moving and not self._contact and not self._steady
         if free and early and self._grip != GRIP_CLOSE and self.wobble_rad > 0:
             self.wobble += self.wobble_rad * math.sqrt(2.0 * a) * self.rng.standard_normal(self.n)
         elif free and early and self._grip == GRIP_CLOSE and self.wobble_carry_rad > 0:

@@ -301,8 +301,8 @@ def make_plan(
         aside = "aside" if searching else False
         for z, noisy, grip, base_s, kw in (
             (board_top + layout.carry_gap, True, GRIP_CLOSE, layout.carry_s, {}),
-            (board_top + layout.above_rim, aside, GRIP_CLOSE, layout.descend_s, {}),
-            (board_top + layout.rim_gap, aside, GRIP_CLOSE, layout.align_s, {"look": realign_on}),
+            (board_top + layout.above_rim, aside, GRIP_CLOSE, layout.descend_s, {"steady": True}),
+            (board_top + layout.rim_gap, aside, GRIP_CLOSE, layout.align_s, {"look": realign_on, "steady": True}),
             *search,
             (hole[2] - layout.press_past, False, GRIP_CLOSE, layout.press_s, {"contact": True, **press}),
             (hole[2] - layout.press_past, False, GRIP_OPEN, layout.release_s, {"contact": True, "dwell": 0.2}),

@@ -47,6 +47,9 @@ class Waypoint:
     # The person looks again as this waypoint starts: the subtask's `refine` plans it and the rest from the
     # state then (a subtask without `refine` ignores it).
     look: bool = False
+    # A careful move: the hand drives no wobble during it (`sim.operator.wobble_*`), as a person steadies the
+    # last centimetres of a fine approach; an offset from the moves before still fades.
+    steady: bool = False
 
 
 @dataclass
