@@ -38,11 +38,8 @@ def main(argv: list[str]) -> None:
     val = load_split(layout, "val", low, emb, 10)
     policy = load_policy(default_run_dir(cfg, variant) / "policy.pt").eval()
     subtasks = cfg["task"]["subtasks"]
-    sub_of_code = {}
-    if val.instruction is not None:  # the dataset's instruction codes back to subtask names, through the embeddings
-        for s in subtasks:
-            hits = np.flatnonzero(np.all(val.instruction_table == np.asarray(emb[s["instruction"]]), axis=1))
-            sub_of_code.update({int(c): s["name"] for c in hits})
+    sub_of_text = {s["instruction"]: s["name"] for s in subtasks}
+    texts = val.instructions()
     per_arm = val.n_joints // len(val.followers)
     found: dict[tuple[str, str], list[tuple[float, float, float]]] = defaultdict(list)
     with torch.no_grad():
@@ -53,8 +50,7 @@ def main(argv: list[str]) -> None:
             pred = policy.denormalize_actions(prior.actions, batch["state"]).numpy()
             target, pad, state = batch["actions"].numpy(), batch["is_pad"].numpy(), batch["state"].numpy()
             for n in range(len(items)):
-                row = val.rows[start + n]
-                sub = sub_of_code.get(int(val.instruction[row]), "?") if val.instruction is not None else "-"
+                sub = sub_of_text.get(texts[start + n], "?") if texts[start + n] else "-"
                 keep = ~pad[n]
                 if not keep.any():  # every target past the copy's end or in an excluded try: nothing to compare
                     continue

@@ -86,7 +86,6 @@ def main(argv: list[str]) -> None:
     layout = DatasetLayout.from_config(cfg)
     emb = instruction_embeddings(cfg, layout)
     policy = load_policy(default_run_dir(cfg, variant) / "policy.pt").eval()
-    code = np.asarray(emb[instruction], np.float32)
 
     def predict(batch: dict) -> np.ndarray:
         with torch.no_grad():
@@ -100,7 +99,7 @@ def main(argv: list[str]) -> None:
         ds = load_split(layout, split, low, emb, 1)
         per_arm = ds.n_joints // len(ds.leaders)
         angle_cols = np.array([a * per_arm + j for a in range(len(ds.leaders)) for j in range(per_arm - 1)])
-        in_sub = np.all(ds.instruction_table[ds.instruction[ds.rows]] == code, axis=1)
+        in_sub = ds.instructions() == instruction
         for level in (int(v) for v in levels.split(",")):
             picked: dict[str, int] = {}
             for k in np.flatnonzero(in_sub & (ds.spr_bin[ds.rows] == level)):

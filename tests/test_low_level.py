@@ -301,6 +301,11 @@ def test_dataset_follows_the_dabi_contract(make_cfg, synthetic):
     assert item["state"].shape == (15,) and item["actions"].shape == (10, 15)
     assert torch.equal(item["actions"][0], torch.from_numpy(train.leader[1]))  # next leader state
     assert torch.equal(item["instruction"], torch.from_numpy(emb[INSTRUCTIONS[0]]))
+    # Every sample's instruction text is the one whose embedding it carries.
+    texts = train.instructions()
+    assert texts.shape == (len(train),) and set(texts) <= set(INSTRUCTIONS) and len(set(texts)) > 1
+    for k in (0, len(train) // 2, len(train) - 1):
+        assert torch.equal(train[k]["instruction"], torch.from_numpy(emb[texts[k]]))
     # The last step of the first copy: every target is past the copy's end, padded with its last state.
     last = train[59]
     assert last["is_pad"].all()
@@ -311,6 +316,7 @@ def test_dataset_follows_the_dabi_contract(make_cfg, synthetic):
     assert stats.state_mean.shape == (15,)
     nf = load_split(layout, "train", dict(low, variant="bi_act_no_force"), None, 3)
     assert nf[0]["state"].shape == (10,) and "instruction" not in nf[0] and len(nf) == 2 * 2 * 20
+    assert set(nf.instructions()) == {""}
     with pytest.raises(LowLevelDataError, match="no embedding for instruction"):
         load_split(layout, "train", low, {"other": np.zeros(12, np.float32)}, 1)
 

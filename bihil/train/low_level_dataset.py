@@ -191,6 +191,7 @@ class LowLevelDataset(Dataset):
             raise LowLevelDataError(f"{where}: every sample's first target is an excluded step")
 
         self.instruction = None
+        self.instruction_texts: list[str] = []  # code -> the instruction it stands for
         self.instruction_dim = 0
         if v.instruction:
             if not instruction_embeddings:
@@ -200,12 +201,19 @@ class LowLevelDataset(Dataset):
             unknown = sorted(set(vocab) - set(instruction_embeddings))
             if unknown:
                 raise LowLevelDataError(f"{where}: no embedding for instruction(s) {unknown[:3]} (run the embed stage)")
+            self.instruction_texts = vocab
             self.instruction_table = np.stack([np.asarray(instruction_embeddings[n], np.float32) for n in vocab])
             self.instruction = codes.indices.to_numpy().astype(np.int64)
             self.instruction_dim = self.instruction_table.shape[1]
 
     def __len__(self) -> int:
         return len(self.rows)
+
+    def instructions(self) -> np.ndarray:
+        """(len(self),) the instruction text of every sample (empty strings for a variant without one)."""
+        if self.instruction is None:
+            return np.full(len(self.rows), "", dtype=object)
+        return np.asarray(self.instruction_texts, dtype=object)[self.instruction[self.rows]]
 
     def info(self) -> DatasetInfo:
         img = self.images(int(self.rows[0]))
