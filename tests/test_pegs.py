@@ -323,6 +323,44 @@ def test_a_searching_hand_sets_the_peg_down_beside_its_hole_and_slides_it_over()
         plan({"search_miss": [0.004, 0.012], "search_cone": 4.0})
 
 
+def test_a_spiral_search_goes_round_from_where_it_set_the_peg_down_until_the_peg_drops():
+    """task.scene.spiral_pitch: after the touch, steps along an Archimedean spiral around the touch point (not
+    toward the hole), out past the largest miss, each a contact move that looks; at a step the hand goes on round
+    while the peg rests on the board and presses in once it has dropped; a bad setting is refused by name."""
+    cam = {"width": 64, "height": 48}
+    name = "rectangle"
+    subs = [{"name": f"pick_{name}", "instruction": "x"}, {"name": f"insert_{name}", "instruction": "y"}]
+    cfg = {"search_miss": [0.004, 0.008], "spiral_pitch": 0.003}
+    scene = pegs.build_scene(cfg, "default", np.random.default_rng(3), cam, 0.01)
+    model = scene.spec.compile()
+    data = mujoco.MjData(model)
+    pair = scene.pairs[scene.facts["pegs"][name]["pair"]]
+    plan = pegs.make_plan(scene, subs, _op(), np.random.default_rng(0))
+    wps = plan[1].waypoints[pair.name]
+    at = np.array([base_to_world(pair, w.pose[:3]) for w in wps])
+    steps = [k for k, w in enumerate(wps) if w.look and w.contact]
+    assert steps == list(range(4, 4 + len(steps))) and len(steps) > 20  # carry, descend, rim, touch, the spiral
+    touch, press = at[3], at[steps[-1] + 1]
+    r = np.linalg.norm(at[steps][:, :2] - touch[:2], axis=1)
+    assert np.all(np.diff(r) > 0) and 0.008 < r[-1] <= 0.008 + 0.003 + 0.002  # outwards, past the largest miss
+    assert np.allclose(at[steps][:, 2], touch[2])  # pressing on the board all the way round
+    assert np.all(np.linalg.norm(np.diff(at[[3, *steps]][:, :2], axis=0), axis=1) < 0.0025)  # steps of ~2 mm
+    assert 0.004 <= np.linalg.norm(touch[:2] - press[:2]) <= 0.008  # the press is at the hole, the touch beside it
+    s = PegsScene.from_cfg(scene.facts["scene"])
+    top = s.base_thickness + s.depth
+    k = steps[5]
+    for depth, expect in ((0.0, len(wps) - k), (0.002, len(wps) - steps[-1] - 1)):
+        _place(model, data, scene, name, np.array([*touch[:2], top - depth]))
+        rest = plan[1].refine(data, k, False)[pair.name]
+        assert len(rest) == expect  # on the board: the spiral from this step; dropped: press, let go, retreat, park
+        assert rest[0].pose == wps[k if depth == 0.0 else steps[-1] + 1].pose
+    with pytest.raises(ValueError, match="spiral_pitch"):
+        pegs.make_plan(
+            pegs.build_scene({**cfg, "spiral_pitch": -0.001}, "default", np.random.default_rng(3), cam, 0.01),
+            subs, _op(), np.random.default_rng(0),
+        )  # fmt: skip
+
+
 # --- a recorded episode ----------------------------------------------------------------------------------------
 def test_a_short_recording_has_every_arm_and_camera_and_the_first_pick(make_cfg, tmp_path):
     from bihil.record.recorder import record_episode

@@ -84,6 +84,16 @@ class PegsLayout:
     # `converge_timeout_s`): pressing 2 mm, the round peg of recorder episode 27 lagged 3.5 mm behind the hand
     # when the clock ran out, and the press from there tipped it over.
     slide_converges: bool = False
+    # Instead of the slide (which goes to where the hole is), a spiral (pitch [m], 0: off): from where it set the
+    # peg down the hand traces an Archimedean spiral outwards, pressing lightly, in steps of `spiral_step` at
+    # `spiral_speed` [m/s, before sim.operator.speed], and feels at the end of each step whether the peg dropped
+    # `spiral_drop` into the board; then it presses in. It needs no knowledge of which way the hole lies, only
+    # that it is within the spiral (`search_miss`'s max + one pitch): what a person does on a bilateral leader,
+    # and what a trained low level that sets the peg down a few mm off could repeat.
+    spiral_pitch: float = 0.0
+    spiral_step: float = 0.002
+    spiral_speed: float = 0.012
+    spiral_drop: float = 0.0004  # 1 mm: the hexagon caught 0.6 mm deep on the chamfer, was dragged on and tipped 16 deg
     retreat: float = 0.05  # up after letting go
     # ... then out of the other arm's way: a hand parked over the board blocks the other arm at the next hole
     # (measured: seed 0's round peg missed its hole by 5 mm with the left hand parked over the hexagon's).
@@ -290,14 +300,14 @@ def make_plan(
         searching = bool(miss.any())
         touch = board_top - layout.search_press
         on_board = {"contact": True, "dwell": 0.2}
-        search = (
-            [
-                (touch, "aside", GRIP_CLOSE, layout.touch_s, on_board),
-                (touch, False, GRIP_CLOSE, layout.slide_s, {} if layout.slide_converges else on_board),
-            ]
-            if searching
-            else []
-        )
+        spiral = _spiral(layout)  # checked even with the search off
+        spiral = spiral if searching else []
+        if spiral:
+            step_s, feel = layout.spiral_step / layout.spiral_speed / speed, {"contact": True, "look": True}
+            tail = [(touch, ("spiral", k), GRIP_CLOSE, step_s, feel) for k in range(len(spiral))]
+        else:
+            tail = [(touch, False, GRIP_CLOSE, layout.slide_s, {} if layout.slide_converges else on_board)]
+        search = [(touch, "aside", GRIP_CLOSE, layout.touch_s, on_board), *tail] if searching else []
         aside = "aside" if searching else False
         for z, noisy, grip, base_s, kw in (
             (board_top + layout.carry_gap, True, GRIP_CLOSE, layout.carry_s, {}),
@@ -309,6 +319,9 @@ def make_plan(
             (board_top + layout.retreat, True, GRIP_OPEN, layout.retreat_s, {}),
             (None, True, GRIP_OPEN, layout.park_s, {}),
         ):
+            if isinstance(noisy, tuple):  # a spiral step: around where the peg was set down, on the clock
+                moves.append((z, miss + spiral[noisy[1]], grip, base_s, kw))
+                continue
             n = miss if noisy == "aside" else noise() if noisy else np.zeros(3)
             moves.append((z, n, grip, dur(base_s), kw))
 
@@ -349,8 +362,24 @@ def make_plan(
             planned["targets"] = planned["targets"][:first] + targets[first:]
             return waypoints(targets, first)
 
+        refine = realign if realign_on else None
+        if spiral:
+            first_step = next(i for i, m in enumerate(moves) if m[4].get("look") and m[0] == touch)
+            press_at = first_step + len(spiral)
+
+            def refine(data, first, now, name=peg.name, realign=refine, first_step=first_step, press_at=press_at,
+                       planned=planned, nominal=nominal, waypoints=waypoints):  # fmt: skip
+                """Over the hole as before (realign); at each spiral step: has the peg dropped into the board?
+                Then press in, else go on round."""
+                if first < first_step:
+                    return realign(data, first, now) if realign is not None else nominal[first:]
+                dropped = board_top - float(data.body(f"peg_{name}").xpos[2]) > layout.spiral_drop
+                if planned["targets"]:
+                    return waypoints(planned["targets"], press_at if dropped else first)
+                return nominal[press_at:] if dropped else nominal[first:]
+
         steps[f"pick_{peg.name}"] = (pair.name, pick, None)
-        steps[f"insert_{peg.name}"] = (pair.name, nominal, realign if realign_on else None)
+        steps[f"insert_{peg.name}"] = (pair.name, nominal, refine)
     plan = []
     for sub in subtasks:
         if sub["name"] not in steps:
@@ -377,6 +406,25 @@ def _search_miss(layout: PegsLayout, rng: np.random.Generator, toward_base: floa
     if cone is not None:
         a = toward_base + a / math.pi * float(cone)
     return np.array([r * math.cos(a), r * math.sin(a), 0.0])
+
+
+def _spiral(layout: PegsLayout) -> list[np.ndarray]:
+    """The spiral search's steps (world x, y, 0 offsets from where the peg was set down), out to the largest miss
+    plus one pitch; empty with `spiral_pitch` 0."""
+    pitch, step = float(layout.spiral_pitch), float(layout.spiral_step)
+    if pitch == 0.0:
+        return []
+    if pitch < 0 or step <= 0 or layout.spiral_speed <= 0 or layout.spiral_drop <= 0:
+        raise ValueError(
+            f"task.scene: spiral_pitch {pitch} must be >= 0 and spiral_step {step}, spiral_speed "
+            f"{layout.spiral_speed}, spiral_drop {layout.spiral_drop} > 0"
+        )
+    r_max, b = float(layout.search_miss[1]) + pitch, pitch / (2 * math.pi)
+    out, phi = [], 0.0
+    while b * phi <= r_max:
+        phi += step / math.hypot(b * phi, b) if phi else math.sqrt(2 * step / b)  # arc length ~ step per step
+        out.append(np.array([b * phi * math.cos(phi), b * phi * math.sin(phi), 0.0]))
+    return out
 
 
 def _one(pair: str, waypoints: list[Waypoint] | None) -> dict[str, list[Waypoint]] | None:
