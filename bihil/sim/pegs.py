@@ -93,7 +93,9 @@ class PegsLayout:
     spiral_pitch: float = 0.0
     spiral_step: float = 0.002
     spiral_speed: float = 0.012
-    spiral_drop: float = 0.0004  # 1 mm: the hexagon caught 0.6 mm deep on the chamfer, was dragged on and tipped 16 deg
+    # At 1 mm the hexagon of recorder episode 0 caught 0.6 mm deep on the chamfer, was dragged on and tipped 16 deg
+    # (bench/pegs.py, docs/results.md 2026-12-25). A spiral that ends without a drop presses in at the hole.
+    spiral_drop: float = 0.0004
     retreat: float = 0.05  # up after letting go
     # ... then out of the other arm's way: a hand parked over the board blocks the other arm at the next hole
     # (measured: seed 0's round peg missed its hole by 5 mm with the left hand parked over the hexagon's).
