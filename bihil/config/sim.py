@@ -85,9 +85,11 @@ class OperatorConfig:
     # as above (0: off, the default: the hand carries steadily). Without it no demonstration shows a carried peg
     # or cup off its path: the hand is on it at every phase, so what the gripper camera shows at a phase is
     # the same in every demonstration, and nothing there ties a carry's end to what that camera sees
-    # (bench/low_swap.py: the pegs low level's target follows that camera by 0.00). Pegs at 0.02 (docs/results.md,
-    # 2026-12-25, one training run): the peg follows its hole (slopes 0.81 / 0.95 against 0.51 / -0.09) and the
-    # camera counts (0.16), but 8 of the 42 demonstrations fail a later insertion (none without): off.
+    # (bench/low_swap.py: the pegs low level's target follows that camera by 0.00). Pegs at 0.02, with the steady
+    # approach to the rim (Waypoint.steady; 34 of 42 demonstrations complete without it, 40 with it): the learned
+    # insertion misses by a median 7.8 mm (none within the chamfer), its peg follows the hole with slopes 0.45 /
+    # 0.00 (0.51 / -0.09 without the wobble); cups at 0.01: first / second nesting 19 / 2 of 20 against 16 / 5
+    # (docs/results.md, 2026-12-25, one training run each): off.
     wobble_carry_rad: float = 0.0
     # A person who sees that a subtask did not work (the drawer still shut after the pull, the ball still on the
     # table) tries it again: this many more times per subtask, the subtask's moves from the start, while every

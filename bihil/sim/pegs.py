@@ -344,7 +344,8 @@ def make_plan(
                 for (pos, oyaw), (_, _, grip, d, kw) in list(zip(targets, moves, strict=True))[first:]
             ]
 
-        nominal = waypoints(insertion(_yaw_mat(ins_yaw) @ grasp.point, ins_yaw + math.pi / 2 + grasp.flip))
+        planned_at_start = insertion(_yaw_mat(ins_yaw) @ grasp.point, ins_yaw + math.pi / 2 + grasp.flip)
+        nominal = waypoints(planned_at_start)
         lifted = (np.array([g_world[0], g_world[1], lift_z]), open_yaw)  # where the pick left the hand
         planned: dict[str, list] = {"targets": []}
 
@@ -370,15 +371,13 @@ def make_plan(
             press_at = first_step + len(spiral)
 
             def refine(data, first, now, name=peg.name, realign=refine, first_step=first_step, press_at=press_at,
-                       planned=planned, nominal=nominal, waypoints=waypoints):  # fmt: skip
+                       planned=planned, start=planned_at_start, waypoints=waypoints):  # fmt: skip
                 """Over the hole as before (realign); at each spiral step: has the peg dropped into the board?
-                Then press in, else go on round."""
+                Then press in, else go on round (along the realigned targets, or the plan's without realign)."""
                 if first < first_step:
-                    return realign(data, first, now) if realign is not None else nominal[first:]
+                    return realign(data, first, now) if realign is not None else waypoints(start, first)
                 dropped = board_top - float(data.body(f"peg_{name}").xpos[2]) > layout.spiral_drop
-                if planned["targets"]:
-                    return waypoints(planned["targets"], press_at if dropped else first)
-                return nominal[press_at:] if dropped else nominal[first:]
+                return waypoints(planned["targets"] or start, press_at if dropped else first)
 
         steps[f"pick_{peg.name}"] = (pair.name, pick, None)
         steps[f"insert_{peg.name}"] = (pair.name, nominal, refine)
