@@ -344,6 +344,10 @@ def test_a_spiral_search_goes_round_from_where_it_set_the_peg_down_until_the_peg
     r = np.linalg.norm(at[steps][:, :2] - touch[:2], axis=1)
     assert np.all(np.diff(r) > 0) and 0.008 < r[-1] <= 0.008 + 0.003 + 0.002  # outwards, past the largest miss
     assert np.allclose(at[steps][:, 2], touch[2])  # pressing on the board all the way round
+    layout = pegs.PegsLayout(**scene.facts["layout"])
+    assert at[2][2] - touch[2] == pytest.approx(layout.rim_gap + layout.spiral_press)  # lighter than the slide's
+    assert layout.spiral_press < layout.search_press
+    assert all(wps[k].dwell == layout.spiral_dwell_s > 0 for k in steps)  # it rests at each step's end
     assert np.all(np.linalg.norm(np.diff(at[[3, *steps]][:, :2], axis=0), axis=1) < 0.0025)  # steps of ~2 mm
     assert 0.004 <= np.linalg.norm(touch[:2] - press[:2]) <= 0.008  # the press is at the hole, the touch beside it
     s = PegsScene.from_cfg(scene.facts["scene"])
@@ -354,11 +358,12 @@ def test_a_spiral_search_goes_round_from_where_it_set_the_peg_down_until_the_peg
         rest = plan[1].refine(data, k, False)[pair.name]
         assert len(rest) == expect  # on the board: the spiral from this step; dropped: press, let go, retreat, park
         assert rest[0].pose == wps[k if depth == 0.0 else steps[-1] + 1].pose
-    with pytest.raises(ValueError, match="spiral_pitch"):
-        pegs.make_plan(
-            pegs.build_scene({**cfg, "spiral_pitch": -0.001}, "default", np.random.default_rng(3), cam, 0.01),
-            subs, _op(), np.random.default_rng(0),
-        )  # fmt: skip
+    for bad in ({"spiral_pitch": -0.001}, {"spiral_press": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            pegs.make_plan(
+                pegs.build_scene({**cfg, **bad}, "default", np.random.default_rng(3), cam, 0.01),
+                subs, _op(), np.random.default_rng(0),
+            )  # fmt: skip
 
 
 # --- a recorded episode ----------------------------------------------------------------------------------------

@@ -93,6 +93,13 @@ class PegsLayout:
     spiral_pitch: float = 0.0
     spiral_step: float = 0.002
     spiral_speed: float = 0.012
+    # Pressing 1 mm (the touch too) and resting 0.1 s at each step's end: with 2 mm and no rest the round peg of
+    # recorder episode 15 crossed its hole 2.5 mm off centre without dropping, caught the chamfer's edge and tipped
+    # 8 deg, and the three-prong of episode 10 passed its hole three times; at half the speed instead of the rest
+    # the round peg of episode 5 crossed 0.4 mm off centre without dropping (bench/pegs.py, docs/results.md
+    # 2026-12-25).
+    spiral_press: float = 0.001
+    spiral_dwell_s: float = 0.1
     # At 1 mm the hexagon of recorder episode 0 caught 0.6 mm deep on the chamfer, was dragged on and tipped 16 deg
     # (bench/pegs.py, docs/results.md 2026-12-25). A spiral that ends without a drop presses in at the hole.
     spiral_drop: float = 0.0004
@@ -300,12 +307,15 @@ def make_plan(
         short = np.asarray(pair.base_pos)[:2] - hole[:2]  # the way back to the arm's base
         miss = _search_miss(layout, rng, math.atan2(short[1], short[0]))  # added to the targets marked `aside` below
         searching = bool(miss.any())
-        touch = board_top - layout.search_press
-        on_board = {"contact": True, "dwell": 0.2}
         spiral = _spiral(layout)  # checked even with the search off
         spiral = spiral if searching else []
+        touch = board_top - (layout.spiral_press if spiral else layout.search_press)
+        on_board = {"contact": True, "dwell": 0.2}
         if spiral:
-            step_s, feel = layout.spiral_step / layout.spiral_speed / speed, {"contact": True, "look": True}
+            step_s, feel = (
+                layout.spiral_step / layout.spiral_speed / speed,
+                {"contact": True, "look": True, "dwell": layout.spiral_dwell_s},
+            )
             tail = [(touch, ("spiral", k), GRIP_CLOSE, step_s, feel) for k in range(len(spiral))]
         else:
             tail = [(touch, False, GRIP_CLOSE, layout.slide_s, {} if layout.slide_converges else on_board)]
@@ -415,10 +425,10 @@ def _spiral(layout: PegsLayout) -> list[np.ndarray]:
     pitch, step = float(layout.spiral_pitch), float(layout.spiral_step)
     if pitch == 0.0:
         return []
-    if pitch < 0 or step <= 0 or layout.spiral_speed <= 0 or layout.spiral_drop <= 0:
+    if pitch < 0 or step <= 0 or layout.spiral_speed <= 0 or layout.spiral_drop <= 0 or layout.spiral_press <= 0:
         raise ValueError(
             f"task.scene: spiral_pitch {pitch} must be >= 0 and spiral_step {step}, spiral_speed "
-            f"{layout.spiral_speed}, spiral_drop {layout.spiral_drop} > 0"
+            f"{layout.spiral_speed}, spiral_drop {layout.spiral_drop}, spiral_press {layout.spiral_press} > 0"
         )
     r_max, b = float(layout.search_miss[1]) + pitch, pitch / (2 * math.pi)
     out, phi = [], 0.0
