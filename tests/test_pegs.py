@@ -358,6 +358,17 @@ def test_a_spiral_search_goes_round_from_where_it_set_the_peg_down_until_the_peg
         rest = plan[1].refine(data, k, False)[pair.name]
         assert len(rest) == expect  # on the board: the spiral from this step; dropped: press, let go, retreat, park
         assert rest[0].pose == wps[k if depth == 0.0 else steps[-1] + 1].pose
+    # spiral_catch_deg: a peg on the board that has tipped since the touch caught the hole's edge: the press
+    tipped = (math.cos(math.radians(1.5)), math.sin(math.radians(1.5)), 0.0, 0.0)  # 3 deg about x
+    for catch, expect in ((0.0, len(wps) - k), (1.0, len(wps) - steps[-1] - 1)):
+        caught = pegs.build_scene({**cfg, "spiral_catch_deg": catch}, "default", np.random.default_rng(3), cam, 0.01)
+        plan = pegs.make_plan(caught, subs, _op(), np.random.default_rng(0))  # a fresh plan: its own touch tilt
+        m2 = caught.spec.compile()
+        d2 = mujoco.MjData(m2)
+        _place(m2, d2, caught, name, np.array([*touch[:2], top]))
+        plan[1].refine(d2, steps[0], False)  # at the touch: upright
+        _place(m2, d2, caught, name, np.array([*touch[:2], top]), tipped)
+        assert len(plan[1].refine(d2, k, False)[pair.name]) == expect
     for bad in ({"spiral_pitch": -0.001}, {"spiral_press": 0.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             pegs.make_plan(

@@ -100,6 +100,8 @@ class PegsLayout:
     # 2026-12-25).
     spiral_press: float = 0.001
     spiral_dwell_s: float = 0.1
+    # A peg tipped this much more [deg] than at the touch has caught the hole's edge: press in there too (0: off).
+    spiral_catch_deg: float = 0.0
     # At 1 mm the hexagon of recorder episode 0 caught 0.6 mm deep on the chamfer, was dragged on and tipped 16 deg
     # (bench/pegs.py, docs/results.md 2026-12-25). A spiral that ends without a drop presses in at the hole.
     spiral_drop: float = 0.0004
@@ -382,12 +384,18 @@ def make_plan(
 
             def refine(data, first, now, name=peg.name, realign=refine, first_step=first_step, press_at=press_at,
                        planned=planned, start=planned_at_start, waypoints=waypoints):  # fmt: skip
-                """Over the hole as before (realign); at each spiral step: has the peg dropped into the board?
-                Then press in, else go on round (along the realigned targets, or the plan's without realign)."""
+                """Over the hole as before (realign); at each spiral step: has the peg dropped into the board, or
+                tipped in the fingers since the touch (caught on the hole's edge)? Then press in, else go on round
+                (along the realigned targets, or the plan's without realign)."""
                 if first < first_step:
                     return realign(data, first, now) if realign is not None else waypoints(start, first)
-                dropped = board_top - float(data.body(f"peg_{name}").xpos[2]) > layout.spiral_drop
-                return waypoints(planned["targets"] or start, press_at if dropped else first)
+                body = data.body(f"peg_{name}")
+                tilt = math.degrees(math.acos(min(1.0, abs(float(body.xmat[8])))))
+                if first == first_step:
+                    planned["tilt"] = tilt
+                caught = 0 < layout.spiral_catch_deg < tilt - planned.get("tilt", tilt)
+                dropped = board_top - float(body.xpos[2]) > layout.spiral_drop
+                return waypoints(planned["targets"] or start, press_at if dropped or caught else first)
 
         steps[f"pick_{peg.name}"] = (pair.name, pick, None)
         steps[f"insert_{peg.name}"] = (pair.name, nominal, refine)
