@@ -48,10 +48,13 @@ class InsertProbe:
         subtasks = self.cfg["task"]["subtasks"]
         i = len(world.tracker.completed)
         sub = subtasks[i]["name"] if i < len(subtasks) else ""
-        if not sub.startswith("insert_") or sub in self._seen:
+        if not sub.startswith("insert_"):
             return
         peg, st, data = sub.removeprefix("insert_"), self._state, world.data
         depth = st.depth(peg, data)
+        if sub in self._seen:
+            self._search(self.events[-1], depth, np.asarray(data.xpos[st.body[peg]][:2], dtype=float), world.dt)
+            return
         if depth < -LIFTED_M:
             self._lifted.add(sub)
         if sub not in self._lifted or depth < -RIM_M:
@@ -69,7 +72,35 @@ class InsertProbe:
             "hole_mm": (hole[:2] * mm).tolist(), "peg_mm": (bottom[:2] * mm).tolist(),
             "tcp_mm": (tcp[:2] * mm).tolist(),
             "in_hand_mm": (in_hand[:2] * mm).tolist(), "miss_mm": float(np.linalg.norm(bottom[:2] - hole[:2]) * mm),
+            "search": {"on_board_s": 0.0, "path_mm": 0.0, "turns": 0.0, "closest_mm": None},
         })  # fmt: skip
+        self._last = (bottom[:2].copy(), None)
+
+    def _search(self, event: dict[str, Any], depth: float, xy, dt: float) -> None:
+        """While the peg of `event` rests at the rim (on the board or in its hole) until its subtask completes: the
+        time there, the path its bottom traces, the turns it makes around the point where it first met the board
+        (a spiral search makes several, a slide none) and its closest approach to the hole's centre."""
+        import math
+
+        import numpy as np
+
+        if depth < -RIM_M:
+            return  # lifted off the board again
+        s, mm = event["search"], 1000.0
+        start = np.asarray(event["peg_mm"]) / mm
+        prev, angle = self._last
+        rel = xy - start
+        s["on_board_s"] = round(s["on_board_s"] + dt, 6)
+        s["path_mm"] += float(np.linalg.norm(xy - prev) * mm)
+        if np.linalg.norm(rel) > 0.001:  # the angle is defined a mm out from the touch point
+            a = math.atan2(rel[1], rel[0])
+            if angle is not None:
+                s["turns"] += ((a - angle + math.pi) % (2 * math.pi) - math.pi) / (2 * math.pi)
+            angle = a
+        hole = np.asarray(event["hole_mm"]) / mm
+        d = float(np.linalg.norm(xy - hole) * mm)
+        s["closest_mm"] = d if s["closest_mm"] is None else min(s["closest_mm"], d)
+        self._last = (xy.copy(), angle)
 
 
 def slopes(events: list[dict[str, Any]], target: str, actual: str) -> str:
@@ -114,6 +145,12 @@ def main(argv: list[str]) -> None:
     for sub, evs in by_sub.items():
         miss = np.array([e["miss_mm"] for e in evs])
         print(f"  {sub}: {len(evs)}, miss {np.median(miss):.1f}, within {int((miss <= CHAMFER_MM).sum())} / {len(evs)}")
+        searches = [e["search"] for e in evs]
+        turns = np.abs([x["turns"] for x in searches])
+        print(f"    at the rim afterwards: median {np.median([x['on_board_s'] for x in searches]):.1f} s, path "
+              f"{np.median([x['path_mm'] for x in searches]):.0f} mm, |turns| around the touch point median "
+              f"{np.median(turns):.1f} (max {turns.max():.1f}), closest to the hole median "
+              f"{np.median([x['closest_mm'] or 0.0 for x in searches]):.1f} mm")  # fmt: skip
         print(f"    peg on hole: {slopes(evs, 'hole_mm', 'peg_mm')}")
         for e in evs:
             e["needed_tcp_mm"] = [h - o for h, o in zip(e["hole_mm"], e["in_hand_mm"], strict=True)]

@@ -133,6 +133,35 @@ def test_insert_miss_writes_where_a_carried_peg_meets_the_board_once_per_inserti
     assert still.events == []
 
 
+def test_insert_miss_measures_the_search_on_the_board_a_spiral_from_a_slide():
+    """After the peg meets the board, the probe follows it while it stays at the rim: two circles around the touch
+    point are two turns and their path, a straight slide to the hole no turn; lifted off the board it counts nothing."""
+    im = _script("insert_miss")
+    cfg = {"task": {"subtasks": [{"name": "pick_round"}, {"name": "insert_round"}]}}
+    touch = np.array([0.103, 0.199])
+    n = 400
+    circle = [touch + 0.003 * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 4 * np.pi, n)]
+    slide = [touch + (np.array([0.10, 0.20]) - touch) * f for f in np.linspace(0, 1, n)]
+    got = {}
+    for name, path in (("spiral", circle), ("slide", slide)):
+        depths = [-0.03, -0.001] + [0.0] * n + [-0.03] * 5  # carried, at the rim, the search, lifted again
+        xy = [touch, touch, *path, *[path[-1] + [0.01, 0.0]] * 5]
+        world = _FakePegs(lambda k, d=depths: d[k])
+        probe = im.InsertProbe(cfg)
+        for k in range(len(depths)):
+            world.k = k
+            world.data.xpos[0, :2] = xy[k]
+            probe(k, world)
+        (e,) = probe.events
+        got[name] = e["search"]
+    spiral, slide = got["spiral"], got["slide"]
+    assert abs(spiral["turns"]) == pytest.approx(2.0, abs=0.02)
+    assert spiral["path_mm"] == pytest.approx(3.0 + 4 * np.pi * 3.0, rel=0.02)  # out to the circle, then round
+    assert spiral["on_board_s"] == pytest.approx(n * 0.01) and spiral["closest_mm"] < 0.3
+    assert abs(slide["turns"]) < 0.05 and slide["closest_mm"] == pytest.approx(0.0, abs=1e-6)
+    assert slide["path_mm"] == pytest.approx(np.hypot(3.0, 1.0), rel=0.02)
+
+
 def test_insert_miss_slopes_tell_a_hand_that_follows_the_hole_from_one_that_goes_to_one_spot():
     im = _script("insert_miss")
     holes = [[100.0 + d, 200.0 - d] for d in (-8.0, -3.0, 0.0, 4.0, 9.0)]
