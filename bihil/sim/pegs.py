@@ -101,7 +101,9 @@ class PegsLayout:
     spiral_press: float = 0.001
     spiral_dwell_s: float = 0.1
     # A peg tipped this much more [deg] than at the touch has caught the hole's edge: press in there too (0: off).
-    spiral_catch_deg: float = 0.0
+    # Recorder seeds 0-41 (bench/pegs.py, search_miss [0.004, 0.010], pitch 3 mm): 39 of 42 complete with 1 deg, 36
+    # without; the round peg of episode 6 caught 2.3 mm off centre three times and tipped 3-7 deg without it.
+    spiral_catch_deg: float = 1.0
     # At 1 mm the hexagon of recorder episode 0 caught 0.6 mm deep on the chamfer, was dragged on and tipped 16 deg
     # (bench/pegs.py, docs/results.md 2026-12-25). A spiral that ends without a drop presses in at the hole.
     spiral_drop: float = 0.0004
