@@ -307,7 +307,7 @@ def make_plan(
         # the fingers while it is carried. Looking only as the insertion started, the round peg of episode 9 sat
         # 3 mm off the axis, tipped 2.3 deg, on the rim; looking there, at the press, was too late: moved over,
         # the hand tipped the peg further (15 deg) instead of sliding it (bench/pegs.py, 2026-12-18).
-        moves, press = [], {"dwell": layout.press_dwell_s}
+        moves, press, first_step = [], {"dwell": layout.press_dwell_s}, -1
         short = np.asarray(pair.base_pos)[:2] - hole[:2]  # the way back to the arm's base
         miss = _search_miss(layout, rng, math.atan2(short[1], short[0]))  # added to the targets marked `aside` below
         searching = bool(miss.any())
@@ -336,6 +336,7 @@ def make_plan(
             (None, True, GRIP_OPEN, layout.park_s, {}),
         ):
             if isinstance(noisy, tuple):  # a spiral step: around where the peg was set down, on the clock
+                first_step = len(moves) if noisy[1] == 0 else first_step
                 moves.append((z, miss + spiral[noisy[1]], grip, base_s, kw))
                 continue
             n = miss if noisy == "aside" else noise() if noisy else np.zeros(3)
@@ -381,7 +382,6 @@ def make_plan(
 
         refine = realign if realign_on else None
         if spiral:
-            first_step = next(i for i, m in enumerate(moves) if m[4].get("look") and m[0] == touch)
             press_at = first_step + len(spiral)
 
             def refine(data, first, now, name=peg.name, realign=refine, first_step=first_step, press_at=press_at,
