@@ -53,7 +53,7 @@ class InsertProbe:
         peg, st, data = sub.removeprefix("insert_"), self._state, world.data
         depth = st.depth(peg, data)
         if sub in self._seen:
-            self._search(self.events[-1], depth, np.asarray(data.xpos[st.body[peg]][:2], dtype=float), world.dt)
+            self._search(self.events[-1], depth, np.asarray(data.xpos[st.body[peg]][:2], dtype=float), k * world.dt)
             return
         if depth < -LIFTED_M:
             self._lifted.add(sub)
@@ -74,9 +74,9 @@ class InsertProbe:
             "in_hand_mm": (in_hand[:2] * mm).tolist(), "miss_mm": float(np.linalg.norm(bottom[:2] - hole[:2]) * mm),
             "search": {"on_board_s": 0.0, "path_mm": 0.0, "turns": 0.0, "closest_mm": None},
         })  # fmt: skip
-        self._last = (bottom[:2].copy(), None)
+        self._last = (bottom[:2].copy(), None, k * world.dt)
 
-    def _search(self, event: dict[str, Any], depth: float, xy, dt: float) -> None:
+    def _search(self, event: dict[str, Any], depth: float, xy, t: float) -> None:
         """While the peg of `event` rests at the rim (on the board or in its hole) until its subtask completes: the
         time there, the path its bottom traces, the turns it makes around the point where it first met the board
         (a spiral search makes several, a slide none) and its closest approach to the hole's centre."""
@@ -84,13 +84,14 @@ class InsertProbe:
 
         import numpy as np
 
+        prev, angle, t_prev = self._last
         if depth < -RIM_M:
+            self._last = (xy.copy(), angle, t)
             return  # lifted off the board again
         s, mm = event["search"], 1000.0
         start = np.asarray(event["peg_mm"]) / mm
-        prev, angle = self._last
         rel = xy - start
-        s["on_board_s"] = round(s["on_board_s"] + dt, 6)
+        s["on_board_s"] = round(s["on_board_s"] + t - t_prev, 6)  # the probe runs at the referee's checks
         s["path_mm"] += float(np.linalg.norm(xy - prev) * mm)
         if np.linalg.norm(rel) > 0.001:  # the angle is defined a mm out from the touch point
             a = math.atan2(rel[1], rel[0])
@@ -100,7 +101,7 @@ class InsertProbe:
         hole = np.asarray(event["hole_mm"]) / mm
         d = float(np.linalg.norm(xy - hole) * mm)
         s["closest_mm"] = d if s["closest_mm"] is None else min(s["closest_mm"], d)
-        self._last = (xy.copy(), angle)
+        self._last = (xy.copy(), angle, t)
 
 
 def slopes(events: list[dict[str, Any]], target: str, actual: str) -> str:

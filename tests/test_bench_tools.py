@@ -147,11 +147,12 @@ def test_insert_miss_measures_the_search_on_the_board_a_spiral_from_a_slide():
         depths = [-0.03, -0.001] + [0.0] * n + [-0.03] * 5  # carried, at the rim, the search, lifted again
         xy = [touch, touch, *path, *[path[-1] + [0.01, 0.0]] * 5]
         world = _FakePegs(lambda k, d=depths: d[k])
+        world.dt = 0.001  # a physics step; the referee checks every 10th (100 Hz)
         probe = im.InsertProbe(cfg)
         for k in range(len(depths)):
             world.k = k
             world.data.xpos[0, :2] = xy[k]
-            probe(k, world)
+            probe(10 * k, world)
         (e,) = probe.events
         got[name] = e["search"]
     spiral, slide = got["spiral"], got["slide"]
