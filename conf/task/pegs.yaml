@@ -27,7 +27,9 @@ task:
     # 0 of 10 trials, 2 and 1 with task.scene.search_cone=0.785, against 1 and 2 without the search).
     search_miss: [0.0, 0.0]
     # With it, `spiral_pitch` (e.g. 0.003) makes the hand trace a spiral from where it set the peg down, not slide
-    # toward the hole: a search that needs no sense of where the hole lies (an option; docs/pegs.md).
+    # toward the hole: a search that needs no sense of where the hole lies (an option; docs/pegs.md). Measured
+    # 2026-12-25 (docs/results.md) with [0.004, 0.010] and 0.003: 39 of 42 scripted demonstrations complete, the oracle
+    # 19 / 20 through the closed loop, but a low level trained on such demonstrations does not spiral (0 / 10 inserted).
 sim:
   operator:
     # 1.6 (not the default 1.2): demonstrations of 49.0-51.6 s over 18 seeds, the paper's 50-55 s (docs/pegs.md).
