@@ -369,7 +369,7 @@ def test_a_spiral_search_goes_round_from_where_it_set_the_peg_down_until_the_peg
         plan[1].refine(d2, steps[0], False)  # at the touch: upright
         _place(m2, d2, caught, name, np.array([*touch[:2], top]), tipped)
         assert len(plan[1].refine(d2, k, False)[pair.name]) == expect
-    for bad in ({"spiral_pitch": -0.001}, {"spiral_press": 0.0}):
+    for bad in ({"spiral_pitch": -0.001}, {"spiral_press": 0.0}, {"spiral_dwell_s": -0.1}, {"spiral_catch_deg": -1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             pegs.make_plan(
                 pegs.build_scene({**cfg, **bad}, "default", np.random.default_rng(3), cam, 0.01),

@@ -435,10 +435,12 @@ def _spiral(layout: PegsLayout) -> list[np.ndarray]:
     pitch, step = float(layout.spiral_pitch), float(layout.spiral_step)
     if pitch == 0.0:
         return []
-    if pitch < 0 or step <= 0 or layout.spiral_speed <= 0 or layout.spiral_drop <= 0 or layout.spiral_press <= 0:
+    positive = (step, layout.spiral_speed, layout.spiral_drop, layout.spiral_press)
+    if pitch < 0 or min(positive) <= 0 or min(layout.spiral_dwell_s, layout.spiral_catch_deg) < 0:
         raise ValueError(
-            f"task.scene: spiral_pitch {pitch} must be >= 0 and spiral_step {step}, spiral_speed "
-            f"{layout.spiral_speed}, spiral_drop {layout.spiral_drop}, spiral_press {layout.spiral_press} > 0"
+            f"task.scene: spiral_pitch {pitch}, spiral_dwell_s {layout.spiral_dwell_s} and spiral_catch_deg "
+            f"{layout.spiral_catch_deg} must be >= 0, and spiral_step {step}, spiral_speed {layout.spiral_speed}, "
+            f"spiral_drop {layout.spiral_drop} and spiral_press {layout.spiral_press} > 0"
         )
     r_max, b = float(layout.search_miss[1]) + pitch, pitch / (2 * math.pi)
     out, phi = [], 0.0
