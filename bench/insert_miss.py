@@ -39,6 +39,7 @@ class InsertProbe:
         self._state = None
         self._seen: set[str] = set()
         self._lifted: set[str] = set()
+        self._last: tuple[Any, float | None, float] | None = None  # the search's last (xy, angle, time)
 
     def __call__(self, k: int, world) -> None:
         import numpy as np
@@ -72,8 +73,10 @@ class InsertProbe:
             "hole_mm": (hole[:2] * mm).tolist(), "peg_mm": (bottom[:2] * mm).tolist(),
             "tcp_mm": (tcp[:2] * mm).tolist(),
             "in_hand_mm": (in_hand[:2] * mm).tolist(), "miss_mm": float(np.linalg.norm(bottom[:2] - hole[:2]) * mm),
-            "search": {"on_board_s": 0.0, "path_mm": 0.0, "turns": 0.0, "closest_mm": None},
         })  # fmt: skip
+        # the search starts here, at the rim: its closest approach so far is this miss
+        self.events[-1]["search"] = {"on_board_s": 0.0, "path_mm": 0.0, "turns": 0.0,
+                                     "closest_mm": self.events[-1]["miss_mm"]}  # fmt: skip
         self._last = (bottom[:2].copy(), None, k * world.dt)
 
     def _search(self, event: dict[str, Any], depth: float, xy, t: float) -> None:
@@ -100,7 +103,7 @@ class InsertProbe:
             angle = a
         hole = np.asarray(event["hole_mm"]) / mm
         d = float(np.linalg.norm(xy - hole) * mm)
-        s["closest_mm"] = d if s["closest_mm"] is None else min(s["closest_mm"], d)
+        s["closest_mm"] = min(s["closest_mm"], d)
         self._last = (xy.copy(), angle, t)
 
 
@@ -151,7 +154,7 @@ def main(argv: list[str]) -> None:
         print(f"    at the rim afterwards: median {np.median([x['on_board_s'] for x in searches]):.1f} s, path "
               f"{np.median([x['path_mm'] for x in searches]):.0f} mm, |turns| around the touch point median "
               f"{np.median(turns):.1f} (max {turns.max():.1f}), closest to the hole median "
-              f"{np.median([x['closest_mm'] or 0.0 for x in searches]):.1f} mm")  # fmt: skip
+              f"{np.median([x['closest_mm'] for x in searches]):.1f} mm")  # fmt: skip
         print(f"    peg on hole: {slopes(evs, 'hole_mm', 'peg_mm')}")
         for e in evs:
             e["needed_tcp_mm"] = [h - o for h, o in zip(e["hole_mm"], e["in_hand_mm"], strict=True)]
