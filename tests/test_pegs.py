@@ -99,6 +99,32 @@ def test_a_bad_shape_is_refused_with_its_name():
     assert scene.pairs["left"].base_pos[1] == pytest.approx(0.31)
 
 
+def test_the_board_and_the_pegs_take_their_own_jitter_from_the_same_draws():
+    cam = {"width": 64, "height": 48}
+    task = pegs.build_scene({}, "default", np.random.default_rng(5), cam, 0.01).facts
+    fixed = pegs.build_scene({"board_jitter": 0.0}, "default", np.random.default_rng(5), cam, 0.01).facts
+    assert task["board"]["xy"] != [0.06, 0.0] and fixed["board"]["xy"] == [0.06, 0.0]
+    assert fixed["pegs"] == task["pegs"]  # the same draws for the pegs, whatever the board's jitter
+    wide = pegs.build_scene({"board_jitter": 0.02}, "default", np.random.default_rng(5), cam, 0.01).facts
+    assert wide["pegs"] == task["pegs"]
+    # The board's draw scaled: twice the task's jitter, twice the task's offset.
+    offset = np.subtract(task["board"]["xy"], [0.06, 0.0])
+    assert np.subtract(wide["board"]["xy"], [0.06, 0.0]) == pytest.approx(2 * offset, abs=2e-6)
+    with pytest.raises(ValueError, match="board_jitter must be >= 0"):
+        pegs.build_scene({"board_jitter": -0.001}, "default", np.random.default_rng(5), cam, 0.01)
+    # The pegs' own jitter: a third of the task's, a third of each peg's offset; the board as the seed's (a
+    # peg's yaw follows the arm's natural grasp at its place, so it moves a little with it).
+    tray = pegs.build_scene({"peg_jitter": 0.01 / 3}, "default", np.random.default_rng(5), cam, 0.01).facts
+    assert tray["board"] == task["board"]
+    for name, peg in task["pegs"].items():
+        nominal = np.array(pegs.PegsLayout().peg_xy[[n for n, _ in pegs.PegsLayout().peg_pair].index(name)])
+        assert np.subtract(tray["pegs"][name]["xy"], nominal) == pytest.approx(
+            np.subtract(peg["xy"], nominal) / 3, abs=2e-6
+        )
+    with pytest.raises(ValueError, match="peg_jitter must be >= 0"):
+        pegs.build_scene({"peg_jitter": -0.001}, "default", np.random.default_rng(5), cam, 0.01)
+
+
 # --- the fits in the rig -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", NAMES)
 def test_an_aligned_peg_goes_in_and_stays_put_for_5_s(name):

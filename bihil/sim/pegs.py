@@ -50,6 +50,9 @@ class PegsLayout:
 
     board_xy: tuple[float, float] = (0.06, 0.0)
     board_yaw: float = math.pi / 2  # the board's x (its row of holes) along world +y
+    # The board's own jitter [m] (None: the task's, sim.position_jitter_m, as every peg's; also in the recording,
+    # which sim.demo_position_jitter_m does not widen). 0 is a board fixed to the table, as FMB's is.
+    board_jitter: float | None = None
     # Which pair works on which peg, and the order of the subtasks' pegs is the task config's.
     peg_pair: tuple[tuple[str, str], ...] = (
         ("rectangle", "right"),
@@ -58,6 +61,9 @@ class PegsLayout:
         ("three_prong", "left"),
     )
     peg_xy: tuple[tuple[float, float], ...] = ((-0.09, -0.17), (0.13, -0.17), (-0.09, 0.17), (0.13, 0.17))
+    # The pegs' own place jitter [m] (None: the task's, as board_jitter): a tray or marks that set each peg down
+    # about where the demonstrations had it.
+    peg_jitter: float | None = None
     peg_yaw_jitter: float = 0.35  # [rad] each peg's start yaw, uniform around the arm's natural grasp yaw
     grasp_below_top: float = 0.004  # the TCP this far below a peg's top when grasping
     pad_margin: float = 0.001  # the 3-prong's pads stay this far clear of the notch beside the gripped arm
@@ -167,6 +173,16 @@ def _natural_opening(pair: ArmPair, xy: np.ndarray) -> float:
     return radial + math.pi / 2
 
 
+def _own_jitter(own: float | None, name: str, rng: np.random.Generator, jitter_m: float) -> np.ndarray:
+    """A seeded xy offset: the task's jitter, or the object's own (`task.scene.<name>`). Either takes two draws
+    from `rng`, so every other place and yaw stays that of the seed."""
+    if own is None:
+        return jitter(rng, jitter_m, 2)
+    if own < 0:
+        raise ValueError(f"task.scene.{name} must be >= 0 [m] or null, got {own}")
+    return jitter(rng, own, 2)
+
+
 def build_scene(
     scene_cfg: dict[str, Any],
     configuration: str,
@@ -190,11 +206,13 @@ def build_scene(
     if bad:
         raise ValueError(f"task.scene.peg_pair names pairs {bad}; the world has {sorted(scene.pairs)}")
     spec = scene.spec
-    board_xy = np.asarray(layout.board_xy, dtype=float) + jitter(rng, jitter_m, 2)
+    board_xy = np.asarray(layout.board_xy, dtype=float) + _own_jitter(
+        layout.board_jitter, "board_jitter", rng, jitter_m
+    )
     add_board(spec, s, (board_xy[0], board_xy[1], 0.0), layout.board_yaw)
     pegs = {}
     for peg, xy0 in zip(s.pegs, layout.peg_xy, strict=True):
-        xy = np.asarray(xy0, dtype=float) + jitter(rng, jitter_m, 2)
+        xy = np.asarray(xy0, dtype=float) + _own_jitter(layout.peg_jitter, "peg_jitter", rng, jitter_m)
         pair = scene.pairs[pair_of[peg.name]]
         # The peg's y faces across the natural opening, give or take the seeded yaw.
         yaw = _wrap(_natural_opening(pair, xy) - math.pi / 2 + float(jitter(rng, layout.peg_yaw_jitter)[0]))

@@ -20,6 +20,10 @@ task:
     - {name: pick_three_prong, instruction: "pick up the green three-prong peg with the left arm"}
     - {name: insert_three_prong, instruction: "insert the three-prong peg into the three-prong hole"}
   scene:
+    # The board's own jitter [m] (bihil/sim/pegs.py, PegsLayout.board_jitter; null: sim.position_jitter_m, +-10 mm).
+    board_jitter: null
+    # The pegs' own place jitter [m] (PegsLayout.peg_jitter; null: sim.position_jitter_m).
+    peg_jitter: null
     # The hand can feel for the hole (bihil/sim/pegs.py, PegsLayout.search_miss: e.g. [0.004, 0.014] sets each peg
     # down 4-14 mm beside its hole and slides it over). Off: measured 2026-12-23 night (docs/results.md), the
     # scripted oracle through the closed loop makes 20 / 20 without it and 17 / 20 with it (the round peg tips over
