@@ -191,6 +191,19 @@ def test_scene_config_is_checked(scene):
     with pytest.raises(ValueError, match="base_radius"):
         CupsScene.from_cfg({"base_radius": 0.03})
     assert CupsScene.from_cfg({"rim_radius": 0.02}).rim_radius == 0.02
+    with pytest.raises(ValueError, match="pyramid_jitter must be >= 0"):
+        CupsScene.from_cfg({"pyramid_jitter": -0.001})
+
+
+def test_the_pyramid_takes_its_own_jitter_from_the_same_draws():
+    from bihil.sim import cups
+
+    cam = {"width": 64, "height": 48}
+    task = cups.build_scene({}, "default", np.random.default_rng(4), cam, 0.01).facts
+    marked = cups.build_scene({"pyramid_jitter": 0.0}, "default", np.random.default_rng(4), cam, 0.01).facts
+    assert task["cups_start"]["base_centre"][:2] != [0.0, 0.0]
+    assert marked["cups_start"]["base_centre"][:2] == [0.0, 0.0]  # CupsScene.pyramid_xy
+    assert marked["pyramid_yaw"] == task["pyramid_yaw"]  # the turn is the seed's, whatever the place's jitter
 
 
 # --- the task on the bimanual world -------------------------------------------------------------------------

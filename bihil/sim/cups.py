@@ -107,6 +107,9 @@ class CupsScene:
     pyramid_gap: float = 0.010
     drop_clearance: float = 0.0005  # upper tiers start this far above their resting height
     yaw_jitter: float = 0.08  # seeded turn of the whole pyramid about its centre [rad]
+    # The pyramid's own place jitter [m] (None: the task's, sim.position_jitter_m): cups set out at a mark. The
+    # same seeded draws, so the turn and the cups' rings stay those of the seed.
+    pyramid_jitter: float | None = None
     # The scripted hands. Every grasp is from the arm's side (fingers level, pointing from the arm's base at
     # the cup, closing across): a top-down hand would sit over the stack that another cup comes down into.
     grasp_below_rim: float = 0.011  # TCP below the grasped (outermost) cup's rim: the pads end just under it
@@ -160,6 +163,8 @@ class CupsScene:
         return s
 
     def validate(self) -> None:
+        if self.pyramid_jitter is not None and self.pyramid_jitter < 0:
+            raise ValueError(f"cups scene: pyramid_jitter must be >= 0 [m] or null, got {self.pyramid_jitter}")
         if not 0 < self.base_radius < self.rim_radius:
             raise ValueError(f"cups scene: need 0 < base_radius ({self.base_radius}) < rim_radius ({self.rim_radius})")
         if self.wall_pieces < 8 or self.piece_overlap <= 1.0:
@@ -471,14 +476,15 @@ def build_scene(
     jitter_m: float = 0.01,
 ) -> Scene:
     """The bimanual base world (bihil.sim.bimanual) with the six cups in the 3-2-1 pyramid; the pyramid's
-    place (jitter_m in x and y) and turn (yaw_jitter) are seeded, and so is each cup's ring (nothing depends on
-    it, but no two episodes look alike)."""
+    place (jitter_m in x and y, or pyramid_jitter) and turn (yaw_jitter) are seeded, and so is each cup's ring
+    (nothing depends on it, but no two episodes look alike)."""
     if configuration not in CONFIGURATIONS:
         raise ValueError(f"cups task: configuration must be one of {list(CONFIGURATIONS)}, got {configuration!r}")
     world_cfg, own = BimanualWorld.take(scene_cfg)
     s = CupsScene.from_cfg(own)
     scene = build_world(world_cfg, camera_cfg)
-    centre = np.asarray(s.pyramid_xy, dtype=float) + jitter(rng, jitter_m, 2)
+    spread = jitter_m if s.pyramid_jitter is None else s.pyramid_jitter
+    centre = np.asarray(s.pyramid_xy, dtype=float) + jitter(rng, spread, 2)
     yaw = float(rng.uniform(-s.yaw_jitter, s.yaw_jitter))
     u = np.asarray(s.row_dir, dtype=float)
     row = (math.cos(yaw) * u[0] - math.sin(yaw) * u[1], math.sin(yaw) * u[0] + math.cos(yaw) * u[1])

@@ -22,6 +22,9 @@ task:
     - {name: place_stack, instruction: "set the stack of six cups down in the middle of the table"}
   scene:
     base_y: 0.33  # bases 0.33 m off the centre line: every cup 0.28-0.38 m from each arm, where a level grasp reaches
+    # The pyramid's own place jitter [m] (bihil/sim/cups.py, CupsScene.pyramid_jitter; null: sim.position_jitter_m,
+    # +-10 mm) and its turn [rad] (CupsScene.yaw_jitter's 0.08 unless set here).
+    pyramid_jitter: null
 sim:
   operator:
     stiffness: {alpha: [10.0, 14.0, 10.0, 3.0, 3.0, 2.0, 40.0]}
