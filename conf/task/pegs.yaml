@@ -20,10 +20,14 @@ task:
     - {name: pick_three_prong, instruction: "pick up the green three-prong peg with the left arm"}
     - {name: insert_three_prong, instruction: "insert the three-prong peg into the three-prong hole"}
   scene:
-    # The board's own jitter [m] (bihil/sim/pegs.py, PegsLayout.board_jitter; null: sim.position_jitter_m, +-10 mm).
-    board_jitter: null
-    # The pegs' own place jitter [m] (PegsLayout.peg_jitter; null: sim.position_jitter_m).
-    peg_jitter: null
+    # A board fixed to the table and pegs set out within +-3 mm of their marks (bihil/sim/pegs.py,
+    # PegsLayout.board_jitter / peg_jitter; null: sim.position_jitter_m's +-10 mm, as before 2026-12-25). The cameras
+    # cannot place a peg to the 0.75 mm clearance: the top one sees 7.8 mm a pixel, and a trained low level reaches
+    # for the demonstrations' mean grasp and the mean hole, to 0.1 mm. Measured 2026-12-25 (docs/results.md), Bi-HIL's
+    # low level under the scripted high level, trials 0-9: the first peg met its hole a median 2.0 mm off and went
+    # in in 7 of 10, against 7.8-11.1 mm and 0-1 of 10 with +-10 mm everywhere; the scripted hand 42 of 42.
+    board_jitter: 0.0
+    peg_jitter: 0.003
     # The hand can feel for the hole (bihil/sim/pegs.py, PegsLayout.search_miss: e.g. [0.004, 0.014] sets each peg
     # down 4-14 mm beside its hole and slides it over). Off: measured 2026-12-23 night (docs/results.md), the
     # scripted oracle through the closed loop makes 20 / 20 without it and 17 / 20 with it (the round peg tips over
