@@ -23,7 +23,9 @@ task:
   scene:
     base_y: 0.33  # bases 0.33 m off the centre line: every cup 0.28-0.38 m from each arm, where a level grasp reaches
     # The pyramid's own place jitter [m] (bihil/sim/cups.py, CupsScene.pyramid_jitter; null: sim.position_jitter_m,
-    # +-10 mm) and its turn [rad] (CupsScene.yaw_jitter's 0.08 unless set here).
+    # +-10 mm) and its turn [rad] (CupsScene.yaw_jitter's 0.08 unless set here). Left at the task's: measured
+    # 2026-12-25 (docs/results.md), +-3 mm and +-0.02 rad, Bi-HIL's low level under the scripted high level nests the
+    # first cup in 10 of 10 trials and the second in none, as with +-10 mm: it is not where the pyramid stands.
     pyramid_jitter: null
 sim:
   operator:
