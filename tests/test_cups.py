@@ -206,6 +206,48 @@ def test_the_pyramid_takes_its_own_jitter_from_the_same_draws():
     assert marked["pyramid_yaw"] == task["pyramid_yaw"]  # the turn is the seed's, whatever the place's jitter
 
 
+def test_a_grasp_off_its_height_carries_and_lets_go_by_the_cup(cups_cfg):
+    """A seeded grasp offset along the cup moves every held-cup waypoint of that hand by the same offset (the
+    cup goes where the plan puts it), and `t_settle` adds a wait, hand open, at the grasp pose."""
+    from bihil.sim import cups
+    from bihil.sim.task import GRIP_CLOSE, GRIP_OPEN
+
+    cfg = cups_cfg()
+    sim = cfg["sim"]
+
+    def left_nest(scene_over: dict) -> list:
+        scene_cfg = {**cfg["task"]["scene"], "pyramid_jitter": 0.0, **scene_over}
+        scene = cups.build_scene(scene_cfg, "default", np.random.default_rng(3), sim["camera"], 0.01)
+        plan = cups.make_plan(scene, cfg["task"]["subtasks"], sim["operator"], np.random.default_rng(5))
+        return plan[1].waypoints["left"]  # nest_middle_left: ready, then the pick and the place
+
+    def grip_and_release(wps: list) -> tuple[float, float]:
+        grip = next(w for w in wps if w.grip == GRIP_CLOSE and w.contact)
+        k = next(i for i, w in enumerate(wps) if i > 0 and w.grip == GRIP_OPEN and wps[i - 1].grip == GRIP_CLOSE)
+        return grip.pose[2], wps[k].pose[2]
+
+    g0, r0 = grip_and_release(left_nest({}))
+    offsets = []
+    for seed_lo, seed_hi in ((0.004, 0.006), (-0.002, 0.008)):
+        wps = left_nest({"grasp_height_jitter": [seed_lo, seed_hi]})
+        g, r = grip_and_release(wps)
+        dz = g - g0
+        assert seed_lo <= dz <= seed_hi
+        assert r - r0 == pytest.approx(dz, abs=1e-9)  # released with the cup where it would be
+        offsets.append(dz)
+    assert offsets[0] != offsets[1]
+    plain, settled = left_nest({}), left_nest({"t_settle": 0.3})
+    assert len(settled) == len(plain) + 1
+    k = next(i for i, w in enumerate(settled) if w.grip == GRIP_CLOSE) - 1
+    assert settled[k].grip == GRIP_OPEN and settled[k].pose == settled[k - 1].pose and settled[k].duration > 0
+    with pytest.raises(ValueError, match="grasp_height_jitter"):
+        cups.CupsScene.from_cfg({"grasp_height_jitter": [0.003, 0.001]})
+    with pytest.raises(ValueError, match="grasp_height_jitter"):
+        cups.CupsScene.from_cfg({"grasp_height_jitter": [0.0, 0.02]})
+    with pytest.raises(ValueError, match="t_settle"):
+        cups.CupsScene.from_cfg({"t_settle": -0.1})
+
+
 # --- the task on the bimanual world -------------------------------------------------------------------------
 
 # At the test profile's hand speed the right hand has the top cup in the right middle cup after ~6 s

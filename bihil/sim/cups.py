@@ -113,6 +113,14 @@ class CupsScene:
     # The scripted hands. Every grasp is from the arm's side (fingers level, pointing from the arm's base at
     # the cup, closing across): a top-down hand would sit over the stack that another cup comes down into.
     grasp_below_rim: float = 0.011  # TCP below the grasped (outermost) cup's rim: the pads end just under it
+    # Seeded offset [m] of each grasp along the cup (lo, hi; + is nearer the rim), drawn per pick; the hand then
+    # carries and lets go by where the cup is, not by where the hand is. (0, 0): every grasp at grasp_below_rim,
+    # no draw.
+    grasp_height_jitter: tuple[float, float] = (0.0, 0.0)
+    # The open hand waits this long at a single cup's grasp height before it squeezes (0: it squeezes on arrival).
+    # Not for the two stacks picked up together: with it there, 13 of 14 scripted recordings stopped at align_stacks
+    # (bench/demos.py 0:12 and 0:2, 2026-12-25).
+    t_settle: float = 0.0
     approach_up: float = 0.05  # the open hand comes down onto a cup from this far above its grasp height
     lift_up: float = 0.02  # a picked cup rises this far before it moves sideways
     carry_clear: float = 0.015  # ... and travels with its base this far above the rim it goes into
@@ -163,6 +171,14 @@ class CupsScene:
         return s
 
     def validate(self) -> None:
+        lo, hi = self.grasp_height_jitter
+        if not lo <= hi < self.grasp_below_rim:
+            raise ValueError(
+                f"cups scene: grasp_height_jitter {self.grasp_height_jitter} needs lo <= hi < grasp_below_rim"
+                f" ({self.grasp_below_rim}: a grasp above the rim holds nothing)"
+            )
+        if self.t_settle < 0:
+            raise ValueError(f"cups scene: t_settle must be >= 0 [s], got {self.t_settle}")
         if self.pyramid_jitter is not None and self.pyramid_jitter < 0:
             raise ValueError(f"cups scene: pyramid_jitter must be >= 0 [m] or null, got {self.pyramid_jitter}")
         if not 0 < self.base_radius < self.rim_radius:
@@ -523,6 +539,7 @@ class _Planner:
         for name, pair in scene.pairs.items():
             self.quat[name] = level
             self.pad_half[name] = _pad_half_height(pair.arm)
+        self.held_dz = dict.fromkeys(scene.pairs, 0.0)  # each hand's grasp offset along the cup it holds
 
     def dur(self, base: float) -> float:
         return base / self.speed * float(self.rng.uniform(1 - self.spread, 1 + self.spread))
@@ -544,14 +561,25 @@ class _Planner:
         """The TCP height that grasps a cup whose base is at base_z."""
         return base_z + self.rim - self.s.grasp_below_rim
 
-    def pick(self, pair: str, xy, base_z: float, lift_to: float) -> list[Waypoint]:
-        """Come down onto the cup at (xy, base_z) with the hand open, squeeze, lift its base to `lift_to`."""
-        s, z = self.s, self.tcp_z(base_z)
+    def held_z(self, pair: str, base_z: float) -> float:
+        """The TCP height of `pair`'s hand that puts the base of the cup it holds at base_z."""
+        return self.tcp_z(base_z) + self.held_dz[pair]
+
+    def pick(self, pair: str, xy, base_z: float, lift_to: float, settle: bool = False) -> list[Waypoint]:
+        """Come down onto the cup at (xy, base_z) with the hand open, (`settle`: wait there `t_settle`,) squeeze,
+        lift its base to `lift_to`."""
+        s = self.s
+        lo, hi = s.grasp_height_jitter
+        self.held_dz[pair] = float(self.rng.uniform(lo, hi)) if hi > lo else lo
+        z = self.held_z(pair, base_z)
+        at = self.wp(pair, xy, z, GRIP_OPEN, s.t_descend)
+        settle = [Waypoint(at.pose, GRIP_OPEN, self.dur(s.t_settle))] if settle and s.t_settle > 0 else []
         return [
             self.wp(pair, xy, z + s.approach_up, GRIP_OPEN, s.t_reach),
-            self.wp(pair, xy, z, GRIP_OPEN, s.t_descend),
+            at,
+            *settle,
             self.wp(pair, xy, z, GRIP_CLOSE, s.t_grip, noise=False, contact=True, dwell=0.2),
-            self.wp(pair, xy, self.tcp_z(lift_to), GRIP_CLOSE, s.t_lift, noise=False, steady=True),
+            self.wp(pair, xy, self.held_z(pair, lift_to), GRIP_CLOSE, s.t_lift, noise=False, steady=True),
         ]
 
     def release_base(self, pair: str, into_rim: float) -> float:
@@ -559,7 +587,7 @@ class _Planner:
         whose pads would come down onto that rim."""
         s = self.s
         base = into_rim - s.insert_depth
-        pad_low = self.tcp_z(base) - self.pad_half[pair]
+        pad_low = self.held_z(pair, base) - self.pad_half[pair]
         if pad_low < into_rim + s.pad_clearance:
             raise ValueError(
                 f"cups scene: grasp_below_rim {s.grasp_below_rim} / insert_depth {s.insert_depth} put the "
@@ -571,9 +599,9 @@ class _Planner:
         """Carry the held cup to over (xy) with its base at carry_base, lower it into the cup whose rim is at
         into_rim, let go and rise."""
         s = self.s
-        rel = self.tcp_z(self.release_base(pair, into_rim))
+        rel = self.held_z(pair, self.release_base(pair, into_rim))
         return [
-            self.wp(pair, xy, self.tcp_z(carry_base), GRIP_CLOSE, s.t_carry),
+            self.wp(pair, xy, self.held_z(pair, carry_base), GRIP_CLOSE, s.t_carry),
             self.wp(pair, xy, rel, GRIP_CLOSE, s.t_lower, steady=True),
             self.wp(pair, xy, rel, GRIP_CLOSE, s.t_steady, noise=False, contact=True, dwell=s.t_steady),
             self.wp(pair, xy, rel, GRIP_OPEN, s.t_release, noise=False, contact=True, dwell=0.15),
@@ -583,7 +611,7 @@ class _Planner:
 
     def pick_and_nest(self, pair: str, cup: str, cup_base: np.ndarray, into_xy, into_rim: float) -> list[Waypoint]:
         lift = max(cup_base[2] + self.s.lift_up, into_rim + self.s.carry_clear)
-        return self.pick(pair, cup_base[:2], cup_base[2], lift) + self.place(
+        return self.pick(pair, cup_base[:2], cup_base[2], lift, settle=True) + self.place(
             pair, cup_base[:2], into_xy, lift, into_rim
         )
 
@@ -623,12 +651,12 @@ def make_plan(
         "right": pl.pick("right", xy["base_right"], 0.0, right_base),
     }
     steps["align_stacks"] = {
-        "left": [pl.wp("left", goal, pl.tcp_z(s.merge_base_z), GRIP_CLOSE, s.t_carry, noise=False)],
-        "right": [pl.wp("right", goal, pl.tcp_z(right_base), GRIP_CLOSE, s.t_carry, noise=False)],
+        "left": [pl.wp("left", goal, pl.held_z("left", s.merge_base_z), GRIP_CLOSE, s.t_carry, noise=False)],
+        "right": [pl.wp("right", goal, pl.held_z("right", right_base), GRIP_CLOSE, s.t_carry, noise=False)],
     }
-    rel = pl.tcp_z(pl.release_base("right", centre_top_rim))
+    rel = pl.held_z("right", pl.release_base("right", centre_top_rim))
     hold_left = pl.wp(
-        "left", goal, pl.tcp_z(s.merge_base_z), GRIP_CLOSE, s.t_hold, noise=False, contact=True, dwell=0.1
+        "left", goal, pl.held_z("left", s.merge_base_z), GRIP_CLOSE, s.t_hold, noise=False, contact=True, dwell=0.1
     )
     steps["merge_stacks"] = {
         "left": [hold_left],
@@ -639,7 +667,7 @@ def make_plan(
             pl.ready("right", s.t_park),
         ],
     }
-    down = pl.tcp_z(-s.place_press)
+    down = pl.held_z("left", -s.place_press)
     steps["place_stack"] = {
         "left": [
             pl.wp("left", goal, down, GRIP_CLOSE, s.t_lower, noise=False, contact=True, dwell=0.2),
