@@ -28,7 +28,7 @@ from bihil.sim.peg_shapes import (
     polygon_area,
 )
 from bihil.sim.pegs_board import PegsScene
-from bihil.sim.task import base_to_world
+from bihil.sim.task import GRIP_CLOSE, base_to_world
 
 SCENE = PegsScene()
 NAMES = [p.name for p in SCENE.pegs]
@@ -123,6 +123,30 @@ def test_the_board_and_the_pegs_take_their_own_jitter_from_the_same_draws():
         )
     with pytest.raises(ValueError, match="peg_jitter must be >= 0"):
         pegs.build_scene({"peg_jitter": -0.001}, "default", np.random.default_rng(5), cam, 0.01)
+
+
+def test_a_hand_that_grasps_at_the_mark_closes_there_whatever_the_peg_jitter():
+    """task.scene.grasp_at_mark: the pick comes down and closes over the peg's mark, the peg off-centre in the
+    fingers by its jitter; off, over the peg. The same draws either way (the rest of the plan keeps its noise)."""
+    cam = {"width": 64, "height": 48}
+    name = "rectangle"
+    subs = [{"name": f"pick_{name}", "instruction": "x"}, {"name": f"insert_{name}", "instruction": "y"}]
+
+    def pick(scene_cfg):
+        scene = pegs.build_scene(scene_cfg, "default", np.random.default_rng(3), cam, 0.01)
+        pair = scene.pairs[scene.facts["pegs"][name]["pair"]]
+        wps = pegs.make_plan(scene, subs, _op(), np.random.default_rng(0))[0].waypoints[pair.name]
+        close = next(w for w in wps if w.grip == GRIP_CLOSE)
+        return scene.facts["pegs"][name]["xy"], base_to_world(pair, close.pose[:3])[:2], [w.duration for w in wps]
+
+    mark = pegs.PegsLayout().peg_xy[[n for n, _ in pegs.PegsLayout().peg_pair].index(name)]
+    peg_xy, over_peg, t_peg = pick({})
+    assert np.linalg.norm(np.subtract(peg_xy, mark)) > 0.002  # seed 3 sets the peg well off its mark
+    _, over_mark, t_mark = pick({"grasp_at_mark": True})
+    # The rectangle's grasp point is its centre: the hand closes over the peg, or over the mark.
+    np.testing.assert_allclose(over_peg, peg_xy, atol=1e-6)
+    np.testing.assert_allclose(over_mark, mark, atol=1e-6)
+    assert t_mark == t_peg
 
 
 # --- the fits in the rig -------------------------------------------------------------------------------------

@@ -65,6 +65,10 @@ class PegsLayout:
     # about where the demonstrations had it.
     peg_jitter: float | None = None
     peg_yaw_jitter: float = 0.35  # [rad] each peg's start yaw, uniform around the arm's natural grasp yaw
+    # The hand closes where the peg's mark is (`peg_xy`), not where the peg stands, as a trained hand does (it
+    # reaches for the demonstrations' mean grasp): the peg sits off-centre in the fingers by its place jitter, and
+    # the realign over the hole (sim.operator.realign) lines it up from there, which the demonstrations then show.
+    grasp_at_mark: bool = False
     grasp_below_top: float = 0.004  # the TCP this far below a peg's top when grasping
     pad_margin: float = 0.001  # the 3-prong's pads stay this far clear of the notch beside the gripped arm
     hover: float = 0.05  # above a peg before grasping it (TCP height over the grasp)
@@ -293,13 +297,14 @@ def make_plan(
         return base / speed * float(rng.uniform(1 - spread, 1 + spread))
 
     steps: dict[str, tuple[str, list[Waypoint]]] = {}
-    for peg in s.pegs:
+    for peg, mark in zip(s.pegs, layout.peg_xy, strict=True):
         info = facts["pegs"][peg.name]
         pair = scene.pairs[info["pair"]]
         xy, yaw = np.asarray(info["xy"]), float(info["yaw"])
         grasp = peg_grasp(s, layout, peg.name, pad_half, yaw, _natural_opening(pair, xy))
         open_yaw = yaw + math.pi / 2 + grasp.flip
-        g_world = np.array([xy[0], xy[1], 0.0]) + _yaw_mat(yaw) @ grasp.point
+        at = np.asarray(mark, dtype=float) if layout.grasp_at_mark else xy
+        g_world = np.array([at[0], at[1], 0.0]) + _yaw_mat(yaw) @ grasp.point
         noise = lambda: np.append(jitter(rng, layout.waypoint_noise, 2), 0.0)  # noqa: E731
 
         def wp(pos, oyaw, grip, base_s, pair=pair, **kw) -> Waypoint:
