@@ -216,7 +216,9 @@ def test_a_grasp_off_its_height_carries_and_lets_go_by_the_cup(cups_cfg):
     sim = cfg["sim"]
 
     def left_nest(scene_over: dict) -> list:
-        scene_cfg = {**cfg["task"]["scene"], "pyramid_jitter": 0.0, **scene_over}
+        # Off unless set here (the task's default turns both on).
+        off = {"grasp_height_jitter": [0.0, 0.0], "t_settle": 0.0}
+        scene_cfg = {**cfg["task"]["scene"], "pyramid_jitter": 0.0, **off, **scene_over}
         scene = cups.build_scene(scene_cfg, "default", np.random.default_rng(3), sim["camera"], 0.01)
         plan = cups.make_plan(scene, cfg["task"]["subtasks"], sim["operator"], np.random.default_rng(5))
         return plan[1].waypoints["left"]  # nest_middle_left: ready, then the pick and the place

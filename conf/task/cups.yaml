@@ -27,6 +27,13 @@ task:
     # 2026-12-25 (docs/results.md), +-3 mm and +-0.02 rad, Bi-HIL's low level under the scripted high level nests the
     # first cup in 10 of 10 trials and the second in none, as with +-10 mm: it is not where the pyramid stands.
     pyramid_jitter: null
+    # Each single-cup grasp lands -2..+8 mm along the cup from grasp_below_rim (seeded), and the hand carries and lets
+    # go by where the cup is; the open hand waits 0.3 s at the grasp before it squeezes (CupsScene.grasp_height_jitter,
+    # t_settle). Bi-HIL's low level closed 5-7 mm high on the middle-left cup and then hovered over its release
+    # height, never opening, when every demonstration grasped at one height (2026-12-25, docs/results.md): with these,
+    # the second nesting under the scripted high level 3 of trials 0-9 against 0, Bi-HIL 1 / 20 on a fresh stream.
+    grasp_height_jitter: [-0.002, 0.008]
+    t_settle: 0.3
 sim:
   operator:
     stiffness: {alpha: [10.0, 14.0, 10.0, 3.0, 3.0, 2.0, 40.0]}
