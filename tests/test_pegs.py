@@ -125,17 +125,22 @@ def test_the_board_and_the_pegs_take_their_own_jitter_from_the_same_draws():
         pegs.build_scene({"peg_jitter": -0.001}, "default", np.random.default_rng(5), cam, 0.01)
 
 
+def _rectangle_plan(scene_cfg: dict, rng: np.random.Generator) -> tuple:
+    """Seed 3's scene and the rectangle's two subtasks planned with `rng`: (scene, its pair, [the pick's waypoints,
+    the insertion's])."""
+    subs = [{"name": "pick_rectangle", "instruction": "x"}, {"name": "insert_rectangle", "instruction": "y"}]
+    scene = pegs.build_scene(scene_cfg, "default", np.random.default_rng(3), {"width": 64, "height": 48}, 0.01)
+    pair = scene.pairs[scene.facts["pegs"]["rectangle"]["pair"]]
+    return scene, pair, [p.waypoints[pair.name] for p in pegs.make_plan(scene, subs, _op(), rng)]
+
+
 def test_a_hand_that_grasps_at_the_mark_closes_there_whatever_the_peg_jitter():
     """task.scene.grasp_at_mark: the pick comes down and closes over the peg's mark, the peg off-centre in the
     fingers by its jitter; off, over the peg. The same draws either way (the rest of the plan keeps its noise)."""
-    cam = {"width": 64, "height": 48}
     name = "rectangle"
-    subs = [{"name": f"pick_{name}", "instruction": "x"}, {"name": f"insert_{name}", "instruction": "y"}]
 
     def pick(scene_cfg):
-        scene = pegs.build_scene(scene_cfg, "default", np.random.default_rng(3), cam, 0.01)
-        pair = scene.pairs[scene.facts["pegs"][name]["pair"]]
-        wps = pegs.make_plan(scene, subs, _op(), np.random.default_rng(0))[0].waypoints[pair.name]
+        scene, pair, (wps, _) = _rectangle_plan(scene_cfg, np.random.default_rng(0))
         close = next(w for w in wps if w.grip == GRIP_CLOSE)
         return scene.facts["pegs"][name]["xy"], base_to_world(pair, close.pose[:3])[:2], [w.duration for w in wps]
 
@@ -325,15 +330,10 @@ def test_a_searching_hand_sets_the_peg_down_beside_its_hole_and_slides_it_over()
     """task.scene.search_miss: the hand aims the peg a seeded distance beside its hole, sets it down on the board
     (a contact move), slides it over the hole pressing down, then presses in as before; off, the plan and its
     draws are those of a plan without the option; a bad range is refused by name."""
-    cam = {"width": 64, "height": 48}
-    name = "rectangle"
-    subs = [{"name": f"pick_{name}", "instruction": "x"}, {"name": f"insert_{name}", "instruction": "y"}]
 
     def plan(scene_cfg):
-        scene = pegs.build_scene(scene_cfg, "default", np.random.default_rng(3), cam, 0.01)
-        pair = scene.pairs[scene.facts["pegs"][name]["pair"]]
         rng = np.random.default_rng(0)
-        ins = pegs.make_plan(scene, subs, _op(), rng)[1].waypoints[pair.name]
+        scene, pair, (_, ins) = _rectangle_plan(scene_cfg, rng)
         return scene, pair, [base_to_world(pair, w.pose[:3]) for w in ins], ins, rng.uniform()
 
     _, _, plain, plain_wps, plain_next = plan({})
