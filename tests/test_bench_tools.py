@@ -54,19 +54,23 @@ def test_arm_trace_follows_the_oracle_from_home_every_quarter_second(data_dirs, 
 
     trace = _script("arm_trace")
     out = tmp_path / "trace.json"
-    trace.main([str(out), "oracle", "0", "2.0", *_overrides(data_dirs)])
+    cfg = make_cfg()
+    trial = trial_plan(cfg, "oracle")[0]
+    world = SimWorld(cfg, trial.configuration, trial.seed, render=False)
+    ((pair, ps),) = world.pairs.items()
+    body = "drawer_top"  # a drawer of the balls cabinet: shut at the start, at its place in the model
+    trace.main([str(out), "oracle", "0", "2.0", f"--bodies={body}", *_overrides(data_dirs)])
     got = json.loads(out.read_text())
     rows = got["rows"]
     assert [r["t"] for r in rows] == [0.25 * i for i in range(len(rows))] and len(rows) >= 8
-    cfg = make_cfg()
-    trial = trial_plan(cfg, "oracle")[0]
     assert got["seed"] == trial.seed
-    world = SimWorld(cfg, trial.configuration, trial.seed, render=False)
-    ((pair, ps),) = world.pairs.items()
     home = 1000.0 * ps.pair.arm.fk(ps.q_home[:-1])[:3]
     first, last = np.array(rows[0][pair][:3]), np.array(rows[-1][pair][:3])
     assert np.abs(first - home).max() < 2.0  # mm: the trial starts at home
     assert np.abs(last - first).max() > 10.0  # and the scripted hand has moved the follower within 2 s
+    # The commanded leader beside the follower: the scripted hand's follower tracks it within a few mm.
+    assert np.abs(np.array(rows[-1][f"{pair}_cmd"][:3]) - last).max() < 5.0
+    np.testing.assert_allclose(rows[0][body], 1000.0 * world.model.body(body).pos, atol=0.5)
 
 
 def test_grasp_miss_writes_every_close_of_the_trials_and_prints_them_per_subtask(data_dirs, make_cfg, tmp_path, capsys):
