@@ -230,11 +230,11 @@ def test_a_grasp_off_its_height_carries_and_lets_go_by_the_cup(cups_cfg):
 
     g0, r0 = grip_and_release(left_nest({}))
     offsets = []
-    for seed_lo, seed_hi in ((0.004, 0.006), (-0.002, 0.008)):
-        wps = left_nest({"grasp_height_jitter": [seed_lo, seed_hi]})
+    for lo, hi in ((0.004, 0.006), (-0.002, 0.008)):
+        wps = left_nest({"grasp_height_jitter": [lo, hi]})
         g, r = grip_and_release(wps)
         dz = g - g0
-        assert seed_lo <= dz <= seed_hi
+        assert lo <= dz <= hi
         assert r - r0 == pytest.approx(dz, abs=1e-9)  # released with the cup where it would be
         offsets.append(dz)
     assert offsets[0] != offsets[1]

@@ -573,11 +573,11 @@ class _Planner:
         self.held_dz[pair] = float(self.rng.uniform(lo, hi)) if hi > lo else lo
         z = self.held_z(pair, base_z)
         at = self.wp(pair, xy, z, GRIP_OPEN, s.t_descend)
-        settle = [Waypoint(at.pose, GRIP_OPEN, self.dur(s.t_settle))] if settle and s.t_settle > 0 else []
+        wait = [Waypoint(at.pose, GRIP_OPEN, self.dur(s.t_settle))] if settle and s.t_settle > 0 else []
         return [
             self.wp(pair, xy, z + s.approach_up, GRIP_OPEN, s.t_reach),
             at,
-            *settle,
+            *wait,
             self.wp(pair, xy, z, GRIP_CLOSE, s.t_grip, noise=False, contact=True, dwell=0.2),
             self.wp(pair, xy, self.held_z(pair, lift_to), GRIP_CLOSE, s.t_lift, noise=False, steady=True),
         ]
@@ -590,7 +590,8 @@ class _Planner:
         pad_low = self.held_z(pair, base) - self.pad_half[pair]
         if pad_low < into_rim + s.pad_clearance:
             raise ValueError(
-                f"cups scene: grasp_below_rim {s.grasp_below_rim} / insert_depth {s.insert_depth} put the "
+                f"cups scene: grasp_below_rim {s.grasp_below_rim} / insert_depth {s.insert_depth} (this grasp"
+                f" {self.held_dz[pair]:+.4f} m along the cup, grasp_height_jitter {s.grasp_height_jitter}) put the "
                 f"{pair} pads' lower edge {into_rim - pad_low:.4f} m below the rim it releases into"
             )
         return base
