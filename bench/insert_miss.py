@@ -68,11 +68,13 @@ class InsertProbe:
         tcp = np.asarray(data.site_xpos[tcp_site], dtype=float)
         in_hand = bottom - tcp
         mm = 1000.0
+        start = world.scene.facts["pegs"][peg]  # where the scene set the peg out, and its turn
         self.events.append({
             "t": round(k * world.dt, 3), "subtask": sub, "pair": pair,
             "hole_mm": (hole[:2] * mm).tolist(), "peg_mm": (bottom[:2] * mm).tolist(),
             "tcp_mm": (tcp[:2] * mm).tolist(),
             "in_hand_mm": (in_hand[:2] * mm).tolist(), "miss_mm": float(np.linalg.norm(bottom[:2] - hole[:2]) * mm),
+            "start_mm": [v * mm for v in start["xy"]], "start_yaw": start["yaw"],
         })  # fmt: skip
         # the search starts here, at the rim: its closest approach so far is this miss
         self.events[-1]["search"] = {"on_board_s": 0.0, "path_mm": 0.0, "turns": 0.0,

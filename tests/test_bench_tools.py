@@ -111,7 +111,8 @@ class _FakePegs:
         self.module = SimpleNamespace(peg_state=lambda model, scene: state)
         self.model = SimpleNamespace(site=lambda name: SimpleNamespace(id=1 if name == "right_f_tcp" else -1))
         self.scene = SimpleNamespace(
-            facts={"pegs": {"round": {"pair": "right"}}}, pairs={"right": SimpleNamespace(follower="right_f_")}
+            facts={"pegs": {"round": {"pair": "right", "xy": [0.1, -0.2], "yaw": 0.3}}},
+            pairs={"right": SimpleNamespace(follower="right_f_")},
         )
 
 
@@ -129,6 +130,9 @@ def test_insert_miss_writes_where_a_carried_peg_meets_the_board_once_per_inserti
     assert e["t"] == pytest.approx(0.05) and e["subtask"] == "insert_round" and e["pair"] == "right"
     assert e["miss_mm"] == pytest.approx(np.hypot(3.0, 1.0))
     np.testing.assert_allclose(e["in_hand_mm"], [2.0, -1.0], atol=1e-9)
+    # where the scene set the peg out and its turn, to tell the grasp's error from the peg's place
+    np.testing.assert_allclose(e["start_mm"], [100.0, -200.0])
+    assert e["start_yaw"] == pytest.approx(0.3)
     # a peg that is never carried above the board gives nothing
     still = im.InsertProbe(cfg)
     world = _FakePegs(lambda k: 0.01)
