@@ -43,8 +43,11 @@ def main(argv: list[str]) -> None:
     rows: list[dict] = []
     commanded: dict = {}  # the leader angles of the last low-level command, every pair's in the recording's order
 
-    def mm(arm, q) -> list[float]:
-        return [round(float(v) * 1000.0, 1) for v in (*arm.fk(q[:-1])[:3], q[-1])]
+    def mm(values) -> list[float]:
+        return [round(float(v) * 1000.0, 1) for v in values]
+
+    def tcp_mm(arm, q) -> list[float]:  # the TCP (x, y, z in the arm's base frame) and the gripper opening
+        return mm((*arm.fk(q[:-1])[:3], q[-1]))
 
     def watch(k: int, world) -> None:
         if k % max(1, round(EVERY_S / world.dt)):
@@ -53,12 +56,12 @@ def main(argv: list[str]) -> None:
         at = 0
         for name, ps in world.pairs.items():
             q = world.data.qpos[ps.follower.qpos]
-            row[name] = mm(ps.pair.arm, q)
+            row[name] = tcp_mm(ps.pair.arm, q)
             if "position" in commanded:
-                row[f"{name}_cmd"] = mm(ps.pair.arm, commanded["position"][at : at + len(q)])
+                row[f"{name}_cmd"] = tcp_mm(ps.pair.arm, commanded["position"][at : at + len(q)])
             at += len(q)
         for b in bodies:
-            row[b] = [round(float(v) * 1000.0, 1) for v in world.data.body(b).xpos]
+            row[b] = mm(world.data.body(b).xpos)
         rows.append(row)
 
     command = closed_loop.TrialLoop.command
